@@ -1,0 +1,5 @@
+import sys
+
+from nsblab.cli import main
+
+sys.exit(main())

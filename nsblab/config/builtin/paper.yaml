@@ -1,0 +1,78 @@
+# The paper's escort case (Arrichiello et al., §IV): six Khepera II robots, robot 6 deep inside
+# the target's safety region at (0.80, 1.10) m, the others on a row parallel to the x-axis.
+# Links point at the emulated lab: `nsblab emulate` makes a pseudo-terminal for each robot and
+# links it at these paths, so the driver opens the same path it would open for /dev/rfcommN.
+lab: paper
+period_s: 0.07
+
+robot_defaults:
+  wheel_radius_m: 0.008      # r = 8 mm
+  half_axle_m: 0.0265        # b = 2.65 cm
+  delta_p_m: 0.0265          # Δ_P / b = 1
+  speed_unit_m_s: 0.008      # 1 pulse / 10 ms
+  encoder_m_per_pulse: 0.00008
+  wheel_speed_min_m_s: -0.15
+  wheel_speed_max_m_s: 0.15
+  v_max_m_s: 0.15            # v_max = 15 cm/s
+  body_radius_m: 0.035
+  marker_size_m: 0.04
+  marker_height_m: 0.05
+
+robots:
+  - {id: 1, marker_id: 1, link: /tmp/nsblab/paper/robot-1, start: {x: 0.50, y: 0.60, theta: 1.5708}}
+  - {id: 2, marker_id: 2, link: /tmp/nsblab/paper/robot-2, start: {x: 0.65, y: 0.60, theta: 1.5708}}
+  - {id: 3, marker_id: 3, link: /tmp/nsblab/paper/robot-3, start: {x: 0.80, y: 0.60, theta: 1.5708}}
+  - {id: 4, marker_id: 4, link: /tmp/nsblab/paper/robot-4, start: {x: 0.95, y: 0.60, theta: 1.5708}}
+  - {id: 5, marker_id: 5, link: /tmp/nsblab/paper/robot-5, start: {x: 1.10, y: 0.60, theta: 1.5708}}
+  - {id: 6, marker_id: 6, link: /tmp/nsblab/paper/robot-6, start: {x: 0.84, y: 1.03, theta: 0.0}}
+
+arena:
+  width_m: 1.6
+  height_m: 1.5
+
+target:
+  radius_m: 0.04
+
+cameras:
+  - id: left
+    source: sim://left
+    width: 1280
+    height: 960
+    period_s: 0.07
+    fov_deg: 70
+    mount: {x: 0.45, y: 0.75, z: 1.10, look_at: {x: 0.45, y: 0.75}, roll_rad: 1.5708}
+  - id: right
+    source: sim://right
+    width: 1280
+    height: 960
+    period_s: 0.07
+    fov_deg: 70
+    mount: {x: 1.15, y: 0.75, z: 1.10, look_at: {x: 1.15, y: 0.75}, roll_rad: 1.5708}
+
+vision:
+  aruco_dictionary: DICT_4X4_50
+  corner_refinement: contour
+  missing_after_frames: 3
+
+controller:
+  tasks:                     # priority order, highest first
+    - {type: obstacle_avoidance, gain: 1.0, safety_distance_m: 0.20}   # Λ_o = 1, d = 20 cm
+    - {type: circumference, gain: 0.5}                                 # Λ_s = 0.5
+    - {type: centroid, gain: 2.0}                                      # Λ_c = 2
+    - {type: polygon, gain: 3.0}                                       # Λ_p = 3
+  projection: nested
+  saturation: {method: sequential, space: operational}
+  radius_m: 0.30
+
+mission:
+  target_start: {x: 0.80, y: 1.10}
+  waypoints: [{x: 0.76, y: 0.70}]
+  target_speed_m_s: 0.02
+  start_moving: entrapped
+  duration_s: 60
+
+zenoh:
+  mode: peer
+  listen: []
+  connect: []
+  multicast_scouting: false

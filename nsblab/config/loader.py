@@ -1,0 +1,118 @@
+"""Loading a lab file: YAML → the typed schema, with errors that name the file and the field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from nsblab.config.schema import Lab
+from nsblab.errors import UserError
+
+BUILTIN_DIR = Path(__file__).parent / "builtin"
+_TASK_TAGS = {"obstacle_avoidance", "circumference", "centroid", "polygon"}
+
+
+class ConfigError(UserError, ValueError):
+    """A lab file that cannot be read or does not validate; the message names file and field."""
+
+
+def builtin_configs() -> dict[str, Path]:
+    """The configs shipped with nsblab, by name (``paper``, ``demo``, …)."""
+    return {p.stem: p for p in sorted(BUILTIN_DIR.glob("*.yaml"))}
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A path as given, or the built-in config of that name."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    builtin = builtin_configs().get(str(name_or_path))
+    if builtin is not None:
+        return builtin
+    known = ", ".join(builtin_configs())
+    raise ConfigError(f"{name_or_path}: no such file, and not a built-in config ({known})")
+
+
+def load_config(name_or_path: str | Path = "paper", overrides: dict[str, Any] | None = None) -> Lab:
+    """Read and validate a lab file (a path or a built-in name), optionally deep-merging overrides."""
+    path = resolve_config_path(name_or_path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except yaml.YAMLError as exc:
+        where = getattr(exc, "problem_mark", None)
+        line = f" (line {where.line + 1})" if where is not None else ""
+        raise ConfigError(f"{path.name}: not valid YAML{line}: {getattr(exc, 'problem', exc)}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path.name}: the top level must be a mapping of sections")
+    if overrides:
+        data = deep_merge(data, overrides)
+    return validate_config(data, source=path.name)
+
+
+def validate_config(data: dict[str, Any], source: str = "<config>") -> Lab:
+    """Validate a mapping against the schema; the first error becomes one clear line."""
+    try:
+        return Lab.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_first_error(exc, source)) from exc
+
+
+def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``extra`` merged in: nested mappings merge, everything else replaces."""
+    merged = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def field_path(loc: tuple[str | int, ...]) -> str:
+    """``('controller', 'tasks', 2, 'polygon', 'gain')`` → ``controller.tasks[2].gain``."""
+    out = ""
+    previous_was_index = False
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+            previous_was_index = True
+            continue
+        if previous_was_index and part in _TASK_TAGS:
+            previous_was_index = False
+            continue  # pydantic names the union member of a tagged task; the user never wrote it
+        out += f".{part}" if out else part
+        previous_was_index = False
+    return out or "(top level)"
+
+
+def _first_error(exc: ValidationError, source: str) -> str:
+    err = exc.errors(include_url=False)[0]
+    return f"{source}: {field_path(tuple(err['loc']))}: {_reason(err)}"
+
+
+def _reason(err: dict[str, Any]) -> str:
+    ctx = err.get("ctx") or {}
+    kind = err["type"]
+    simple = {
+        "greater_than": "must be > {gt}",
+        "greater_than_equal": "must be >= {ge}",
+        "less_than": "must be < {lt}",
+        "less_than_equal": "must be <= {le}",
+        "extra_forbidden": "unknown field",
+        "missing": "required field is missing",
+        "too_short": "must have at least {min_length} item(s)",
+        "string_too_short": "must not be empty",
+    }
+    if kind in simple:
+        return simple[kind].format(**ctx)
+    if kind == "literal_error":
+        return f"must be one of {ctx.get('expected')} (got {err.get('input')!r})"
+    if kind == "union_tag_invalid":
+        return f"unknown task type {ctx.get('tag')!r}; expected one of {ctx.get('expected_tags')}"
+    message = str(err["msg"])
+    return message.removeprefix("Value error, ")

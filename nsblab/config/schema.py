@@ -1,0 +1,359 @@
+"""The typed schema of a lab file.
+
+One YAML file describes a lab: its robots, arena, cameras, vision, controller, mission and Zenoh
+settings. Every quantity is SI (metres, seconds, radians, m/s at the wheel rim). Models forbid
+unknown fields so a typo fails at load instead of being silently ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+Probability = Annotated[float, Field(ge=0, le=1)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True)
+
+
+class Point(Strict):
+    x: float
+    y: float
+
+
+class Pose(Strict):
+    """A floor pose: the wheel-axle centre C and the heading θ (rad, from the x-axis)."""
+
+    x: float
+    y: float
+    theta: float = 0.0
+
+
+# --- robots ---------------------------------------------------------------------------------
+
+
+class LatencyModel(Strict):
+    """Bluetooth SPP latency added to every reply: mean and uniform jitter (s)."""
+
+    mean_s: NonNegativeFloat = 0.0
+    jitter_s: NonNegativeFloat = 0.0
+
+
+class Faults(Strict):
+    """Faults the emulator injects on one robot's link."""
+
+    drop_reply: Probability = 0.0
+    corrupt_byte: Probability = 0.0
+    stall_probability: Probability = 0.0
+    stall_s: NonNegativeFloat = 0.0
+    disconnect_at_s: NonNegativeFloat | None = None
+    disconnect_for_s: NonNegativeFloat = 0.0
+    reboot_at_s: NonNegativeFloat | None = None
+
+
+class Emulation(Strict):
+    """Realism of an emulated robot's serial link (ignored for real robots)."""
+
+    baud: Literal[0, 9600, 19200, 38400, 57600, 115200] = 0  # 0: no byte timing
+    latency: LatencyModel = LatencyModel()
+    faults: Faults = Faults()
+    ir_noise: NonNegativeFloat = 5.0  # std of the IR reading noise, in sensor units
+    seed: int | None = None
+
+
+class Robot(Strict):
+    """One Khepera II: identity, link, geometry, units and limits.
+
+    The wheel limits are rim speeds (m/s) and may be asymmetric; they are the physical limit the
+    world clamps to and the box the actuator-space saturation keeps every wheel inside.
+    """
+
+    id: Annotated[int, Field(ge=0)]
+    marker_id: Annotated[int, Field(ge=0)]
+    link: str = Field(min_length=1, description="pyserial URL, e.g. /dev/rfcomm0 or socket://")
+    wheel_radius_m: PositiveFloat = 0.008
+    half_axle_m: PositiveFloat = 0.0265
+    delta_p_m: PositiveFloat = 0.0265
+    speed_unit_m_s: PositiveFloat = 0.008  # rim speed of one unit (1 pulse / 10 ms)
+    encoder_m_per_pulse: PositiveFloat = 0.00008
+    wheel_speed_min_m_s: float = -0.15
+    wheel_speed_max_m_s: float = 0.15
+    v_max_m_s: PositiveFloat = 0.15
+    body_radius_m: PositiveFloat = 0.035
+    marker_size_m: PositiveFloat = 0.04
+    marker_height_m: NonNegativeFloat = 0.05
+    yaw_offset_rad: float = 0.0
+    start: Pose | None = None
+    emulation: Emulation = Emulation()
+
+    @model_validator(mode="after")
+    def _wheel_limits_bracket_zero(self) -> Robot:
+        if not self.wheel_speed_min_m_s < 0 < self.wheel_speed_max_m_s:
+            raise ValueError("wheel_speed_min_m_s < 0 < wheel_speed_max_m_s must hold")
+        return self
+
+
+class Obstacle(Strict):
+    x: float
+    y: float
+    radius_m: NonNegativeFloat = 0.0
+
+
+class Arena(Strict):
+    width_m: PositiveFloat = 1.6
+    height_m: PositiveFloat = 1.5
+    obstacles: list[Obstacle] = []
+    leave_margin_m: NonNegativeFloat = 0.0  # a robot whose C leaves the arena by more is stopped
+
+
+class TargetDisc(Strict):
+    radius_m: PositiveFloat = 0.04
+    height_m: NonNegativeFloat = 0.002
+
+
+# --- cameras and vision ---------------------------------------------------------------------
+
+
+class CameraMount(Strict):
+    """Pose of an overhead camera in the floor frame: position (m) and where it looks."""
+
+    x: float
+    y: float
+    z: PositiveFloat
+    look_at: Point
+    roll_rad: float = 0.0
+
+
+class Intrinsics(Strict):
+    fx: PositiveFloat
+    fy: PositiveFloat
+    cx: float
+    cy: float
+    dist: list[float] = []
+
+
+class Camera(Strict):
+    """One camera: its source string and, for the virtual camera, how it is mounted."""
+
+    id: str = Field(min_length=1)
+    source: str = Field(min_length=1, description="device index, /dev/videoN, URL, file://, sim://")
+    width: Annotated[int, Field(gt=0)] = 1280
+    height: Annotated[int, Field(gt=0)] = 960
+    period_s: PositiveFloat = 0.07
+    fov_deg: Annotated[float, Field(gt=0, lt=180)] = 70.0  # horizontal field of view (virtual)
+    mount: CameraMount | None = None
+    intrinsics: Intrinsics | None = None
+    calibration: str | None = None  # path of the homography file written by `nsblab calibrate`
+    # Rendering realism for the virtual camera.
+    blur_px: NonNegativeFloat = 0.6
+    noise_std: NonNegativeFloat = 2.0
+    vignetting: Probability = 0.25
+    drop_frame: Probability = 0.0
+    late_frame: Probability = 0.0
+
+
+class HsvRange(Strict):
+    lower: tuple[int, int, int] = (20, 100, 100)
+    upper: tuple[int, int, int] = (35, 255, 255)
+
+
+class Vision(Strict):
+    aruco_dictionary: str = "DICT_4X4_50"
+    corner_refinement: Literal["none", "subpix", "contour", "apriltag"] = "contour"
+    target_hsv: HsvRange = HsvRange()
+    target_min_area_px: PositiveFloat = 50
+    target_max_area_px: PositiveFloat = 200000
+    missing_after_frames: Annotated[int, Field(ge=1)] = 3
+    pair_tolerance_s: PositiveFloat = 0.035
+    disagreement_warn_m: PositiveFloat = 0.01
+
+
+# --- controller -----------------------------------------------------------------------------
+
+
+class ObstacleAvoidanceTask(Strict):
+    type: Literal["obstacle_avoidance"] = "obstacle_avoidance"
+    gain: PositiveFloat = 1.0
+    safety_distance_m: PositiveFloat = 0.20
+
+
+class CircumferenceTask(Strict):
+    type: Literal["circumference"] = "circumference"
+    gain: PositiveFloat = 0.5
+
+
+class CentroidTask(Strict):
+    type: Literal["centroid"] = "centroid"
+    gain: PositiveFloat = 2.0
+    feed_forward: bool = True
+
+
+class PolygonTask(Strict):
+    type: Literal["polygon"] = "polygon"
+    gain: PositiveFloat = 3.0
+
+
+TaskConfig = Annotated[
+    ObstacleAvoidanceTask | CircumferenceTask | CentroidTask | PolygonTask,
+    Field(discriminator="type"),
+]
+
+SaturationMethod = Literal["none", "uniform", "worst_case", "sequential", "sequential_norm"]
+SaturationSpace = Literal["operational", "actuator"]
+Projection = Literal["nested", "augmented"]
+
+
+class Saturation(Strict):
+    method: SaturationMethod = "sequential"
+    space: SaturationSpace = "operational"
+
+
+def _paper_tasks() -> list:
+    return [ObstacleAvoidanceTask(), CircumferenceTask(), CentroidTask(), PolygonTask()]
+
+
+class Controller(Strict):
+    """The NSB controller: tasks in priority order (highest first), projection and saturation."""
+
+    tasks: list[TaskConfig] = Field(default_factory=_paper_tasks, min_length=1)
+    projection: Projection = "nested"
+    saturation: Saturation = Saturation()
+    radius_m: PositiveFloat = 0.30  # radius of the escort circle (tasks 2 and 4)
+    damping: NonNegativeFloat = 1e-3  # damped-least-squares λ of the singularity-robust inverse
+    singular_threshold: NonNegativeFloat = 1e-6
+    command_timeout_periods: Annotated[int, Field(ge=1)] = 3
+
+    @field_validator("tasks")
+    @classmethod
+    def _each_task_once(cls, tasks: list) -> list:
+        kinds = [t.type for t in tasks]
+        duplicated = sorted({k for k in kinds if kinds.count(k) > 1})
+        if duplicated:
+            raise ValueError(f"task listed twice: {', '.join(duplicated)}")
+        return tasks
+
+
+# --- mission --------------------------------------------------------------------------------
+
+
+class Mission(Strict):
+    """The escort mission: where the target starts, where it goes and when it sets off."""
+
+    target_start: Point = Point(x=0.80, y=1.10)
+    waypoints: list[Point] = [Point(x=0.76, y=0.70)]
+    target_speed_m_s: PositiveFloat = 0.02
+    start_moving: Literal["entrapped", "immediately", "after"] = "entrapped"
+    start_after_s: NonNegativeFloat = 0.0
+    entrapment_tolerance_m: PositiveFloat = 0.01
+    arrival_tolerance_m: PositiveFloat = 0.01
+    duration_s: PositiveFloat = 60.0
+
+
+# --- zenoh ----------------------------------------------------------------------------------
+
+
+class ZenohAuth(Strict):
+    user: str = Field(min_length=1)
+    password: str = Field(min_length=1)
+    dictionary_file: str | None = None  # router side: file of user:password lines
+
+
+class ZenohTls(Strict):
+    root_ca_certificate: str
+    listen_certificate: str | None = None
+    listen_private_key: str | None = None
+    connect_certificate: str | None = None
+    connect_private_key: str | None = None
+    enable_mtls: bool = False
+
+
+class AclRule(Strict):
+    """Access-control rule: which users may do what on which key expressions."""
+
+    id: str = Field(min_length=1)
+    permission: Literal["allow", "deny"]
+    messages: list[
+        Literal["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+    ]
+    key_exprs: list[str] = Field(min_length=1)
+    users: list[str] = Field(min_length=1)
+    flows: list[Literal["ingress", "egress"]] = ["ingress", "egress"]
+
+
+class ZenohAcl(Strict):
+    enabled: bool = True
+    default_permission: Literal["allow", "deny"] = "deny"
+    rules: list[AclRule] = []
+
+
+class Zenoh(Strict):
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = []
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    auth: ZenohAuth | None = None
+    tls: ZenohTls | None = None
+    acl: ZenohAcl | None = None
+
+
+# --- the lab --------------------------------------------------------------------------------
+
+
+class Lab(Strict):
+    """A whole lab file."""
+
+    lab: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
+    period_s: PositiveFloat = 0.07
+    robot_defaults: dict = Field(default_factory=dict, exclude=True)
+    robots: list[Robot] = Field(min_length=1)
+    arena: Arena = Arena()
+    target: TargetDisc = TargetDisc()
+    cameras: list[Camera] = []
+    vision: Vision = Vision()
+    controller: Controller = Controller()
+    mission: Mission = Mission()
+    zenoh: Zenoh = Zenoh()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_robot_defaults(cls, data: object) -> object:
+        if isinstance(data, dict) and isinstance(data.get("robot_defaults"), dict):
+            defaults = data["robot_defaults"]
+            robots = data.get("robots")
+            if isinstance(robots, list):
+                data = {
+                    **data,
+                    "robots": [
+                        {**defaults, **r} if isinstance(r, dict) else r for r in robots
+                    ],
+                }
+        return data
+
+    @model_validator(mode="after")
+    def _ids_unique(self) -> Lab:
+        for field, values in (
+            ("robots[].id", [r.id for r in self.robots]),
+            ("robots[].marker_id", [r.marker_id for r in self.robots]),
+            ("cameras[].id", [c.id for c in self.cameras]),
+        ):
+            seen = sorted({v for v in values if values.count(v) > 1})
+            if seen:
+                raise ValueError(f"{field} must be unique, repeated: {seen}")
+        return self
+
+    def robot(self, robot_id: int) -> Robot:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise KeyError(f"no robot with id {robot_id} in lab {self.lab!r}")
+
+    @property
+    def polygon_edge_m(self) -> float:
+        """Desired edge of the regular polygon inscribed in the escort circle: 2 r sin(π/l)."""
+        return 2 * self.controller.radius_m * math.sin(math.pi / len(self.robots))

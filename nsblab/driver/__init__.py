@@ -1,0 +1,1 @@
+"""The Khepera II link: protocol codec, serial transport and the robot client."""

@@ -1,0 +1,1 @@
+"""Virtual hardware: the world, the serial-protocol emulator, virtual cameras, fault injection."""

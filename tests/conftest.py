@@ -1,0 +1,16 @@
+"""Shared test set-up: single-threaded BLAS (2-core CI) and the built-in lab config."""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+
+from nsblab.config import Lab, load_config  # noqa: E402
+
+
+@pytest.fixture
+def paper_lab() -> Lab:
+    return load_config("paper")
