@@ -32,7 +32,7 @@ IR_BASELINE = 15.0
 
 
 def ir_response(distance_m: np.ndarray) -> np.ndarray:
-    """Mean IR reading at a distance from the sensor: ~1000 at 1 cm, ~80 at 10 cm (inverse square)."""
+    """Mean IR reading at a distance (m) from the sensor: ~1000 at 1 cm, ~80 at 10 cm (1/d²)."""
     d0 = 0.0254
     k = 1000.0 * (0.01 + d0) ** 2
     return k / (np.maximum(distance_m, 0.0) + d0) ** 2
@@ -91,7 +91,9 @@ class World:
         self._encoder_offset = np.zeros((n, 2), dtype=np.int64)
         self._half_axle = np.array([r.half_axle_m for r in self.robots])
         self._delta_p = np.array([r.delta_p_m for r in self.robots])
-        self._limits = np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in self.robots])
+        self._limits = np.array(
+            [[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in self.robots]
+        )
         self._rng = np.random.default_rng(seed)
         mission = lab.mission
         self.target = Target(
@@ -118,6 +120,17 @@ class World:
         self.wheel_units[i] = units
         lo, hi = self._limits[i]
         self.wheel_speeds[i] = np.clip(units * robot.speed_unit_m_s, lo, hi)
+
+    def set_wheel_rates(self, i: int, left_units: float, right_units: float) -> None:
+        """Apply fractional speeds (pulses / 10 ms), as the firmware's position controller does.
+
+        Clamped like ``set_wheel_units``; ``wheel_units`` records the nearest integers.
+        """
+        robot = self.robots[i]
+        rates = np.clip([left_units, right_units], -127.0, 127.0)
+        self.wheel_units[i] = np.rint(rates).astype(int)
+        lo, hi = self._limits[i]
+        self.wheel_speeds[i] = np.clip(rates * robot.speed_unit_m_s, lo, hi)
 
     def set_wheel_speeds(self, i: int, left_m_s: float, right_m_s: float) -> None:
         """Apply rim speeds (m/s) as the driver would send them: quantised, then clamped."""
@@ -174,6 +187,11 @@ class World:
         left, right = np.floor(self._encoder_pulses[i]).astype(np.int64) + self._encoder_offset[i]
         return wrap_int32(int(left)), wrap_int32(int(right))
 
+    def encoder_positions(self, i: int) -> np.ndarray:
+        """Unwrapped, fractional counter positions (pulses), left and right; ``encoders`` floors
+        and wraps these."""
+        return self._encoder_pulses[i] + self._encoder_offset[i]
+
     def set_encoders(self, i: int, left: int, right: int) -> None:
         self._encoder_offset[i] = np.array([left, right]) - np.floor(self._encoder_pulses[i])
 
@@ -184,8 +202,9 @@ class World:
         readings = np.full(len(IR_ANGLES), IR_BASELINE)
         for k, angle in enumerate(IR_ANGLES):
             direction = theta + angle
-            sensor = np.array([x, y]) + robot.body_radius_m * np.array([math.cos(direction),
-                                                                        math.sin(direction)])
+            sensor = np.array([x, y]) + robot.body_radius_m * np.array(
+                [math.cos(direction), math.sin(direction)]
+            )
             distance = self._nearest_along(i, sensor, direction)
             if distance is not None:
                 readings[k] += ir_response(np.array(distance))
@@ -197,8 +216,11 @@ class World:
         """Distance from a sensor to the nearest surface within its cone, or None."""
         ray = np.array([math.cos(direction), math.sin(direction)])
         best = math.inf
-        circles = [(self.poses[j, :2], self.robots[j].body_radius_m)
-                   for j in range(len(self.robots)) if j != i]
+        circles = [
+            (self.poses[j, :2], self.robots[j].body_radius_m)
+            for j in range(len(self.robots))
+            if j != i
+        ]
         circles.append((self.target.position, self.target.radius_m))
         circles += [(np.array([o.x, o.y]), o.radius_m) for o in self.lab.arena.obstacles]
         for centre, radius in circles:
