@@ -54,6 +54,7 @@ class Faults(Strict):
     disconnect_at_s: NonNegativeFloat | None = None
     disconnect_for_s: NonNegativeFloat = 0.0
     reboot_at_s: NonNegativeFloat | None = None
+    reboot_for_s: NonNegativeFloat = 0.3  # boot time: deaf and stopped, then the banner
 
 
 class Emulation(Strict):
