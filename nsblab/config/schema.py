@@ -259,8 +259,11 @@ class Mission(Strict):
 
 
 class ZenohAuth(Strict):
-    user: str = Field(min_length=1)
-    password: str = Field(min_length=1)
+    """User/password authentication; user and password may instead come from the environment
+    (NSBLAB_ZENOH_USER, NSBLAB_ZENOH_PASSWORD) so secrets need not live in the lab file."""
+
+    user: str | None = Field(default=None, min_length=1)
+    password: str | None = Field(default=None, min_length=1)
     dictionary_file: str | None = None  # router side: file of user:password lines
 
 
@@ -298,6 +301,7 @@ class Zenoh(Strict):
     listen: list[str] = []
     connect: list[str] = []
     multicast_scouting: bool = False
+    gossip_scouting: bool = True  # peers learn each other's listen endpoints through a neighbour
     auth: ZenohAuth | None = None
     tls: ZenohTls | None = None
     acl: ZenohAcl | None = None
