@@ -153,6 +153,7 @@ class Khepera:
         robot: Robot,
         url: str | None = None,
         *,
+        name: str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         retries: int = DEFAULT_RETRIES,
         baud: int = DEFAULT_BAUD,
@@ -163,7 +164,7 @@ class Khepera:
         history: int = 0,
     ) -> None:
         self.robot = robot
-        self.name = f"robot {robot.id}"
+        self.name = name or f"robot {robot.id}"
         self.timeout_s = timeout_s
         self.retries = retries
         self.down_after_failures = down_after_failures

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import select
+import socket
 import time
 from collections.abc import Callable
 
@@ -124,6 +125,7 @@ class Link:
             port.open()
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortOpenError(self.name, self.url, f"cannot open port: {exc}") from exc
+        _no_delay(port)
         self._port = port
         self._fd = _fileno(port)
         self._buffer.clear()
@@ -220,3 +222,11 @@ def _fileno(port: serial.SerialBase) -> int | None:
         return port.fileno()
     except (AttributeError, NotImplementedError, serial.SerialException, OSError):
         return None
+
+
+def _no_delay(port: serial.SerialBase) -> None:
+    """Send each request at once on a socket:// link (pyserial leaves Nagle's algorithm on)."""
+    sock = getattr(port, "_socket", None)
+    if isinstance(sock, socket.socket):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
