@@ -73,3 +73,9 @@ def make_synthetic_trace(steps: int = 120, robots: int = 6, seed: int = 1) -> di
 @pytest.fixture
 def synthetic_trace() -> dict[str, np.ndarray]:
     return make_synthetic_trace()
+
+
+@pytest.fixture
+def make_trace():
+    """The synthetic-trace maker itself (tests cannot import conftest under importlib mode)."""
+    return make_synthetic_trace
