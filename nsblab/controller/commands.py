@@ -1,0 +1,134 @@
+"""``nsblab sim``: the paper's escort case offline, faster than real time, with its figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from nsblab.config.loader import load_config
+from nsblab.errors import UserError
+
+DEFAULT_SCENARIO = "paper-escort"
+PAPER_ENTRAPMENT_S = 5.65  # §IV-C: "After 5.65 seconds the six robots have entrapped the target"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    sim = subparsers.add_parser(
+        "sim",
+        help="run the escort mission offline (simulated world), write summary, trace and figures",
+        description="Run the NSB escort mission on the simulated world, faster than real time, "
+        "and write summary.json, trace.npz and the paper's figures to --out.",
+    )
+    sim.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario (paper-escort)")
+    sim.add_argument("--config", default="paper", help="lab file: a path or a built-in name")
+    sim.add_argument(
+        "--saturation",
+        metavar="METHOD",
+        help="none, uniform, worst_case, sequential or sequential_norm (default: the config's)",
+    )
+    sim.add_argument("--space", help="operational or actuator (default: the config's)")
+    sim.add_argument("--projection", help="nested or augmented (default: the config's)")
+    sim.add_argument(
+        "--robots", type=int, metavar="N", help="N robots at random non-overlapping start poses"
+    )
+    sim.add_argument("--seed", type=int, metavar="S", help="seed of the random start poses")
+    sim.add_argument(
+        "--duration",
+        type=float,
+        metavar="SECONDS",
+        help="simulated time (default: mission.duration_s)",
+    )
+    sim.add_argument(
+        "--delay",
+        action="store_true",
+        help="apply each command one period late, like the live loop",
+    )
+    sim.add_argument(
+        "--robot",
+        type=int,
+        metavar="ID",
+        help="robot of Figs. 2-4 and 7 (default 4, as in the paper)",
+    )
+    sim.add_argument(
+        "--out", type=Path, metavar="DIR", help="output folder (default runs/sim-<timestamp>)"
+    )
+    sim.add_argument(
+        "--compare",
+        action="store_true",
+        help="run every saturation method on the same scenario and compare them",
+    )
+    sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    sim.set_defaults(func=run_sim)
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    # Imported here so that `nsblab --help` does not pay for matplotlib and the controller.
+    from nsblab.controller import figures, simulation
+
+    lab = load_config(args.config)
+    setup = simulation.prepare(
+        lab,
+        scenario=args.scenario,
+        method=args.saturation,
+        space=args.space,
+        projection=args.projection,
+        robots=args.robots,
+        seed=args.seed,
+        duration_s=args.duration,
+        delay_periods=1 if args.delay else 0,
+        config_source=str(args.config),
+    )
+    if args.robot is not None and args.robot not in [r.id for r in setup.lab.robots]:
+        ids = [r.id for r in setup.lab.robots]
+        raise UserError(f"--robot {args.robot}: no such robot in the team (robots {ids})")
+    out = args.out or Path("runs") / f"sim-{datetime.now():%Y%m%d-%H%M%S}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from exc
+    if args.compare:
+        runs = simulation.compare(setup, out)
+        print(simulation.compare_table(runs))
+        figures.fig_compare(runs).savefig(out / "compare.png", dpi=110)
+        print(f"wrote {out}/compare.md, compare.png and one folder per run")
+        return 0
+    result = simulation.simulate(setup)
+    written = simulation.write_run(result, out)
+    if not args.no_figures:
+        written += figures.write_figures(result.trace, out, args.robot)
+    print(human_summary(result.summary, out, len(written)))
+    return 0
+
+
+def _seconds(value: float | None) -> str:
+    return "never" if value is None else f"{value:.2f} s"
+
+
+def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
+    """A few lines for the terminal: what ran, the mission times, speeds, distances, errors."""
+    c = summary["config"]
+    errors = ", ".join(f"{k} {v:.4f}" for k, v in summary["final_errors"].items())
+    team = f"{c['robots']} robots" + (f" (seed {c['seed']})" if c["seed"] is not None else "")
+    speed_up = summary.get("real_time_factor", math.nan)
+    lines = [
+        f"{c['scenario']}: {team}, {c['method']}/{c['space']}, {c['projection']} projection, "
+        f"{summary['simulated_s']:.1f} s simulated in {summary.get('wall_time_s', math.nan):.2f} s"
+        f" ({speed_up:.0f}x real time)",
+        f"  entrapment        {_seconds(summary['entrapment_time_s'])}"
+        f" (paper: {PAPER_ENTRAPMENT_S} s)",
+        f"  target arrived    {_seconds(summary['destination_reached_time_s'])},"
+        f" entrapped there (done) {_seconds(summary['done_time_s'])}",
+        f"  max speed         P {summary['max_robot_speed_m_s']:.3f} m/s (v_max "
+        f"{c['v_max_m_s']:.3f}), wheel rim {summary['max_wheel_speed_m_s']:.3f} m/s, "
+        f"commanded {summary['max_command_speed_m_s']:.3f} m/s",
+        f"  min distance      robots {summary['min_robot_distance_m']:.3f} m, "
+        f"robot to target {summary['min_target_distance_m']:.3f} m",
+        f"  final errors      {errors}",
+        f"  controller step   median {summary['controller_step_us']['median']:.0f} us, "
+        f"p99 {summary['controller_step_us']['p99']:.0f} us",
+        f"  wrote {files} files to {out}",
+    ]
+    return "\n".join(lines)

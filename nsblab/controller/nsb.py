@@ -1,0 +1,87 @@
+"""NSB composition of the task velocities, eq. (3)–(4), nested or with augmented projectors.
+
+``nested`` (the paper, eq. (4)):
+
+    v̄_1 = v_1,   v̄_k = N_1 N_2 … N_{k−1} v_k,   N_i = I − J_i^# J_i,
+
+applied right to left as operators on vectors (``TaskStep.project``), never as 2l×2l matrices:
+O(k² l) for k tasks. ``augmented``:
+
+    v̄_k = N_{1…k−1} v_k,   N_{1…k−1} = I − J_A^# J_A,   J_A = [J_1; …; J_{k−1}],
+
+the projector of the stacked Jacobian, which keeps the hierarchy exact when the individual
+projectors do not commute. Its Gram matrix J_A J_Aᵀ + λ² I couples the tasks; it is solved
+densely for small teams and otherwise with a sparse LU (every task's Jacobian has O(l)
+non-zeros, so the factorisation stays near linear in l, the centroid's two full rows being
+ordered last by the fill-reducing permutation). The result is (n_tasks, l, 2): every task's
+velocity per robot, projected, before any saturation scaling.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+
+from nsblab.controller.tasks.base import TaskStep
+
+DENSE_AUGMENTED_MAX = 64  # up to this many columns (2l) the augmented Gram is solved densely
+
+
+def task_velocities(steps: Sequence[TaskStep]) -> list[np.ndarray]:
+    """v_k of eq. (2) for every task, each (l, 2) in m/s."""
+    return [step.velocity() for step in steps]
+
+
+def nested(steps: Sequence[TaskStep], velocities: Sequence[np.ndarray]) -> np.ndarray:
+    """v̄_k = N_1 … N_{k−1} v_k for every k, shape (n_tasks, l, 2)."""
+    out = np.empty((len(steps), *velocities[0].shape))
+    for k, v in enumerate(velocities):
+        for step in reversed(steps[:k]):
+            v = step.project(v)
+        out[k] = v
+    return out
+
+
+def augmented(
+    steps: Sequence[TaskStep], velocities: Sequence[np.ndarray], damping: float
+) -> np.ndarray:
+    """v̄_k = (I − J_A^# J_A) v_k with J_A the stack of J_1 … J_{k−1}, shape (n_tasks, l, 2)."""
+    out = np.empty((len(steps), *velocities[0].shape))
+    for k, v in enumerate(velocities):
+        if k == 0:
+            out[k] = v
+        elif k == 1:  # a stack of one task is the task itself
+            out[k] = steps[0].project(v)
+        else:
+            out[k] = StackedProjector(steps[:k], damping).project(v)
+    return out
+
+
+class StackedProjector:
+    """N v = v − J_Aᵀ (J_A J_Aᵀ + λ² I)^{-1} J_A v for the stacked Jacobian of several tasks."""
+
+    def __init__(self, steps: Sequence[TaskStep], damping: float) -> None:
+        self.shape = (steps[0].size, 2)
+        self.jacobian = sparse.vstack([s.sparse_jacobian() for s in steps], format="csr")
+        m, n = self.jacobian.shape
+        self.dense = n <= DENSE_AUGMENTED_MAX
+        if m == 0:
+            self._solve = None
+        elif self.dense:
+            j = self.jacobian.toarray()
+            self.jacobian = j
+            self._gram = j @ j.T + damping**2 * np.eye(m)
+            self._solve = lambda y: np.linalg.solve(self._gram, y)
+        else:
+            gram = (self.jacobian @ self.jacobian.T + damping**2 * sparse.identity(m)).tocsc()
+            self._solve = splu(gram, permc_spec="MMD_AT_PLUS_A").solve
+
+    def project(self, v: np.ndarray) -> np.ndarray:
+        if self._solve is None:
+            return v
+        flat = v.reshape(-1)
+        correction = self.jacobian.T @ self._solve(self.jacobian @ flat)
+        return (flat - correction).reshape(self.shape)

@@ -1,0 +1,134 @@
+"""Task 1, obstacle avoidance: keep every robot's point P at least d from its nearest obstacle.
+
+Local and per robot (paper §IV-A). For robot i the obstacle o_i is the nearest, by clearance, of
+
+* the target centre c (a point: the paper's safety region is a disc of radius d around it),
+* the axle centres C_j of the other robots present (points: the body sits around C, not P),
+* the static obstacles of ``arena.obstacles`` (discs: clearance is measured to their rim ρ_o).
+
+    σ_i = ‖p_i − o_i‖ − ρ_o   (m),   σ_{i,d} = d,   active only while σ_i < d.
+
+Each active robot contributes one row u_iᵀ = (p_i − o_i)ᵀ/‖p_i − o_i‖ in its own two columns (the
+obstacle is treated as fixed over the step). Rows of different robots never share a column, so
+J Jᵀ = diag(‖u_i‖²) and everything is O(l). Below ``threshold`` the direction is undefined and
+the row is zero (the damped inverse then gives no command). The nearest search is brute force
+for small teams and a k-d tree above ``BRUTE_FORCE_MAX`` robots (O(l log l)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
+
+BRUTE_FORCE_MAX = 64
+
+
+def nearest_obstacles(
+    formation: Formation, brute_force: bool | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each robot: its nearest obstacle's position (l, 2), rim radius (l,), clearance (l,)."""
+    p = formation.points
+    n = p.shape[0]
+    best = np.broadcast_to(formation.target, (n, 2)).copy()
+    rim = np.zeros(n)
+    clearance = np.sqrt(np.sum((p - formation.target) ** 2, axis=1))
+    if n >= 2:
+        brute = n <= BRUTE_FORCE_MAX if brute_force is None else brute_force
+        other, gap = (_nearest_robot_brute if brute else _nearest_robot_tree)(p, formation.centres)
+        closer = gap < clearance
+        best[closer] = formation.centres[other[closer]]
+        clearance = np.where(closer, gap, clearance)
+    for x, y, radius in formation.obstacles:
+        gap = np.sqrt((p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2) - radius
+        closer = gap < clearance
+        best[closer] = (x, y)
+        rim[closer] = radius
+        clearance = np.where(closer, gap, clearance)
+    return best, rim, clearance
+
+
+def _nearest_robot_brute(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d2 = np.sum((p[:, None, :] - centres[None, :, :]) ** 2, axis=2)
+    np.fill_diagonal(d2, np.inf)
+    other = np.argmin(d2, axis=1)
+    return other, np.sqrt(d2[np.arange(p.shape[0]), other])
+
+
+def _nearest_robot_tree(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # The two nearest centres to P_i include at least one that is not robot i's own C_i.
+    dist, idx = cKDTree(centres).query(p, k=2)
+    own_first = idx[:, 0] == np.arange(p.shape[0])
+    other = np.where(own_first, idx[:, 1], idx[:, 0])
+    return other, np.where(own_first, dist[:, 1], dist[:, 0])
+
+
+class ObstacleAvoidanceTask(Task):
+    """σ_i = distance from P_i to its nearest obstacle, held at ≥ d (one row per active robot)."""
+
+    name = "obstacle_avoidance"
+
+    def __init__(
+        self,
+        gain: float,
+        safety_distance_m: float,
+        damping: float,
+        threshold: float = 1e-6,
+        brute_force: bool | None = None,
+    ) -> None:
+        super().__init__(gain, damping)
+        self.safety_distance = float(safety_distance_m)
+        self.threshold = float(threshold)
+        self.brute_force = brute_force  # None: choose by team size
+
+    def linearize(self, formation: Formation) -> ObstacleStep:
+        obstacle, rim, clearance = nearest_obstacles(formation, self.brute_force)
+        active = np.flatnonzero(clearance < self.safety_distance)
+        diff = formation.points[active] - obstacle[active]
+        dist = np.sqrt(np.sum(diff * diff, axis=1))
+        defined = dist > self.threshold
+        u = np.zeros_like(diff)
+        u[defined] = diff[defined] / dist[defined, None]
+        error = self.safety_distance - (dist - rim[active])
+        return ObstacleStep(formation.size, active, u, error, self.gain, self.damping)
+
+
+class ObstacleStep(TaskStep):
+    def __init__(
+        self,
+        size: int,
+        robots: np.ndarray,
+        u: np.ndarray,
+        error: np.ndarray,
+        gain: float,
+        damping: float,
+    ) -> None:
+        super().__init__(size, error, gain, damping)
+        self.robots = robots  # indices of the active robots, one row each
+        self.u = u  # (m, 2) unit directions away from the obstacles
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        return np.sum(self.u * v[self.robots], axis=1)
+
+    def apply_transpose(self, y: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.size, 2))
+        out[self.robots] = self.u * y[:, None]
+        return out
+
+    def solve_gram(self, y: np.ndarray) -> np.ndarray:
+        return y / (np.sum(self.u * self.u, axis=1) + self.damping**2)
+
+    def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows = np.repeat(np.arange(self.rows), 2)
+        return rows, robot_columns(self.robots).ravel(), self.u.ravel()
+
+    def robot_error(self) -> np.ndarray:
+        """Per robot the violation d − σ_i of the safety distance (m), 0 where inactive."""
+        out = np.zeros(self.size)
+        out[self.robots] = self.error
+        return out
+
+    def error_norm(self) -> float:
+        """The largest violation max_i (d − σ_i) (m), 0 when no robot is too close."""
+        return float(self.error.max()) if self.rows else 0.0
