@@ -33,6 +33,10 @@ arena:
 target:
   radius_m: 0.04
 
+# Two overhead cameras, rolled 90° so each image's long side spans the arena's 1.5 m, each
+# covering a bit over half of its 1.6 m: every marker is fully seen by at least one camera
+# anywhere in the arena and by both in the middle band x ≈ 0.48…1.12 m. A 4 cm marker is ~32 px
+# wide. The mounts are slightly tilted and rolled, as real ones are; calibration absorbs that.
 cameras:
   - id: left
     source: sim://left
@@ -40,14 +44,14 @@ cameras:
     height: 960
     period_s: 0.07
     fov_deg: 70
-    mount: {x: 0.45, y: 0.75, z: 1.10, look_at: {x: 0.45, y: 0.75}, roll_rad: 1.5708}
+    mount: {x: 0.55, y: 0.75, z: 1.18, look_at: {x: 0.565, y: 0.745}, roll_rad: 1.5708}
   - id: right
     source: sim://right
     width: 1280
     height: 960
     period_s: 0.07
     fov_deg: 70
-    mount: {x: 1.15, y: 0.75, z: 1.10, look_at: {x: 1.15, y: 0.75}, roll_rad: 1.5708}
+    mount: {x: 1.05, y: 0.75, z: 1.18, look_at: {x: 1.04, y: 0.758}, roll_rad: 1.5608}
 
 vision:
   aruco_dictionary: DICT_4X4_50
