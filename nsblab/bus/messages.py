@@ -1,0 +1,405 @@
+"""Versioned message schemas of the bus, with encode/decode and validation.
+
+Every JSON message is an object ``{"v": 1, "kind": "<kind>", …fields}``; the camera frame is
+binary (a fixed little-endian header, the camera id, then the encoded image bytes) so an image
+is never inflated by base64. Units are SI: metres, radians, seconds, m/s at the wheel rim; a
+``stamp`` is Unix time in seconds (``time.time()``).
+
+``decode(payload)`` returns the message or raises :class:`MessageError`, which names the message
+kind, the field (``robots[2].x``) and the problem; it never raises anything else, whatever the
+bytes. ``json_schema(kind)`` gives the JSON Schema of a kind (for MCAP recording).
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+
+SCHEMA_VERSION = 1
+MAX_WHEEL_SPEED_M_S = 2.0  # plausibility bound, far above any Khepera; drivers clamp to the robot
+MAX_TEXT = 200
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Stamp = Annotated[float, Field(ge=0, allow_inf_nan=False, description="Unix time, s")]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=0)]
+WheelSpeed = Annotated[
+    float, Field(ge=-MAX_WHEEL_SPEED_M_S, le=MAX_WHEEL_SPEED_M_S, allow_inf_nan=False)
+]
+Name = Annotated[str, Field(min_length=1, max_length=64)]
+Text = Annotated[str, Field(max_length=MAX_TEXT)]
+MissionPhase = Literal["waiting", "entrapping", "escorting", "paused", "done", "stopped"]
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message: which kind, which field, what is wrong."""
+
+    def __init__(self, kind: str, field: str, problem: str) -> None:
+        super().__init__(f"{kind}: {field}: {problem}")
+        self.kind = kind
+        self.field = field
+        self.problem = problem
+
+
+class _Part(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Message(_Part):
+    """Base of every message: the schema version ``v`` and the ``kind`` tag."""
+
+    KIND: ClassVar[str]
+    v: Literal[1] = SCHEMA_VERSION
+
+    @model_validator(mode="before")
+    @classmethod
+    def _version_on_the_wire(cls, data: Any, info: ValidationInfo) -> Any:
+        # Built in Python, ``v`` defaults; received, it must be present so old senders are caught.
+        if info.context == _WIRE and isinstance(data, dict) and "v" not in data:
+            raise ValueError("missing schema version 'v'")
+        return data
+
+    def encode(self) -> bytes:
+        """The wire form: compact UTF-8 JSON."""
+        return self.model_dump_json().encode()
+
+
+# --- poses ------------------------------------------------------------------------------------
+
+
+class RobotPose(_Part):
+    """One robot as the cameras saw it: wheel-axle centre C (m), heading θ (rad)."""
+
+    id: Count
+    x: Finite
+    y: Finite
+    theta: Finite
+    cameras: list[Name] = Field(default_factory=list, description="ids of the cameras that saw it")
+    quality: Fraction = 1.0
+
+
+class TargetEstimate(_Part):
+    """The target disc: position (m) and velocity estimate (m/s)."""
+
+    x: Finite
+    y: Finite
+    vx: Finite = 0.0
+    vy: Finite = 0.0
+
+
+class PoseSet(Message):
+    """``vision/poses``: every robot seen in one capture, and the target (null when unseen)."""
+
+    KIND: ClassVar[str] = "pose_set"
+    kind: Literal["pose_set"] = "pose_set"
+    seq: Count
+    stamp: Stamp = Field(description="capture time of the frames, Unix s")
+    robots: list[RobotPose]
+    target: TargetEstimate | None = None
+
+    @model_validator(mode="after")
+    def _robots_once(self) -> PoseSet:
+        ids = [r.id for r in self.robots]
+        if len(set(ids)) != len(ids):
+            twice = sorted({i for i in ids if ids.count(i) > 1})
+            raise ValueError(f"robot listed twice: {twice}")
+        return self
+
+
+# --- commands and robot state -----------------------------------------------------------------
+
+
+class WheelCommand(Message):
+    """``robot/{id}/cmd``: wheel rim speeds (m/s) answering pose set ``seq``."""
+
+    KIND: ClassVar[str] = "wheel_command"
+    kind: Literal["wheel_command"] = "wheel_command"
+    robot: Count
+    seq: Count = Field(description="seq of the pose set this command answers")
+    stamp: Stamp = Field(description="when the controller sent it, Unix s")
+    capture_stamp: Stamp = Field(description="capture stamp of that pose set, for latency")
+    left: WheelSpeed
+    right: WheelSpeed
+
+
+class Odometry(_Part):
+    """Wheel encoder counters (pulses, signed, as the robot reports them)."""
+
+    left: int
+    right: int
+
+
+class LastCommand(_Part):
+    """The last speeds written to the serial link, and when."""
+
+    seq: Count
+    left: WheelSpeed
+    right: WheelSpeed
+    stamp: Stamp = Field(description="when it was written to the serial link, Unix s")
+
+
+class RobotState(Message):
+    """``robot/{id}/state``: a driver's view of one robot's link and sensors."""
+
+    KIND: ClassVar[str] = "robot_state"
+    kind: Literal["robot_state"] = "robot_state"
+    robot: Count
+    stamp: Stamp
+    link: Literal["up", "down"]
+    rtt_s: NonNegative | None = Field(default=None, description="last round-trip time, s")
+    retries: Count = 0
+    failures: Count = 0
+    odometry: Odometry | None = None
+    ir: list[Annotated[int, Field(ge=0, le=1023)]] | None = Field(default=None, max_length=8)
+    last_command: LastCommand | None = None
+    stopped: Text = Field(default="", description="why the driver holds it stopped, '' if not")
+
+
+# --- controller -------------------------------------------------------------------------------
+
+
+class Telemetry(Message):
+    """``controller/telemetry``: one control cycle, aligned lists per task (priority order).
+
+    ``task_errors[k]`` = ‖σ_{k,d} − σ_k‖, ``alpha[k]`` = ᾱ_k ∈ [0, 1] (paper eq. 10), ``beta``
+    the operational-space factor, ``velocity_norms[k][j]`` = ‖ᾱ_k v̄_k‖ of robot ``robots[j]``.
+    """
+
+    KIND: ClassVar[str] = "telemetry"
+    kind: Literal["telemetry"] = "telemetry"
+    seq: Count = Field(description="seq of the pose set of this cycle")
+    stamp: Stamp
+    cycle_s: NonNegative = Field(description="compute time of the cycle, s")
+    tasks: list[Name]
+    task_errors: list[NonNegative]
+    alpha: list[Fraction]
+    beta: Fraction = 1.0
+    robots: list[Count]
+    velocity_norms: list[list[NonNegative]]
+    mission: MissionPhase
+
+    @model_validator(mode="after")
+    def _aligned(self) -> Telemetry:
+        n = len(self.tasks)
+        for name in ("task_errors", "alpha", "velocity_norms"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries for {n} tasks")
+        for k, row in enumerate(self.velocity_norms):
+            if len(row) != len(self.robots):
+                raise ValueError(
+                    f"velocity_norms[{k}] has {len(row)} entries for {len(self.robots)} robots"
+                )
+        return self
+
+
+class Point2(_Part):
+    x: Finite
+    y: Finite
+
+
+class MissionCommand(Message):
+    """Query payload on ``controller/mission``; ``state`` only reads the mission state."""
+
+    KIND: ClassVar[str] = "mission_command"
+    kind: Literal["mission_command"] = "mission_command"
+    action: Literal["start", "pause", "resume", "move_target", "state"]
+    target: Point2 | None = Field(default=None, description="new goal of move_target (m)")
+    by: Name = "operator"
+    stamp: Stamp = 0.0
+
+    @model_validator(mode="after")
+    def _target_for_move(self) -> MissionCommand:
+        if (self.action == "move_target") != (self.target is not None):
+            raise ValueError("target is required for move_target and only for it")
+        return self
+
+
+class MissionState(Message):
+    """Reply of ``controller/mission``: the phase and, for a refused command, why."""
+
+    KIND: ClassVar[str] = "mission_state"
+    kind: Literal["mission_state"] = "mission_state"
+    state: MissionPhase
+    stamp: Stamp
+    elapsed_s: NonNegative = 0.0
+    goal: Point2 | None = Field(default=None, description="where the target is being taken (m)")
+    accepted: bool = True
+    detail: Text = ""
+
+
+# --- safety -----------------------------------------------------------------------------------
+
+
+class EStop(Message):
+    """``control/estop``: ``engaged`` stops every robot, latched until a message with False."""
+
+    KIND: ClassVar[str] = "estop"
+    kind: Literal["estop"] = "estop"
+    engaged: bool
+    by: Name
+    stamp: Stamp
+    reason: Text = ""
+
+
+# --- camera frames (binary) -------------------------------------------------------------------
+
+FRAME_MAGIC = b"NSBF"
+# magic, version, encoding code, camera-id length, pad, stamp (s), seq
+_FRAME_HEADER = struct.Struct("<4sBBBxdQ")
+_ENCODINGS = {"jpeg": 1, "png": 2}
+_SIGNATURES = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+
+
+class CameraFrame(Message):
+    """``sim/camera/{cam}``: one encoded image and its capture stamp.
+
+    Wire form: ``<4sBBBxdQ`` header (magic ``NSBF``, version, encoding 1=jpeg/2=png,
+    camera-id length, pad, stamp, seq), the UTF-8 camera id, then the image bytes.
+    """
+
+    model_config = ConfigDict(ser_json_bytes="base64", val_json_bytes="base64")
+    KIND: ClassVar[str] = "camera_frame"
+    kind: Literal["camera_frame"] = "camera_frame"
+    camera: Name
+    seq: Count
+    stamp: Stamp
+    encoding: Literal["jpeg", "png"]
+    data: bytes = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _signature(self) -> CameraFrame:
+        if not self.data.startswith(_SIGNATURES[self.encoding]):
+            raise ValueError(f"data does not start with the {self.encoding} signature")
+        return self
+
+    def encode(self) -> bytes:
+        camera = self.camera.encode()
+        code = _ENCODINGS[self.encoding]
+        header = _FRAME_HEADER.pack(
+            FRAME_MAGIC, SCHEMA_VERSION, code, len(camera), self.stamp, self.seq
+        )
+        return header + camera + self.data
+
+
+def _decode_frame(payload: bytes) -> CameraFrame:
+    kind = CameraFrame.KIND
+    if len(payload) < _FRAME_HEADER.size:
+        raise MessageError(kind, "header", f"{len(payload)} bytes, shorter than the header")
+    _magic, version, code, cam_len, stamp, seq = _FRAME_HEADER.unpack_from(payload)
+    if version != SCHEMA_VERSION:
+        raise MessageError(kind, "v", f"unsupported schema version {version}")
+    names = {c: n for n, c in _ENCODINGS.items()}
+    if code not in names:
+        raise MessageError(kind, "encoding", f"unknown encoding code {code}")
+    start = _FRAME_HEADER.size
+    try:
+        camera = payload[start : start + cam_len].decode()
+    except UnicodeDecodeError:
+        raise MessageError(kind, "camera", "not UTF-8") from None
+    fields = {"v": version, "camera": camera, "seq": seq, "stamp": stamp, "encoding": names[code]}
+    fields["data"] = payload[start + cam_len :]
+    return _validate_python(CameraFrame, fields)
+
+
+# --- decoding ---------------------------------------------------------------------------------
+
+_WIRE = "wire"
+JSON_KINDS: tuple[type[Message], ...] = (
+    PoseSet,
+    WheelCommand,
+    RobotState,
+    Telemetry,
+    MissionCommand,
+    MissionState,
+    EStop,
+)
+MESSAGE_TYPES: dict[str, type[Message]] = {m.KIND: m for m in (*JSON_KINDS, CameraFrame)}
+_JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
+    Annotated[
+        PoseSet | WheelCommand | RobotState | Telemetry | MissionCommand | MissionState | EStop,
+        Field(discriminator="kind"),
+    ]
+)
+M = TypeVar("M", bound=Message)
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
+    """The message in ``payload``; with ``expect``, it must be of that kind.
+
+    Raises MessageError (and nothing else) for anything that is not a valid message.
+    """
+    data = bytes(payload)
+    if data.startswith(FRAME_MAGIC):
+        message: Message = _decode_frame(data)
+    else:
+        try:
+            message = _JSON_ADAPTER.validate_json(data, strict=True, context=_WIRE)
+        except ValidationError as exc:
+            raise _message_error(exc, expect.KIND if expect else "message") from None
+    if expect is not None and not isinstance(message, expect):
+        raise MessageError(expect.KIND, "kind", f"expected {expect.KIND}, got {message.KIND}")
+    return message  # type: ignore[return-value]
+
+
+def json_schema(kind: str) -> dict[str, Any]:
+    """The JSON Schema of a message kind, for its JSON record form ``model_dump_json()``.
+
+    A camera frame's record form carries ``data`` in base64 (its wire form is binary).
+    """
+    try:
+        model = MESSAGE_TYPES[kind]
+    except KeyError:
+        raise KeyError(f"unknown message kind {kind!r}; known: {sorted(MESSAGE_TYPES)}") from None
+    schema = model.model_json_schema(mode="serialization")
+    if model is CameraFrame:
+        schema["properties"]["data"] = {"type": "string", "contentEncoding": "base64"}
+    return schema
+
+
+def _validate_python(model: type[M], fields: dict[str, Any]) -> M:
+    try:
+        return model.model_validate(fields, strict=True, context=_WIRE)
+    except ValidationError as exc:
+        raise _message_error(exc, model.KIND) from None
+
+
+def _message_error(exc: ValidationError, fallback_kind: str) -> MessageError:
+    err = exc.errors(include_url=False, include_input=False)[0]
+    loc = list(err["loc"])
+    kind = fallback_kind
+    if loc and isinstance(loc[0], str) and loc[0] in MESSAGE_TYPES:
+        kind = str(loc.pop(0))  # the discriminated union names the member first
+    return MessageError(kind, _field_path(loc), _problem(err))
+
+
+def _field_path(loc: list[str | int]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(message)"
+
+
+def _problem(err: Any) -> str:
+    kind = err["type"]
+    ctx = err.get("ctx") or {}
+    if kind == "union_tag_invalid":
+        return f"unknown kind {ctx.get('tag')}; expected one of {ctx.get('expected_tags')}"
+    if kind == "union_tag_not_found":
+        return "missing 'kind'"
+    if kind == "literal_error" and err["loc"] and err["loc"][-1] == "v":
+        return f"unsupported schema version (expected {SCHEMA_VERSION})"
+    if kind == "extra_forbidden":
+        return "unknown field"
+    message = str(err["msg"]).removeprefix("Value error, ")
+    return message[:MAX_TEXT]

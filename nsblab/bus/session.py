@@ -1,0 +1,392 @@
+"""A Zenoh session built from the lab's ``zenoh`` section, and the node-side helpers on it.
+
+``zenoh_config(lab.zenoh, …)`` maps the lab file onto Zenoh 1.x's JSON5 configuration:
+
+- ``mode`` peer / client / router; ``listen`` and ``connect`` endpoints (a per-process override
+  adds to them, or replaces them with ``replace_endpoints=True``). An empty listen list means
+  *no* listener: Zenoh's own default (every interface, a random or the 7447 port) never applies.
+- multicast scouting (off by default, so runs on one machine never cross-talk) and gossip
+  scouting (on by default: peers that connect to one neighbour learn each other's listen
+  endpoints and mesh; Zenoh peers do not forward between two other peers).
+- user/password authentication (``transport.auth.usrpwd``): user and password from the lab
+  file, overridden by ``NSBLAB_ZENOH_USER`` / ``NSBLAB_ZENOH_PASSWORD`` or arguments; the
+  accepting side (router, or listening peer) checks them against ``dictionary_file``
+  (``user:password`` lines).
+- TLS / mTLS files (``transport.link.tls``) for ``tls/host:port`` endpoints.
+- access control (``access_control``): each lab rule becomes a Zenoh rule, a subject of its
+  users and a policy joining the two. It is enforced where sessions are accepted (router and
+  peer modes); a client never applies it (its only remote, the router, has no user name, so a
+  default-deny list would block everything).
+
+:class:`Bus` is what a node holds: the session, the lab's keys, a liveliness token
+``alive/{node}``, message publishers and decoding subscribers. :class:`Subscriber` decodes every
+sample, drops and counts an invalid one (logged once per kind and key) and never lets an
+exception reach Zenoh's callback thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, Generic, Literal, TypeVar
+
+import zenoh
+
+from nsblab.bus.keys import Keys, check_chunk
+from nsblab.bus.messages import Message, MessageError, decode
+from nsblab.config.loader import deep_merge
+from nsblab.config.schema import Lab, Zenoh
+from nsblab.errors import UserError
+
+log = logging.getLogger("nsblab.bus")
+
+ENV_USER = "NSBLAB_ZENOH_USER"
+ENV_PASSWORD = "NSBLAB_ZENOH_PASSWORD"
+Mode = Literal["peer", "client", "router"]
+M = TypeVar("M", bound=Message)
+
+
+class BusError(UserError):
+    """The bus cannot be set up as configured: names the field, or what Zenoh said."""
+
+
+# --- configuration ----------------------------------------------------------------------------
+
+
+def zenoh_config(
+    zc: Zenoh,
+    *,
+    node: str | None = None,
+    mode: Mode | None = None,
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    replace_endpoints: bool = False,
+    user: str | None = None,
+    password: str | None = None,
+    env: Mapping[str, str] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The Zenoh JSON configuration of one process (a plain dict; see the module docstring).
+
+    ``extra`` is raw Zenoh configuration deep-merged last (e.g. ``{"adminspace": …}``).
+    """
+    env = os.environ if env is None else env
+    mode = mode or zc.mode
+    listen, connect = list(listen), list(connect)
+    if not replace_endpoints:
+        listen, connect = [*zc.listen, *listen], [*zc.connect, *connect]
+    if mode == "client" and not connect and not zc.multicast_scouting:
+        raise BusError("zenoh.connect: a client needs a router to connect to (or scouting)")
+    config: dict[str, Any] = {
+        "mode": mode,
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect},
+        "scouting": {
+            # Nothing to wait for without multicast: open at once instead of after 500 ms.
+            **({} if zc.multicast_scouting else {"delay": 0}),
+            "multicast": {"enabled": zc.multicast_scouting},
+            "gossip": {"enabled": zc.gossip_scouting},
+        },
+    }
+    if node is not None:
+        config["metadata"] = {"name": check_chunk("node name", node)}
+    transport = _transport(zc, mode, user, password, env)
+    if transport:
+        config["transport"] = transport
+    if zc.acl is not None and mode != "client":
+        config["access_control"] = _access_control(zc)
+    return deep_merge(config, dict(extra)) if extra else config
+
+
+def build_config(zc: Zenoh, **kwargs: Any) -> zenoh.Config:
+    """``zenoh_config`` as a ``zenoh.Config``; BusError if Zenoh rejects it."""
+    try:
+        return zenoh.Config.from_json5(json.dumps(zenoh_config(zc, **kwargs)))
+    except zenoh.ZError as exc:
+        raise BusError(f"zenoh: invalid configuration: {_zenoh_reason(exc)}") from None
+
+
+def open_session(zc: Zenoh, **kwargs: Any) -> zenoh.Session:
+    """Open a Zenoh session for ``zc`` (arguments as ``zenoh_config``); BusError on failure.
+
+    A client fails at once when no router accepts it (unreachable, wrong credentials, TLS
+    refused); a peer opens anyway and keeps trying its connect endpoints in the background.
+    """
+    config = build_config(zc, **kwargs)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise BusError(f"zenoh: cannot open session: {_zenoh_reason(exc)}") from None
+
+
+def _transport(
+    zc: Zenoh, mode: Mode, user: str | None, password: str | None, env: Mapping[str, str]
+) -> dict[str, Any]:
+    transport: dict[str, Any] = {}
+    usrpwd = _usrpwd(zc, mode, user, password, env)
+    if usrpwd:
+        transport["auth"] = {"usrpwd": usrpwd}
+    if zc.tls is not None:
+        tls = zc.tls.model_dump(exclude_none=True)
+        for name, value in tls.items():
+            if name != "enable_mtls" and not Path(value).is_file():
+                raise BusError(f"zenoh.tls.{name}: no such file: {value}")
+        transport["link"] = {"tls": tls}
+    return transport
+
+
+def _usrpwd(
+    zc: Zenoh, mode: Mode, user: str | None, password: str | None, env: Mapping[str, str]
+) -> dict[str, str]:
+    auth = zc.auth
+    user = user or env.get(ENV_USER) or (auth.user if auth else None)
+    password = password or env.get(ENV_PASSWORD) or (auth.password if auth else None)
+    out: dict[str, str] = {}
+    if (user is None) != (password is None):
+        missing = "password" if password is None else "user"
+        env_name = ENV_PASSWORD if password is None else ENV_USER
+        raise BusError(f"zenoh.auth.{missing}: not set (in the lab file or {env_name})")
+    if user is not None and password is not None:
+        out = {"user": user, "password": password}
+    dictionary = auth.dictionary_file if auth else None
+    if dictionary is not None and mode != "client":
+        if not Path(dictionary).is_file():
+            raise BusError(f"zenoh.auth.dictionary_file: no such file: {dictionary}")
+        out["dictionary_file"] = dictionary
+    if auth is not None and not out:
+        raise BusError(f"zenoh.auth: no user/password (set them or {ENV_USER}/{ENV_PASSWORD})")
+    return out
+
+
+def _access_control(zc: Zenoh) -> dict[str, Any]:
+    """Each lab rule → a Zenoh rule, a subject (its users) and a policy linking them."""
+    acl = zc.acl
+    assert acl is not None
+    rules, subjects, policies = [], [], []
+    for rule in acl.rules:
+        rules.append(
+            {
+                "id": rule.id,
+                "permission": rule.permission,
+                "messages": list(rule.messages),
+                "flows": list(rule.flows),
+                "key_exprs": list(rule.key_exprs),
+            }
+        )
+        subjects.append({"id": f"{rule.id}.users", "usernames": list(rule.users)})
+        policies.append(
+            {"id": f"{rule.id}.policy", "rules": [rule.id], "subjects": [f"{rule.id}.users"]}
+        )
+    return {
+        "enabled": acl.enabled,
+        "default_permission": acl.default_permission,
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _zenoh_reason(exc: BaseException) -> str:
+    # Zenoh appends the Rust source location ("at /root/.cargo/…rs:447."): not for users.
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc)).strip()
+
+
+# --- decoding subscriber ----------------------------------------------------------------------
+
+
+class DropStats:
+    """Thread-safe counts of received, dropped (invalid) and handler-failed messages per kind."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.received: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.handler_errors: Counter[str] = Counter()
+        self._logged: set[tuple[str, str]] = set()
+
+    def count_received(self, kind: str) -> None:
+        with self._lock:
+            self.received[kind] += 1
+
+    def count_dropped(self, kind: str, key: str, error: MessageError) -> None:
+        """Count an invalid message; log the first one of each kind and key only."""
+        with self._lock:
+            self.dropped[kind] += 1
+            first = (kind, key) not in self._logged
+            self._logged.add((kind, key))
+        if first:
+            log.warning(
+                "dropped invalid %s on %s: %s (further ones counted only)", kind, key, error
+            )
+
+    def count_handler_error(self, kind: str, key: str) -> None:
+        with self._lock:
+            self.handler_errors[kind] += 1
+            first = ("handler", key) not in self._logged
+            self._logged.add(("handler", key))
+        if first:
+            log.exception("handler of %s on %s failed (further failures counted only)", kind, key)
+
+
+class Subscriber(Generic[M]):
+    """Decode every sample on ``key`` as ``kind`` and call ``handler(message, key)``.
+
+    An invalid payload is dropped and counted in ``stats.dropped[kind]``; an exception in the
+    handler is counted in ``stats.handler_errors[kind]``. Nothing is raised into Zenoh.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        kind: type[M],
+        handler: Callable[[M, str], None],
+        stats: DropStats | None = None,
+    ) -> None:
+        self.key = key
+        self.kind = kind
+        self.stats = stats or DropStats()
+        self._handler = handler
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            message = decode(sample.payload.to_bytes(), self.kind)
+        except MessageError as exc:
+            self.stats.count_dropped(self.kind.KIND, key, exc)
+            return
+        except Exception as exc:  # never raise into Zenoh's thread, whatever arrives
+            error = MessageError(self.kind.KIND, "(payload)", str(exc))
+            self.stats.count_dropped(self.kind.KIND, key, error)
+            return
+        self.stats.count_received(self.kind.KIND)
+        try:
+            self._handler(message, key)
+        except Exception:  # a node's bug must not kill the Zenoh thread
+            self.stats.count_handler_error(self.kind.KIND, key)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+# --- the node's bus ---------------------------------------------------------------------------
+
+# Per kind: (priority, congestion control, express). Commands and e-stop jump every queue; an
+# e-stop is never dropped for congestion, a late wheel command may be (a newer one follows).
+_P, _C = zenoh.Priority, zenoh.CongestionControl
+_QOS: dict[str, tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
+    "estop": (_P.REAL_TIME, _C.BLOCK, True),
+    "wheel_command": (_P.REAL_TIME, _C.DROP, True),
+    "pose_set": (_P.INTERACTIVE_HIGH, _C.DROP, True),
+    "camera_frame": (_P.DATA_HIGH, _C.DROP, False),
+}
+_DEFAULT_QOS = (_P.DATA, _C.DROP, False)
+
+
+class Publisher:
+    """A declared Zenoh publisher for one key that puts encoded messages."""
+
+    def __init__(self, session: zenoh.Session, key: str, kind: str) -> None:
+        priority, congestion, express = _QOS.get(kind, _DEFAULT_QOS)
+        self.key = key
+        self._publisher = session.declare_publisher(
+            key, priority=priority, congestion_control=congestion, express=express
+        )
+
+    def put(self, message: Message) -> None:
+        self._publisher.put(message.encode())
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a subscriber to match this key; True if one does."""
+        deadline = time.monotonic() + timeout_s
+        while not self._publisher.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+class Bus:
+    """One node's connection to its lab: session, keys, liveliness, publishers, subscribers.
+
+    ``Bus(lab, "driver-1")`` opens the session (overrides as ``zenoh_config``) and declares the
+    liveliness token ``alive/driver-1``; ``close()`` (or leaving a ``with``) undeclares
+    everything and closes the session, which other nodes see as the token's loss.
+    """
+
+    def __init__(self, lab: Lab, node: str, *, announce: bool = True, **overrides: Any) -> None:
+        self.lab = lab
+        self.node = check_chunk("node name", node)
+        self.keys = Keys(lab.lab)
+        self.stats = DropStats()
+        self.session = open_session(lab.zenoh, node=node, **overrides)
+        self._closers: list[Callable[[], None]] = []
+        if announce:
+            token = self.session.liveliness().declare_token(self.keys.alive(node))
+            self._closers.append(token.undeclare)
+
+    def publisher(self, key: str, kind: type[Message]) -> Publisher:
+        """A publisher of ``kind`` messages on ``key`` (QoS chosen by kind)."""
+        publisher = Publisher(self.session, key, kind.KIND)
+        self._closers.append(publisher.close)
+        return publisher
+
+    def put(self, key: str, message: Message) -> None:
+        """One-off put (prefer ``publisher`` for periodic traffic)."""
+        priority, congestion, express = _QOS.get(message.KIND, _DEFAULT_QOS)
+        self.session.put(
+            key, message.encode(), priority=priority, congestion_control=congestion, express=express
+        )
+
+    def subscribe(
+        self, key: str, kind: type[M], handler: Callable[[M, str], None]
+    ) -> Subscriber[M]:
+        """Decoded ``kind`` messages on ``key`` (wildcards allowed) → ``handler(message, key)``."""
+        subscriber = Subscriber(self.session, key, kind, handler, self.stats)
+        self._closers.append(subscriber.close)
+        return subscriber
+
+    def watch_alive(self, handler: Callable[[str, bool], None], history: bool = True) -> None:
+        """``handler(node, alive)`` on every node's token appearing (True) or vanishing (False).
+
+        With ``history`` the tokens already alive are reported at once.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                node = self.keys.node(str(sample.key_expr))
+                handler(node, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # never raise into Zenoh's thread
+                log.exception("liveliness handler failed on %s", sample.key_expr)
+
+        subscriber = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, on_sample, history=history
+        )
+        self._closers.append(subscriber.undeclare)
+
+    def close(self) -> None:
+        """Undeclare everything (newest first) and close the session; safe to call twice."""
+        while self._closers:
+            closer = self._closers.pop()
+            with contextlib.suppress(zenoh.ZError):  # already gone with a closed session
+                closer()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
