@@ -172,6 +172,7 @@ class Vision(Strict):
     missing_after_frames: Annotated[int, Field(ge=1)] = 3
     pair_tolerance_s: PositiveFloat = 0.035
     disagreement_warn_m: PositiveFloat = 0.01
+    target_velocity_frames: Annotated[int, Field(ge=2)] = 5  # least-squares window (frame sets)
 
 
 # --- controller -----------------------------------------------------------------------------
@@ -181,6 +182,10 @@ class ObstacleAvoidanceTask(Strict):
     type: Literal["obstacle_avoidance"] = "obstacle_avoidance"
     gain: PositiveFloat = 1.0
     safety_distance_m: PositiveFloat = 0.20
+    # distance: a robot's row is active whenever σ < d (the paper's literal rule, which can pin σ
+    # just below d); set_based: and only while the lower-priority tasks alone would not open the
+    # distance at the task's own rate Λ(d − σ) (inequality task, after Moe et al. 2016).
+    activation: Literal["set_based", "distance"] = "set_based"
 
 
 class CircumferenceTask(Strict):
