@@ -25,8 +25,8 @@ Scene and conventions (the localizer must use the same ones)
   heading cue for people.
 - It wears its ArUco marker (``vision.aruco_dictionary``, id ``marker_id``, black square of side
   ``marker_size_m``) printed on a white card with a quiet zone of one marker cell (side/6) all
-  round. The card is horizontal with its face at height ``marker_height_m`` and the **marker
-  centre exactly above C** (no offset).
+  round (reference cards: two cells). The card is horizontal with its face at height
+  ``marker_height_m`` and the **marker centre exactly above C** (no offset).
 - Orientation: the marker's "up" — from its bottom edge to its top edge, where the top edge runs
   from corner 0 to corner 1 in OpenCV's corner order — points along the floor direction
   φ = θ + yaw_offset_rad. So the localizer recovers θ = atan2(up) − yaw_offset_rad, with
@@ -71,7 +71,8 @@ BODY_HEIGHT_M = 0.03  # top of a Khepera II's body
 WALL_HEIGHT_M = 0.05
 WALL_THICKNESS_M = 0.02
 OBSTACLE_HEIGHT_M = 0.08
-QUIET_ZONE_CELLS = 1  # white margin round a marker, in marker cells
+QUIET_ZONE_CELLS = 1  # white margin round a robot's marker, in marker cells
+REFERENCE_QUIET_ZONE_CELLS = 2  # printed reference cards have room for a wider margin
 TEXELS_PER_CELL = 8  # card texture resolution: coarser than the supersampled canvas on purpose
 SUPERSAMPLE = 4
 FLOOR_TEXEL_M = 0.002
@@ -133,22 +134,22 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
 
 
 @lru_cache(maxsize=256)
-def _card_texture(dictionary: str, marker_id: int) -> np.ndarray:
+def _card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarray:
     """A white card with the marker and a quiet zone, BGR, TEXELS_PER_CELL texels per cell."""
     aruco = aruco_dictionary(dictionary)
     cells = aruco.markerSize + 2
     marker = cv2.aruco.generateImageMarker(aruco, marker_id, cells * TEXELS_PER_CELL)
     marker = np.where(marker > 127, CARD_WHITE, MARKER_BLACK).astype(np.uint8)
-    quiet = QUIET_ZONE_CELLS * TEXELS_PER_CELL
+    quiet = quiet_cells * TEXELS_PER_CELL
     card = cv2.copyMakeBorder(
         marker, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=CARD_WHITE
     )
     return cv2.cvtColor(card, cv2.COLOR_GRAY2BGR)
 
 
-def _card_side(dictionary: str, marker_size_m: float) -> float:
+def _card_side(dictionary: str, marker_size_m: float, quiet_cells: int) -> float:
     cells = aruco_dictionary(dictionary).markerSize + 2
-    return marker_size_m * (cells + 2 * QUIET_ZONE_CELLS) / cells
+    return marker_size_m * (cells + 2 * quiet_cells) / cells
 
 
 def _circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
@@ -288,9 +289,9 @@ def _floor_texture(width_m: float, height_m: float) -> tuple[np.ndarray, np.ndar
     base = np.where(inside[..., None], np.array(MAT, np.float32), np.array(LAB_FLOOR, np.float32))
     coarse = rng.normal(0.0, 1.0, (rows // 40 + 2, cols // 40 + 2)).astype(np.float32)
     mottle = cv2.resize(coarse, (cols, rows), interpolation=cv2.INTER_CUBIC)
-    grain = rng.normal(0.0, 1.0, (rows, cols)).astype(np.float32)
+    grain = rng.standard_normal((rows, cols), dtype=np.float32)
     shade = 3.0 * mottle + 3.0 * cv2.GaussianBlur(grain, (0, 0), 1.0)
-    texture = np.clip(base + shade[..., None], 0, 255).astype(np.uint8)
+    texture = cv2.convertScaleAbs(base + shade[..., None])  # all positive: round, saturate
     to_floor = np.array(
         [
             [FLOOR_TEXEL_M, 0.0, x_min + 0.5 * FLOOR_TEXEL_M],
@@ -406,10 +407,11 @@ class VirtualCamera(CameraGeometry):
     ) -> np.ndarray:
         """The bare floor with reference markers (id, x, y, z of the face), up along floor +y."""
         size = self.lab.robots[0].marker_size_m if size_m is None else size_m
-        side = _card_side(self.dictionary, size)
+        side = _card_side(self.dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
         groups = []
         for marker_id, x, y, z in markers:
-            card = _Card(_card_texture(self.dictionary, int(marker_id)), x, y, z, math.pi / 2, side)
+            texture = _card_texture(self.dictionary, int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
+            card = _Card(texture, x, y, z, math.pi / 2, side)
             items: list = [card]
             if z > 0:
                 items.insert(0, _Prism(card.points()[:, :2], 0.0, z, BLOCK_SIDE, BLOCK_SIDE))
@@ -422,9 +424,9 @@ class VirtualCamera(CameraGeometry):
         for robot, (x, y, theta) in zip(world.robots, world.poses, strict=True):
             top = min(BODY_HEIGHT_M, robot.marker_height_m)
             cue = _circle(
-                x + 0.75 * robot.body_radius_m * math.cos(theta),
-                y + 0.75 * robot.body_radius_m * math.sin(theta),
-                0.2 * robot.body_radius_m,
+                x + 0.82 * robot.body_radius_m * math.cos(theta),
+                y + 0.82 * robot.body_radius_m * math.sin(theta),
+                0.14 * robot.body_radius_m,
                 24,
             )
             groups.append(
@@ -432,12 +434,12 @@ class VirtualCamera(CameraGeometry):
                     _Prism(_circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
                     _Prism(cue, top, top, HEADING_CUE),
                     _Card(
-                        _card_texture(self.dictionary, robot.marker_id),
+                        _card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
                         x,
                         y,
                         robot.marker_height_m,
                         theta + robot.yaw_offset_rad,
-                        _card_side(self.dictionary, robot.marker_size_m),
+                        _card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
                     ),
                 ]
             )
@@ -570,8 +572,8 @@ class VirtualCamera(CameraGeometry):
             return None
         rng = np.random.default_rng([*self._seed, 0])
         shape = (self.height + 64, self.width + 64, 3)
-        noise = rng.normal(0.0, self.camera.noise_std, shape).astype(np.float32)
-        noise = np.clip(np.round(noise), -255, 255)
+        noise = np.rint(rng.standard_normal(shape, dtype=np.float32) * self.camera.noise_std)
+        noise = np.clip(noise, -255, 255)
         return np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise, 0).astype(np.uint8)
 
     def _add_noise(self, frame: np.ndarray, t: float) -> None:
@@ -688,11 +690,13 @@ def reference_layout(
     heights: Sequence[float] | None = None,
     size_m: float | None = None,
     margin_px: float = 12.0,
+    wall_gap_m: float = 0.06,
 ) -> list[tuple[int, float, float, float]]:
     """Reference markers for calibrating one camera: (id, x, y, z) on a grid over its view.
 
     The grid covers the part of the arena the camera sees fully (every card inside the image
-    by ``margin_px``), with about square cells, one marker per id. Heights alternate in a
+    by ``margin_px``; centres ``wall_gap_m`` from the walls, whose edges would pull the corner
+    refinement), with about square cells, one marker per id. Heights alternate in a
     checkerboard between the values of ``heights`` (default: the floor and the first robot's
     marker height), so both a per-plane homography and a full projective fit are possible.
     """
@@ -700,7 +704,8 @@ def reference_layout(
     robot = lab.robots[0]
     heights = (0.0, robot.marker_height_m) if heights is None else tuple(heights)
     size = robot.marker_size_m if size_m is None else size_m
-    half = _card_side(lab.vision.aruco_dictionary, size) / 2 + 0.005  # card and a little room
+    side = _card_side(lab.vision.aruco_dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
+    half = side / 2 + 0.005  # the card and a little room
 
     def fits(xy: np.ndarray) -> np.ndarray:
         """Whether a card centred at each (x, y) is fully in view at every height."""
@@ -712,8 +717,8 @@ def reference_layout(
 
     grid = np.stack(
         np.meshgrid(
-            np.arange(half, lab.arena.width_m - half + 1e-9, 0.01),
-            np.arange(half, lab.arena.height_m - half + 1e-9, 0.01),
+            np.arange(wall_gap_m, lab.arena.width_m - wall_gap_m + 1e-9, 0.01),
+            np.arange(wall_gap_m, lab.arena.height_m - wall_gap_m + 1e-9, 0.01),
         ),
         axis=-1,
     ).reshape(-1, 2)

@@ -1,0 +1,283 @@
+"""The virtual cameras: geometry, what the rendered frames show, and `nsblab render`.
+
+Markers are found with ``cv2.aruco`` directly, so these tests check the renderer against OpenCV,
+not against our own localizer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from nsblab.cli import main
+from nsblab.config import load_config
+from nsblab.errors import UserError
+from nsblab.sim_backend.cameras import (
+    CARD_WHITE,
+    MARKER_BLACK,
+    CameraGeometry,
+    VirtualCamera,
+    aruco_dictionary,
+    marker_corners,
+    reference_layout,
+)
+from nsblab.sim_backend.world import World, random_start_poses
+
+
+@pytest.fixture(scope="module")
+def lab():
+    return load_config("paper")
+
+
+@pytest.fixture(scope="module")
+def cameras(lab):
+    return [VirtualCamera(c, lab, seed=3) for c in lab.cameras]
+
+
+def detect(image: np.ndarray) -> dict[int, np.ndarray]:
+    """ArUco corners (4, 2) by id, sub-pixel refined."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(aruco_dictionary("DICT_4X4_50"), params)
+    corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+    if ids is None:
+        return {}
+    return {int(i): np.reshape(c, (4, 2)) for c, i in zip(corners, np.ravel(ids), strict=True)}
+
+
+def true_corners(cam: VirtualCamera, world: World, k: int) -> np.ndarray:
+    robot = world.robots[k]
+    x, y, theta = world.poses[k]
+    floor = marker_corners(
+        x, y, robot.marker_height_m, theta + robot.yaw_offset_rad, robot.marker_size_m
+    )
+    return cam.project(floor)
+
+
+# --- geometry -------------------------------------------------------------------------------
+
+
+def test_project_matches_opencv_projection_and_homography(cameras):
+    cam = cameras[0]
+    pts = np.array([[0.3, 0.4, 0.0], [0.9, 1.2, 0.05], [0.55, 0.75, 0.03]])
+    rvec, _ = cv2.Rodrigues(cam.R)
+    expected, _ = cv2.projectPoints(pts, rvec, cam.t, cam.K, None)
+    np.testing.assert_allclose(cam.project(pts), expected[:, 0], atol=1e-9)
+    h = cam.homography(0.05) @ np.array([0.9, 1.2, 1.0])
+    np.testing.assert_allclose(h[:2] / h[2], cam.project(pts[1:2])[0], atol=1e-9)
+    np.testing.assert_allclose(cam.pixel_to_floor(cam.project(pts[1:2]), 0.05)[0], [0.9, 1.2])
+
+
+def test_roll_zero_nadir_camera_shows_the_floor_as_a_map(lab):
+    camera = lab.cameras[0].model_copy(deep=True)
+    camera.mount.roll_rad = 0.0
+    camera.mount.look_at.x, camera.mount.look_at.y = camera.mount.x, camera.mount.y
+    cam = CameraGeometry(camera)
+    centre, right, up = cam.project(
+        np.array(
+            [
+                [camera.mount.x, camera.mount.y, 0],
+                [camera.mount.x + 0.1, camera.mount.y, 0],
+                [camera.mount.x, camera.mount.y + 0.1, 0],
+            ]
+        )
+    )
+    np.testing.assert_allclose(centre, [(cam.width - 1) / 2, (cam.height - 1) / 2], atol=1e-9)
+    assert right[0] > centre[0] and abs(right[1] - centre[1]) < 1e-9  # +x is image right
+    assert up[1] < centre[1] and abs(up[0] - centre[0]) < 1e-9  # +y is image up
+
+
+def test_every_marker_in_the_arena_is_fully_seen_by_a_camera_and_the_middle_by_both(lab, cameras):
+    robot = lab.robots[0]
+    reach = robot.body_radius_m  # a card at any heading stays inside this circle
+    xs = np.linspace(reach, lab.arena.width_m - reach, 33)
+    ys = np.linspace(reach, lab.arena.height_m - reach, 31)
+    ring = reach * np.array([[math.cos(a), math.sin(a)] for a in np.linspace(0, 2 * np.pi, 12)])
+    seen = []
+    for cam in cameras:
+        pts = np.array(
+            [[x + dx, y + dy, robot.marker_height_m] for x in xs for y in ys for dx, dy in ring]
+        )
+        seen.append(cam.in_view(pts, margin_px=3).reshape(len(xs) * len(ys), -1).all(axis=1))
+    seen = np.array(seen)
+    assert seen.any(axis=0).all()
+    centres_x = np.repeat(xs, len(ys))
+    both = seen.all(axis=0)
+    assert both[np.abs(centres_x - 0.8) < 0.25].all()  # a 0.5 m band in the middle
+    for cam in cameras:
+        px = cam.pixels_per_metre(0.8, 0.75, robot.marker_height_m) * robot.marker_size_m
+        assert px >= 30
+
+
+# --- rendered markers -----------------------------------------------------------------------
+
+
+def test_detected_marker_corners_land_where_project_says(lab, cameras):
+    centre_errors, corner_errors = [], []
+    for seed in range(4):
+        world = World(lab, poses=random_start_poses(lab, seed))
+        found = set()
+        for cam in cameras:
+            markers = detect(cam.render(world))
+            for k, robot in enumerate(world.robots):
+                if robot.marker_id not in markers:
+                    continue
+                found.add(robot.marker_id)
+                truth = true_corners(cam, world, k)
+                corners = markers[robot.marker_id]  # same corner order, or the error is large
+                corner_errors.append(np.linalg.norm(corners - truth, axis=1).max())
+                centre_errors.append(np.linalg.norm(corners.mean(axis=0) - truth.mean(axis=0)))
+        assert found == {r.marker_id for r in lab.robots}  # every robot in at least one view
+    assert max(corner_errors) < 0.5  # sub-pixel corners are pulled ~0.25 px inwards by OpenCV
+    assert np.median(centre_errors) < 0.05 and max(centre_errors) < 0.15
+
+
+def test_marker_up_is_heading_plus_yaw_offset(lab):
+    offset = 0.4
+    bent = load_config("paper", {"robot_defaults": {"yaw_offset_rad": offset}})
+    cam = VirtualCamera(bent.cameras[0], bent, seed=1)
+    world = World(bent)
+    markers = detect(cam.render(world))
+    for k, robot in enumerate(world.robots):
+        if robot.marker_id not in markers:
+            continue
+        c = cam.pixel_to_floor(markers[robot.marker_id], robot.marker_height_m)
+        up = (c[0] + c[1] - c[2] - c[3]) / 2
+        heading = math.atan2(up[1], up[0]) - offset
+        error = (heading - world.poses[k, 2] + math.pi) % (2 * math.pi) - math.pi
+        assert abs(error) < math.radians(0.5)
+        assert np.linalg.norm(c.mean(axis=0) - world.poses[k, :2]) < 0.001  # centre above C
+
+
+def test_edges_are_unbiased_in_a_clean_frame(lab):
+    """With no blur or noise, a marker's outer edges are where project() puts them.
+
+    Each pixel holds the area fraction it sees, so along a row crossing an edge from level A to
+    level B, the edge lies at  a − ½ + Σ_u (I_u − B) / (A − B)  (window starting at pixel a).
+    """
+    camera = lab.cameras[0].model_copy(update={"blur_px": 0.0, "noise_std": 0.0, "vignetting": 0})
+    cam = VirtualCamera(camera, lab)
+    errors = []
+    for dy in np.linspace(0.0, 0.002, 5):  # sub-pixel shifts of the marker
+        world = World(lab)
+        world.poses[0] = [0.6, 0.6 + dy, math.pi / 2]
+        gray = cv2.cvtColor(cam.render(world), cv2.COLOR_BGR2GRAY).astype(float)
+        truth = true_corners(cam, world, 0)
+        v = round(truth[:, 1].min() + np.ptp(truth[:, 1]) / 12)  # mid top border cell
+        row = gray[v]
+        left, right = np.split(truth[np.argsort(truth[:, 0])], 2)  # corners of each edge
+        u0, u1 = (p[0] + (v - p[1]) * (q[0] - p[0]) / (q[1] - p[1]) for p, q in (left, right))
+        for edge, start, end in ((u0, CARD_WHITE, MARKER_BLACK), (u1, MARKER_BLACK, CARD_WHITE)):
+            a = math.floor(edge) - 3
+            window = row[a : a + 7]  # starts at level `start`, ends at level `end`
+            errors.append(a - 0.5 + np.sum((window - end) / (start - end)) - edge)
+    assert max(abs(e) for e in errors) < 0.03
+
+
+# --- the rest of the scene ------------------------------------------------------------------
+
+
+def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras):
+    world = World(lab)
+    cam = cameras[0]
+    hsv = cv2.cvtColor(cam.render(world), cv2.COLOR_BGR2HSV)
+    vision = lab.vision.target_hsv
+    mask = cv2.inRange(hsv, np.array(vision.lower), np.array(vision.upper))
+    count, _, stats, centroids = cv2.connectedComponentsWithStats(mask)
+    assert count == 2  # background and one blob: nothing else in the frame is yellow
+    tx, ty = world.target.position
+    ring = np.array(
+        [
+            [
+                tx + world.target.radius_m * math.cos(a),
+                ty + world.target.radius_m * math.sin(a),
+                lab.target.height_m,
+            ]
+            for a in np.linspace(0, 2 * np.pi, 64, endpoint=False)
+        ]
+    )
+    outline = cam.project(ring).astype(np.float32)
+    assert stats[1, cv2.CC_STAT_AREA] == pytest.approx(cv2.contourArea(outline), rel=0.05)
+    centre = cam.project(np.array([[tx, ty, lab.target.height_m]]))[0]
+    assert np.linalg.norm(centroids[1] - centre) < 0.3
+
+
+def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab, cameras):
+    world = World(lab)
+    cam = cameras[1]
+    a, b, c = cam.render(world, 0.07), cam.render(world, 0.07), cam.render(world, 0.14)
+    assert np.array_equal(a, b)
+    diff = a.astype(int) - c
+    assert 1.0 < diff.std() < 2 * math.sqrt(2) * lab.cameras[1].noise_std
+
+
+def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras):
+    cam = cameras[0]
+    world = World(lab)
+    before = cam.render(world, 0.0)
+    world.poses[0, 0] += 0.05
+    after = cam.render(world, 0.0)
+    changed = np.argwhere(np.any(before != after, axis=2))
+    x, y, _ = world.poses[0]
+    corners = cam.project(np.array([[x - 0.1, y - 0.1, 0], [x + 0.1, y + 0.1, 0.05]]))
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    assert len(changed) > 500
+    assert np.all((changed[:, ::-1] >= lo) & (changed[:, ::-1] <= hi))
+
+
+def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
+    robot_ids = {r.marker_id for r in lab.robots}
+    for cam in cameras:
+        layout = reference_layout(lab, cam.camera)
+        ids = [m[0] for m in layout]
+        assert len(layout) >= 12 and len(set(ids)) == len(ids) and not set(ids) & robot_ids
+        assert {m[3] for m in layout} == {0.0, lab.robots[0].marker_height_m}
+        markers = detect(cam.render_reference(layout))
+        assert sorted(markers) == sorted(ids)
+        for marker_id, x, y, z in layout:
+            truth = cam.project(marker_corners(x, y, z, math.pi / 2, lab.robots[0].marker_size_m))
+            assert np.linalg.norm(markers[marker_id].mean(axis=0) - truth.mean(axis=0)) < 0.15
+
+
+# --- errors ---------------------------------------------------------------------------------
+
+
+def test_a_camera_without_a_mount_is_a_clear_error(lab):
+    camera = lab.cameras[0].model_copy(update={"mount": None})
+    with pytest.raises(UserError, match=r"cameras\[left\]\.mount"):
+        VirtualCamera(camera, lab)
+
+
+def test_unknown_dictionary_and_marker_outside_it_are_clear_errors(lab):
+    with pytest.raises(UserError, match=r"vision\.aruco_dictionary"):
+        VirtualCamera(lab.cameras[0], load_config("paper", {"vision": {"aruco_dictionary": "X"}}))
+    big = load_config("paper", {"robots": [{"id": 1, "marker_id": 77, "link": "socket://x:1"}]})
+    with pytest.raises(UserError, match=r"robots\[1\]\.marker_id: 77"):
+        VirtualCamera(big.cameras[0], big)
+
+
+# --- nsblab render --------------------------------------------------------------------------
+
+
+def test_nsblab_render_writes_views_and_reference_files(tmp_path, lab, capsys):
+    assert main(["render", "--config", "paper", "--out", str(tmp_path), "--reference"]) == 0
+    for camera in lab.cameras:
+        view = cv2.imread(str(tmp_path / f"{camera.id}.png"))
+        assert view.shape == (camera.height, camera.width, 3)
+        assert detect(view)  # it shows markers
+        reference = yaml.safe_load((tmp_path / f"{camera.id}-reference.yaml").read_text())
+        assert all(set(m) == {"id", "x", "y", "z"} for m in reference)
+        image = cv2.imread(str(tmp_path / f"{camera.id}-reference.png"))
+        assert sorted(detect(image)) == sorted(m["id"] for m in reference)
+    assert str(tmp_path / "left.png") in capsys.readouterr().out
+
+
+def test_nsblab_render_reports_an_unwritable_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["render", "--out", str(blocker / "sub")]) == 2
+    assert "--out" in capsys.readouterr().err
