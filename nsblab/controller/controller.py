@@ -214,10 +214,9 @@ class Controller:
 
     def _compose(self, steps: list[TaskStep]) -> np.ndarray:
         """v̄_k for every task, (n_tasks, l, 2)."""
-        velocities = nsb.task_velocities(steps)
         if self.projection == "nested":
-            return nsb.nested(steps, velocities)
-        return nsb.augmented(steps, velocities, self.damping)
+            return nsb.compose(steps, nsb.nested)
+        return nsb.compose(steps, lambda s: nsb.augmented(s, self.damping))
 
     def _wheels(self, v_p: np.ndarray, cos: np.ndarray, sin: np.ndarray, team: _Team) -> np.ndarray:
         return to_wheels(v_p, cos, sin, team.ratio)

@@ -15,11 +15,16 @@ densely for small teams and otherwise with a sparse LU (every task's Jacobian ha
 non-zeros, so the factorisation stays near linear in l, the centroid's two full rows being
 ordered last by the fill-reducing permutation). The result is (n_tasks, l, 2): every task's
 velocity per robot, projected, before any saturation scaling.
+
+``compose`` settles the conditional rows of inequality tasks first (see
+``tasks.obstacle_avoidance``): it composes once without them, lets each such task keep the rows
+that the lower-priority velocity Σ_{j>k} v̄_j makes necessary, and composes again. When no row is
+conditional (no robot inside its safety distance) there is a single pass.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy import sparse
@@ -30,27 +35,37 @@ from nsblab.controller.tasks.base import TaskStep
 DENSE_AUGMENTED_MAX = 64  # up to this many columns (2l) the augmented Gram is solved densely
 
 
-def task_velocities(steps: Sequence[TaskStep]) -> list[np.ndarray]:
-    """v_k of eq. (2) for every task, each (l, 2) in m/s."""
-    return [step.velocity() for step in steps]
+Combine = Callable[[Sequence[TaskStep]], np.ndarray]
 
 
-def nested(steps: Sequence[TaskStep], velocities: Sequence[np.ndarray]) -> np.ndarray:
+def compose(steps: Sequence[TaskStep], combine: Combine) -> np.ndarray:
+    """v̄ (n_tasks, l, 2) by ``combine`` (e.g. ``nested``), conditional rows settled first."""
+    if not any(step.conditional for step in steps):
+        return combine(steps)
+    first = combine([step.released() if step.conditional else step for step in steps])
+    refined = [
+        step.refine(first[k + 1 :].sum(axis=0)) if step.conditional else step
+        for k, step in enumerate(steps)
+    ]
+    return combine(refined)
+
+
+def nested(steps: Sequence[TaskStep]) -> np.ndarray:
     """v̄_k = N_1 … N_{k−1} v_k for every k, shape (n_tasks, l, 2)."""
-    out = np.empty((len(steps), *velocities[0].shape))
-    for k, v in enumerate(velocities):
+    out = np.empty((len(steps), steps[0].size, 2))
+    for k, step in enumerate(steps):
+        v = step.velocity()
         for step in reversed(steps[:k]):
             v = step.project(v)
         out[k] = v
     return out
 
 
-def augmented(
-    steps: Sequence[TaskStep], velocities: Sequence[np.ndarray], damping: float
-) -> np.ndarray:
+def augmented(steps: Sequence[TaskStep], damping: float) -> np.ndarray:
     """v̄_k = (I − J_A^# J_A) v_k with J_A the stack of J_1 … J_{k−1}, shape (n_tasks, l, 2)."""
-    out = np.empty((len(steps), *velocities[0].shape))
-    for k, v in enumerate(velocities):
+    out = np.empty((len(steps), steps[0].size, 2))
+    for k, step in enumerate(steps):
+        v = step.velocity()
         if k == 0:
             out[k] = v
         elif k == 1:  # a stack of one task is the task itself

@@ -42,10 +42,10 @@ SCENARIOS = ("paper-escort",)
 METHODS: tuple[str, ...] = typing.get_args(SaturationMethod)
 SPACES: tuple[str, ...] = typing.get_args(SaturationSpace)
 PROJECTIONS: tuple[str, ...] = typing.get_args(Projection)
-OPERATIONAL_ONLY = ("sequential_norm",)  # its exact Euclidean bound has no wheel-space form
 
 #: The runs of ``--compare``: every method, in both spaces where the space changes anything
-#: (``none`` ignores it: the raw sum is sent and the wheels clamp).
+#: (``none`` ignores it: the raw sum is sent and the wheels clamp; ``sequential_norm`` is the
+#: Euclidean bound on ‖v_P‖, an operational-space rule).
 COMPARE_RUNS: tuple[tuple[str, str], ...] = (
     ("none", "operational"),
     ("uniform", "operational"),
@@ -116,8 +116,6 @@ def check_saturation(method: str, space: str, projection: str) -> None:
     ):
         if value not in valid:
             raise UserError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
-    if method in OPERATIONAL_ONLY and space != "operational":
-        raise UserError(f"saturation method {method} works in operational space only, not {space}")
 
 
 def team_of(lab: Lab, n: int) -> Lab:

@@ -31,7 +31,9 @@ def build_tasks(config: ControllerConfig, brute_force: bool | None = None) -> li
     for spec in config.tasks:
         if spec.type == "obstacle_avoidance":
             tasks.append(
-                ObstacleAvoidanceTask(spec.gain, spec.safety_distance_m, lam, eps, brute_force)
+                ObstacleAvoidanceTask(
+                    spec.gain, spec.safety_distance_m, lam, eps, spec.activation, brute_force
+                )
             )
         elif spec.type == "circumference":
             tasks.append(CircumferenceTask(spec.gain, radius, lam))

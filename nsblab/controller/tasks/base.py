@@ -12,6 +12,9 @@ formation and returns a ``TaskStep`` whose products cost O(l):
     project(v)          N v = v − J^# (J v)       the null-space projector as an operator
     velocity()          v_k = J^# (σ̇_d + Λ σ̃)    eq. (2)
 
+An inequality task (obstacle avoidance) is ``conditional``: ``released`` drops the rows that may
+not be needed and ``refine`` keeps those the lower-priority velocity makes necessary.
+
 ``jacobian()`` (dense) and ``sparse_jacobian()`` are built from the same non-zero entries, for
 tests, the dense reference and the augmented projector.
 """
@@ -66,6 +69,20 @@ class TaskStep(ABC):
     @property
     def rows(self) -> int:
         return self.error.shape[0]
+
+    @property
+    def conditional(self) -> bool:
+        """Whether some rows hold only while the lower-priority tasks need them (``refine``)."""
+        return False
+
+    def released(self) -> TaskStep:
+        """The task without its conditional rows (first pass of ``nsb.compose``)."""
+        return self
+
+    def refine(self, rest: np.ndarray) -> TaskStep:
+        """The task with the conditional rows that ``rest`` (l, 2), the lower-priority
+        velocity composed without them, makes necessary."""
+        return self
 
     @abstractmethod
     def apply(self, v: np.ndarray) -> np.ndarray:

@@ -13,6 +13,14 @@ obstacle is treated as fixed over the step). Rows of different robots never shar
 J Jᵀ = diag(‖u_i‖²) and everything is O(l). Below ``threshold`` the direction is undefined and
 the row is zero (the damped inverse then gives no command). The nearest search is brute force
 for small teams and a k-d tree above ``BRUTE_FORCE_MAX`` robots (O(l log l)).
+
+Activation. With ``distance`` (the paper's literal rule) a row is active whenever σ_i < d; the
+task then drives σ_i to d exponentially from below and, while active, removes every lower-priority
+motion along u_i, so robots can stay pinned just inside d (with the firmware's 8 mm/s speed steps
+they stop there for good). With ``set_based`` (default; an inequality task σ_i ≥ d after Moe,
+Antonelli et al. 2016) a robot inside d is released whenever the lower-priority tasks, composed
+without it, already open its distance at least at the task's own rate:
+u_iᵀ v_rest,i ≥ Λ (d − σ_i); otherwise the row is active as above.
 """
 
 from __future__ import annotations
@@ -75,11 +83,15 @@ class ObstacleAvoidanceTask(Task):
         safety_distance_m: float,
         damping: float,
         threshold: float = 1e-6,
+        activation: str = "set_based",
         brute_force: bool | None = None,
     ) -> None:
         super().__init__(gain, damping)
+        if activation not in ("set_based", "distance"):
+            raise ValueError(f"unknown obstacle activation {activation!r}")
         self.safety_distance = float(safety_distance_m)
         self.threshold = float(threshold)
+        self.set_based = activation == "set_based"
         self.brute_force = brute_force  # None: choose by team size
 
     def linearize(self, formation: Formation) -> ObstacleStep:
@@ -91,7 +103,9 @@ class ObstacleAvoidanceTask(Task):
         u = np.zeros_like(diff)
         u[defined] = diff[defined] / dist[defined, None]
         error = self.safety_distance - (dist - rim[active])
-        return ObstacleStep(formation.size, active, u, error, self.gain, self.damping)
+        return ObstacleStep(
+            formation.size, active, u, error, self.gain, self.damping, self.set_based
+        )
 
 
 class ObstacleStep(TaskStep):
@@ -103,10 +117,29 @@ class ObstacleStep(TaskStep):
         error: np.ndarray,
         gain: float,
         damping: float,
+        set_based: bool = False,
     ) -> None:
         super().__init__(size, error, gain, damping)
         self.robots = robots  # indices of the active robots, one row each
         self.u = u  # (m, 2) unit directions away from the obstacles
+        self.set_based = set_based
+
+    @property
+    def conditional(self) -> bool:
+        return self.set_based and self.rows > 0
+
+    def _subset(self, keep: np.ndarray) -> ObstacleStep:
+        return ObstacleStep(
+            self.size, self.robots[keep], self.u[keep], self.error[keep], self.gain, self.damping
+        )
+
+    def released(self) -> ObstacleStep:
+        return self._subset(np.zeros(self.rows, dtype=bool))
+
+    def refine(self, rest: np.ndarray) -> ObstacleStep:
+        """Keep robot i's row unless u_iᵀ rest_i ≥ Λ (d − σ_i) (rest already opens the gap)."""
+        opening = np.sum(self.u * rest[self.robots], axis=1)
+        return self._subset(opening < self.gain * self.error)
 
     def apply(self, v: np.ndarray) -> np.ndarray:
         return np.sum(self.u * v[self.robots], axis=1)
