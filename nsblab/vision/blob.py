@@ -1,0 +1,140 @@
+"""The target: the largest yellow blob within the configured area bounds.
+
+Pixels are yellow when their HSV value lies inside ``vision.target_hsv`` (OpenCV's H in 0..179).
+To stay fast at 1280×960, candidates are found on a subsampled copy (every k-th pixel, k ≤ 4 and
+small enough that a blob of the minimum area still covers a few samples) and only their windows
+are thresholded and measured at full resolution. The blob's area (px, full resolution) must lie in
+``[target_min_area_px, target_max_area_px]``; the largest such blob is the target.
+
+Centre on the floor, without perspective bias: the moments of a filled ellipse give its centre μ
+and covariance Σ exactly (Σ = ¼ R diag(a², b²) Rᵀ), hence its conic
+    Q = [[A, −Aμ], [−μᵀA, μᵀAμ − 1]],  A = (4Σ)⁻¹,
+the image of the disc's circular rim. With G the plane→image homography at the disc's height the
+rim on that plane is the conic Gᵀ Q G, whose centre is the disc's centre. (The image centroid
+itself is not the image of the disc centre under perspective; the difference reaches ~0.5 mm
+here.) A blob that touches the image border is cut off; it is reported as such so the fusion
+prefers a camera that sees it whole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from nsblab.config.schema import Vision
+
+MAX_SUBSAMPLE = 4
+
+
+@dataclass(frozen=True)
+class Blob:
+    """A yellow blob: centroid (px), area (px²), second central moments (px²), border contact."""
+
+    centroid: np.ndarray  # (2,)
+    area_px: float
+    covariance: np.ndarray  # (2, 2)
+    touches_border: bool
+
+    def conic(self) -> np.ndarray | None:
+        """The 3×3 conic of the ellipse with these moments, or None if degenerate."""
+        try:
+            a = np.linalg.inv(4.0 * self.covariance)
+        except np.linalg.LinAlgError:
+            return None
+        mu = self.centroid
+        am = a @ mu
+        return np.block([[a, -am[:, None]], [-am[None, :], np.array([[mu @ am - 1.0]])]])
+
+
+class BlobDetector:
+    """Finds the largest target-coloured blob within the area bounds in a BGR image."""
+
+    def __init__(self, vision: Vision) -> None:
+        self.lower = np.array(vision.target_hsv.lower, dtype=np.uint8)
+        self.upper = np.array(vision.target_hsv.upper, dtype=np.uint8)
+        self.min_area = float(vision.target_min_area_px)
+        self.max_area = float(vision.target_max_area_px)
+        # A disc of the minimum area has diameter ≈ √area; k ≤ diameter/2 keeps ≥ 3 samples in it.
+        self.step = max(1, min(MAX_SUBSAMPLE, int(np.sqrt(self.min_area) / 2)))
+
+    def mask(self, bgr: np.ndarray) -> np.ndarray:
+        hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+        return cv2.inRange(hsv, self.lower, self.upper)
+
+    def detect(self, image: np.ndarray) -> Blob | None:
+        if image.ndim != 3:
+            return None  # a grey image has no colour to find
+        k = self.step
+        small = np.ascontiguousarray(image[::k, ::k]) if k > 1 else image
+        count, _, stats, _ = cv2.connectedComponentsWithStats(self.mask(small), connectivity=8)
+        scale = k * k
+        # A blob shows in the subsampled mask if it spans a few samples; keep generous bounds.
+        candidates = [
+            k
+            for k in range(1, count)
+            if stats[k, cv2.CC_STAT_AREA] * scale >= 0.25 * self.min_area
+            and stats[k, cv2.CC_STAT_AREA] * scale <= 4.0 * self.max_area
+        ]
+        candidates.sort(key=lambda k: -stats[k, cv2.CC_STAT_AREA])
+        best: Blob | None = None
+        for c in candidates:
+            if best is not None and stats[c, cv2.CC_STAT_AREA] * scale < 0.25 * best.area_px:
+                break  # much smaller than the best measured already
+            blob = self._measure(image, stats[c])
+            if blob is not None and (best is None or blob.area_px > best.area_px):
+                best = blob
+        return best
+
+    def _measure(self, image: np.ndarray, stat: np.ndarray) -> Blob | None:
+        """The full-resolution blob inside a candidate's (padded) window."""
+        height, width = image.shape[:2]
+        k = self.step
+        pad = 2 * k
+        x0 = max(int(stat[cv2.CC_STAT_LEFT]) * k - pad, 0)
+        y0 = max(int(stat[cv2.CC_STAT_TOP]) * k - pad, 0)
+        x1 = min(int(stat[cv2.CC_STAT_LEFT] + stat[cv2.CC_STAT_WIDTH]) * k + pad, width)
+        y1 = min(int(stat[cv2.CC_STAT_TOP] + stat[cv2.CC_STAT_HEIGHT]) * k + pad, height)
+        return self._largest(self.mask(image[y0:y1, x0:x1]), (x0, y0), (width, height))
+
+    def _largest(
+        self, mask: np.ndarray, offset: tuple[int, int], size: tuple[int, int]
+    ) -> Blob | None:
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
+        ok = np.flatnonzero((areas >= self.min_area) & (areas <= self.max_area))
+        if ok.size == 0:
+            return None
+        k = int(ok[np.argmax(areas[ok])]) + 1
+        x, y, w, h = (int(v) for v in stats[k, :4])
+        m = cv2.moments((labels[y : y + h, x : x + w] == k).astype(np.uint8), binaryImage=True)
+        if m["m00"] <= 0:
+            return None
+        centroid = np.array(
+            [m["m10"] / m["m00"] + x + offset[0], m["m01"] / m["m00"] + y + offset[1]]
+        )
+        cov = np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"]
+        gx, gy = x + offset[0], y + offset[1]
+        border = gx <= 0 or gy <= 0 or gx + w >= size[0] or gy + h >= size[1]
+        return Blob(centroid, float(m["m00"]), cov, bool(border))
+
+
+def disc_centre(blob: Blob, image_to_plane: np.ndarray) -> np.ndarray:
+    """The disc's centre (m) on its plane, from the blob's conic mapped through the homography.
+
+    ``image_to_plane`` is H (image → plane); the plane→image map is G = H⁻¹, and the rim on the
+    plane is the conic Gᵀ Q G = [[A', b'], [b'ᵀ, c']], centred at −A'⁻¹ b'. Falls back to mapping
+    the centroid when the conic is degenerate (a sliver of a blob).
+    """
+    q = blob.conic()
+    if q is not None:
+        g = np.linalg.inv(image_to_plane)
+        qp = g.T @ q @ g
+        a, b = qp[:2, :2], qp[:2, 2]
+        if abs(np.linalg.det(a)) > 0:
+            centre = -np.linalg.solve(a, b)
+            if np.all(np.isfinite(centre)):
+                return centre
+    p = image_to_plane @ np.array([blob.centroid[0], blob.centroid[1], 1.0])
+    return p[:2] / p[2]

@@ -1,0 +1,245 @@
+"""From image features to floor poses: per-camera marker poses, two-camera fusion, tracks.
+
+Marker pose (one camera)
+------------------------
+The four corners are mapped to the plane of the marker's face, z = ``marker_height_m``, with that
+plane's homography (``CameraCalibration.to_plane``), so parallax does not bias the result. The
+pose is the least-squares fit of the ideal square of side s (corners q_k, ArUco order, at
+direction 0) to the floor corners p_k (a 2-D Procrustes fit):
+
+    centre c = mean p_k,   φ = atan2(Σ q_k × (p_k − c), Σ q_k · (p_k − c)),
+
+where φ is the direction of the marker's "up" (see ``calibration`` for the convention). The robot
+wears the marker centred on its axle centre C with up along θ + ``yaw_offset_rad``, so
+C = c and θ = φ − ``yaw_offset_rad``. The fit residual (rms corner distance from the fitted
+square) measures how much the view is to be trusted: ``quality = clip(1 − rms / (0.1 s), 0, 1)``.
+
+Fusion (two cameras)
+--------------------
+A camera's position error scales with the floor size of a pixel, so its variance scales with
+1 / (marker area in px²); the fused position is the mean weighted by the marker's image area,
+the heading the weighted circular mean atan2(Σ w sin θ, Σ w cos θ). The disagreement — the
+largest distance between two cameras' positions — flags calibration drift when it exceeds
+``vision.disagreement_warn_m``; one beyond ``duplicate_m`` is two different markers with one id.
+
+Target velocity
+---------------
+The least-squares slope of x(t), y(t) over the last ``target_velocity_frames`` stamps (m/s), for
+the centroid task's feed-forward. A gap longer than ``max_gap_s`` or a jump starts a new track.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nsblab.config.schema import Robot
+from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.detect import MarkerDetection
+
+# Ideal corners of a unit square at direction 0 (up = +x, right = −y), ArUco order.
+_UNIT_SQUARE = 0.5 * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+
+
+def wrap(angle: float) -> float:
+    """Angle wrapped to [−π, π)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class SquareFit:
+    """A square fitted to four floor corners: centre (m), direction φ (rad), rms residual (m)."""
+
+    centre: np.ndarray
+    direction: float
+    rms: float
+
+
+def fit_square(corners: np.ndarray, size: float) -> SquareFit:
+    """Least-squares square of side ``size`` through corners (4, 2) in ArUco order."""
+    centre = corners.mean(axis=0)
+    p = corners - centre
+    q = size * _UNIT_SQUARE
+    cross = float(np.sum(q[:, 0] * p[:, 1] - q[:, 1] * p[:, 0]))
+    dot = float(np.sum(q * p))
+    phi = math.atan2(cross, dot)
+    c, s = math.cos(phi), math.sin(phi)
+    fitted = q @ np.array([[c, s], [-s, c]])
+    rms = float(np.sqrt(np.mean(np.sum((p - fitted) ** 2, axis=1))))
+    return SquareFit(centre, phi, rms)
+
+
+@dataclass(frozen=True)
+class MarkerView:
+    """One robot as one camera sees it: axle centre (m), heading (rad), weight and quality."""
+
+    robot_id: int
+    camera_id: str
+    x: float
+    y: float
+    theta: float
+    weight: float  # marker image area (px²): inverse-variance proxy
+    quality: float  # 0..1 from the square-fit residual
+
+
+def marker_view(
+    robot: Robot, camera_id: str, detection: MarkerDetection, calibration: CameraCalibration
+) -> MarkerView:
+    """The robot's pose from its marker's corners in one camera (module docstring)."""
+    floor = calibration.to_plane(detection.corners, robot.marker_height_m)
+    fit = fit_square(floor, robot.marker_size_m)
+    quality = min(max(1.0 - fit.rms / (0.1 * robot.marker_size_m), 0.0), 1.0)
+    return MarkerView(
+        robot_id=robot.id,
+        camera_id=camera_id,
+        x=float(fit.centre[0]),
+        y=float(fit.centre[1]),
+        theta=wrap(fit.direction - robot.yaw_offset_rad),
+        weight=polygon_area(detection.corners),
+        quality=quality,
+    )
+
+
+def polygon_area(points: np.ndarray) -> float:
+    """Area of a simple polygon (shoelace), in the points' units squared."""
+    x, y = points[:, 0], points[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)))
+
+
+@dataclass(frozen=True)
+class FusedPose:
+    """A robot's pose from all cameras that saw it, and how far they disagreed (m)."""
+
+    robot_id: int
+    x: float
+    y: float
+    theta: float
+    cameras: list[str]
+    quality: float
+    disagreement_m: float
+
+
+def fuse_views(views: Sequence[MarkerView], warn_m: float) -> FusedPose:
+    """Area-weighted mean position, circular mean heading, max pairwise disagreement.
+
+    quality: the weighted mean of the views' qualities, scaled by warn_m / disagreement when the
+    cameras disagree by more than warn_m.
+    """
+    w = np.array([v.weight for v in views], dtype=float)
+    w = w / w.sum() if w.sum() > 0 else np.full(len(views), 1.0 / len(views))
+    xy = np.array([[v.x, v.y] for v in views])
+    theta = np.array([v.theta for v in views])
+    mean = w @ xy
+    heading = math.atan2(float(w @ np.sin(theta)), float(w @ np.cos(theta)))
+    gaps = [float(np.hypot(*(a - b))) for k, a in enumerate(xy) for b in xy[k + 1 :]]
+    disagreement = max(gaps, default=0.0)
+    quality = float(w @ np.array([v.quality for v in views]))
+    if disagreement > warn_m:
+        quality *= warn_m / disagreement
+    return FusedPose(
+        robot_id=views[0].robot_id,
+        x=float(mean[0]),
+        y=float(mean[1]),
+        theta=heading,
+        cameras=[v.camera_id for v in views],
+        quality=quality,
+        disagreement_m=disagreement,
+    )
+
+
+@dataclass(frozen=True)
+class TargetView:
+    """The target as one camera sees it: centre on its plane (m), weight, cut off by the border."""
+
+    camera_id: str
+    x: float
+    y: float
+    weight: float
+    touches_border: bool
+
+
+def fuse_target(views: Sequence[TargetView]) -> tuple[np.ndarray, list[str], float] | None:
+    """Weighted mean of the cameras that see the disc whole (else of all): centre, cameras, gap."""
+    if not views:
+        return None
+    whole = [v for v in views if not v.touches_border] or list(views)
+    w = np.array([v.weight for v in whole], dtype=float)
+    xy = np.array([[v.x, v.y] for v in whole])
+    centre = (w / w.sum()) @ xy if w.sum() > 0 else xy.mean(axis=0)
+    gaps = [float(np.hypot(*(a - b))) for k, a in enumerate(xy) for b in xy[k + 1 :]]
+    return centre, [v.camera_id for v in whole], max(gaps, default=0.0)
+
+
+class TargetTrack:
+    """Velocity of the target from its last positions: least-squares slope over time (m/s)."""
+
+    def __init__(self, frames: int = 5, max_gap_s: float = 0.5, max_speed_m_s: float = 1.0) -> None:
+        self.frames = max(2, frames)
+        self.max_gap_s = max_gap_s
+        self.max_speed_m_s = max_speed_m_s  # faster than this between samples: a jump, not motion
+        self._samples: deque[tuple[float, float, float]] = deque(maxlen=self.frames)
+
+    def update(self, stamp: float, x: float, y: float) -> tuple[float, float]:
+        """Add a sample; the velocity estimate (0, 0 until two samples of one track)."""
+        if self._samples:
+            t0, x0, y0 = self._samples[-1]
+            dt = stamp - t0
+            if dt <= 0:
+                if dt < 0:
+                    self._samples.clear()  # time went back: a replay restarted
+                else:
+                    return self.velocity()  # same instant again: nothing new
+            elif dt > self.max_gap_s or math.hypot(x - x0, y - y0) > self.max_speed_m_s * dt + 0.01:
+                self._samples.clear()
+        self._samples.append((stamp, x, y))
+        return self.velocity()
+
+    def velocity(self) -> tuple[float, float]:
+        if len(self._samples) < 2:
+            return 0.0, 0.0
+        s = np.array(self._samples)
+        t = s[:, 0] - s[:, 0].mean()
+        denom = float(t @ t)
+        if denom <= 0:
+            return 0.0, 0.0
+        vx = float(t @ (s[:, 1] - s[:, 1].mean()) / denom)
+        vy = float(t @ (s[:, 2] - s[:, 2].mean()) / denom)
+        return vx, vy
+
+    def reset(self) -> None:
+        self._samples.clear()
+
+
+@dataclass
+class Presence:
+    """Counts the frames each robot has gone unseen; missing after ``missing_after`` of them."""
+
+    robot_ids: Iterable[int]
+    missing_after: int
+    unseen: dict[int, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.unseen = {i: 0 for i in self.robot_ids}
+
+    def update(self, seen: Iterable[int]) -> tuple[list[int], list[tuple[int, int]]]:
+        """Record one frame set → (robots now missing, [(robot found again, frames lost)])."""
+        seen = set(seen)
+        now_missing, found = [], []
+        for robot_id, count in self.unseen.items():
+            if robot_id in seen:
+                if count >= self.missing_after:
+                    found.append((robot_id, count))
+                self.unseen[robot_id] = 0
+            else:
+                self.unseen[robot_id] = count + 1
+                if count + 1 == self.missing_after:
+                    now_missing.append(robot_id)
+        return now_missing, found
+
+    @property
+    def missing(self) -> list[int]:
+        return sorted(i for i, c in self.unseen.items() if c >= self.missing_after)

@@ -1,0 +1,362 @@
+"""The two-camera localizer: frames in, one set of floor poses out.
+
+``Localizer(lab, calibrations).locate(frames)`` runs, per frame set:
+
+1. detection — ArUco markers in every camera's frame, the cameras concurrently (OpenCV releases
+   the GIL, so two frames take about the time of one on two cores);
+2. blob — the target's yellow disc in every frame, concurrently too;
+3. fusion — each robot's marker mapped to the floor at its marker height, robots seen twice
+   fused, duplicate and unknown marker ids set aside, missing robots counted, the target fused
+   and its velocity tracked.
+
+Everything that goes wrong with the input — a frame missing, blank, unreadable or of the wrong
+size, a duplicate or unknown marker, cameras that disagree — becomes a line in
+``PoseSet.warnings`` and never an exception, so the vision node keeps running.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from nsblab.config.schema import Lab, Robot
+from nsblab.errors import UserError
+from nsblab.vision.blob import Blob, BlobDetector, disc_centre
+from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.detect import MarkerDetection, MarkerDetector
+from nsblab.vision.fusion import (
+    MarkerView,
+    Presence,
+    TargetTrack,
+    TargetView,
+    fuse_target,
+    fuse_views,
+    marker_view,
+)
+
+BLANK_STD = 2.0  # grey-level spread under which a frame counts as blank (black, covered lens)
+COARSE_MIN_SIDE_PX = 24.0  # markers must stay this big in the coarse detection pass
+
+
+@dataclass(frozen=True)
+class RobotPose:
+    """A robot's axle centre (m), heading (rad), the cameras that saw it and a 0..1 quality."""
+
+    id: int
+    x: float
+    y: float
+    theta: float
+    cameras: list[str]
+    quality: float
+    disagreement_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class TargetPose:
+    """The target's centre (m) and estimated velocity (m/s)."""
+
+    x: float
+    y: float
+    vx: float = 0.0
+    vy: float = 0.0
+    cameras: list[str] = field(default_factory=list)
+
+
+@dataclass
+class PoseSet:
+    """One localisation: capture stamp (s), robots seen, target, missing robots, warnings, timings.
+
+    ``unseen`` counts, for robots not in ``robots``, the frame sets they have gone unseen;
+    ``missing`` lists those unseen for ``vision.missing_after_frames`` or more.
+    """
+
+    stamp: float
+    robots: list[RobotPose]
+    target: TargetPose | None
+    missing: list[int]
+    unseen: dict[int, int]
+    warnings: list[str]
+    timings_ms: dict[str, float]
+
+    def robot(self, robot_id: int) -> RobotPose | None:
+        return next((r for r in self.robots if r.id == robot_id), None)
+
+    def to_dict(self) -> dict:
+        return {
+            "stamp": self.stamp,
+            "robots": [asdict(r) for r in self.robots],
+            "target": None if self.target is None else asdict(self.target),
+            "missing": self.missing,
+            "unseen": {str(k): v for k, v in self.unseen.items()},
+            "warnings": self.warnings,
+            "timings_ms": self.timings_ms,
+        }
+
+
+@dataclass
+class _CameraResult:
+    """What one camera's frame gave: markers, target blob, and what was wrong with it."""
+
+    camera_id: str
+    markers: list[MarkerDetection] = field(default_factory=list)
+    blob: Blob | None = None
+    warnings: list[str] = field(default_factory=list)
+    usable: bool = False
+
+
+class Localizer:
+    """Turns frame sets from the lab's cameras into ``PoseSet``s (see the module docstring).
+
+    ``calibrations``: one ``CameraCalibration`` per configured camera (a mapping by camera id or
+    a sequence). ``coarse_scale``: the detection's coarse pass (``MarkerDetector``); by default
+    chosen per camera so the robots' markers stay ≥ 20 px in it. ``threads``: detect the cameras
+    concurrently.
+    """
+
+    def __init__(
+        self,
+        lab: Lab,
+        calibrations: Mapping[str, CameraCalibration] | Sequence[CameraCalibration],
+        coarse_scale: float | None = None,
+        threads: bool = True,
+    ) -> None:
+        self.lab = lab
+        if not isinstance(calibrations, Mapping):
+            calibrations = {c.camera_id: c for c in calibrations}
+        self.camera_ids = [c.id for c in lab.cameras]
+        missing = [c for c in self.camera_ids if c not in calibrations]
+        if missing:
+            raise UserError(f"no calibration for camera(s) {', '.join(missing)}")
+        self.calibrations = {c: calibrations[c] for c in self.camera_ids}
+        self.detectors = {
+            c: MarkerDetector(
+                lab.vision,
+                cal.intrinsics,
+                coarse_scale if coarse_scale is not None else self._auto_scale(cal),
+            )
+            for c, cal in self.calibrations.items()
+        }
+        self.blobs = BlobDetector(lab.vision)
+        self.robots_by_marker: dict[int, Robot] = {r.marker_id: r for r in lab.robots}
+        self.presence = Presence([r.id for r in lab.robots], lab.vision.missing_after_frames)
+        self.track = TargetTrack(
+            frames=lab.vision.target_velocity_frames,
+            max_gap_s=max(5 * lab.period_s, 0.2),
+        )
+        self._pool = (
+            ThreadPoolExecutor(max_workers=len(self.camera_ids), thread_name_prefix="localizer")
+            if threads and len(self.camera_ids) > 1
+            else None
+        )
+
+    def _auto_scale(self, calibration: CameraCalibration) -> float:
+        """Coarse-pass scale keeping the smallest marker ≥ COARSE_MIN_SIDE_PX; 1 if too small."""
+        sides = [
+            r.marker_size_m / calibration.metres_per_pixel(r.marker_height_m)
+            for r in self.lab.robots
+        ]
+        scale = COARSE_MIN_SIDE_PX / min(sides)
+        return 0.5 if scale <= 0.5 else 1.0
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __enter__(self) -> Localizer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- one frame set ----------------------------------------------------------------------
+
+    def locate(self, frames: Sequence[object]) -> PoseSet:
+        """Poses from one frame set: objects with ``camera_id``, ``stamp`` and ``image``."""
+        warnings: list[str] = []
+        by_camera = self._sort_frames(frames, warnings)
+        stamps = [float(f.stamp) for f in by_camera.values() if f is not None]  # type: ignore[attr-defined]
+        stamp = float(np.mean(stamps)) if stamps else float("nan")
+        results = {c: self._check_frame(c, by_camera.get(c)) for c in self.camera_ids}
+        usable = [r for r in results.values() if r.usable]
+        images = {c: by_camera[c].image for c in (r.camera_id for r in usable)}  # type: ignore[union-attr]
+
+        t0 = time.perf_counter()
+        for result, found in zip(usable, self._map(self._detect, usable, images), strict=True):
+            result.markers = found
+        t1 = time.perf_counter()
+        for result, blob in zip(usable, self._map(self._blob, usable, images), strict=True):
+            result.blob = blob
+        t2 = time.perf_counter()
+        for result in results.values():
+            warnings.extend(result.warnings)
+        robots = self._fuse_robots(usable, warnings)
+        target = self._fuse_target(usable, stamp, warnings)
+        missing, unseen = self._presence(robots, warnings)
+        t3 = time.perf_counter()
+        timings = {
+            "detection": 1000 * (t1 - t0),
+            "blob": 1000 * (t2 - t1),
+            "fusion": 1000 * (t3 - t2),
+            "total": 1000 * (t3 - t0),
+        }
+        return PoseSet(stamp, robots, target, missing, unseen, warnings, timings)
+
+    def _sort_frames(self, frames: Sequence[object], warnings: list[str]) -> dict[str, object]:
+        by_camera: dict[str, object] = {}
+        for frame in frames:
+            cam = str(getattr(frame, "camera_id", ""))
+            if cam not in self.calibrations:
+                warnings.append(f"frame from unknown camera {cam!r} ignored")
+            elif cam in by_camera:
+                warnings.append(f"camera {cam}: two frames in one set, the second ignored")
+            else:
+                by_camera[cam] = frame
+        return by_camera
+
+    def _check_frame(self, camera_id: str, frame: object | None) -> _CameraResult:
+        """Whether a camera's frame can be used; the reason as a warning if not."""
+        result = _CameraResult(camera_id)
+        if frame is None:
+            result.warnings.append(f"camera {camera_id}: no frame")
+            return result
+        image = getattr(frame, "image", None)
+        if image is None:
+            reason = getattr(frame, "error", None) or "frame dropped"
+            result.warnings.append(f"camera {camera_id}: no image ({reason})")
+            return result
+        expected = self.calibrations[camera_id].image_size
+        if image.ndim not in (2, 3) or (image.shape[1], image.shape[0]) != expected:
+            result.warnings.append(
+                f"camera {camera_id}: image is {image.shape[1]}×{image.shape[0]} but the camera "
+                f"was calibrated at {expected[0]}×{expected[1]}; frame ignored"
+            )
+            return result
+        if image.dtype != np.uint8:
+            result.warnings.append(
+                f"camera {camera_id}: image is {image.dtype}, not 8-bit; ignored"
+            )
+            return result
+        sample = image[::16, ::16]
+        if float(sample.std()) < BLANK_STD:
+            result.warnings.append(
+                f"camera {camera_id}: blank frame (uniform grey level {float(sample.mean()):.0f}): "
+                "lens covered, lights off or camera fault"
+            )
+            return result
+        result.usable = True
+        return result
+
+    def _map(self, fn, results: list[_CameraResult], images: dict[str, np.ndarray]) -> list:
+        """fn(camera_id, image) for every usable camera, concurrently when there are several."""
+        args = [(r.camera_id, images[r.camera_id]) for r in results]
+        if self._pool is None or len(args) < 2:
+            return [fn(*a) for a in args]
+        return list(self._pool.map(lambda a: fn(*a), args))
+
+    def _detect(self, camera_id: str, image: np.ndarray) -> list[MarkerDetection]:
+        return self.detectors[camera_id].detect(image)
+
+    def _blob(self, camera_id: str, image: np.ndarray) -> Blob | None:
+        return self.blobs.detect(image)
+
+    # --- fusion -----------------------------------------------------------------------------
+
+    def _fuse_robots(self, results: list[_CameraResult], warnings: list[str]) -> list[RobotPose]:
+        views: dict[int, list[MarkerView]] = {}
+        banned: set[int] = set()
+        for result in results:
+            ids = [d.marker_id for d in result.markers]
+            unknown = sorted({i for i in ids if i not in self.robots_by_marker})
+            if unknown:
+                warnings.append(
+                    f"camera {result.camera_id}: unknown marker id(s) {unknown} ignored"
+                )
+            for marker_id in sorted({i for i in ids if ids.count(i) > 1}):
+                if marker_id in self.robots_by_marker:
+                    banned.add(marker_id)
+                    warnings.append(
+                        f"camera {result.camera_id}: marker {marker_id} seen "
+                        f"{ids.count(marker_id)} times (two robots wear it?); robot "
+                        f"{self.robots_by_marker[marker_id].id} not located"
+                    )
+            cal = self.calibrations[result.camera_id]
+            for d in result.markers:
+                robot = self.robots_by_marker.get(d.marker_id)
+                if robot is not None and ids.count(d.marker_id) == 1:
+                    views.setdefault(robot.id, []).append(
+                        marker_view(robot, result.camera_id, d, cal)
+                    )
+        poses = []
+        warn_m = self.lab.vision.disagreement_warn_m
+        for robot in self.lab.robots:
+            if robot.marker_id in banned or robot.id not in views:
+                continue
+            fused = fuse_views(views[robot.id], warn_m)
+            if fused.disagreement_m > 2 * robot.body_radius_m:
+                warnings.append(
+                    f"robot {robot.id}: cameras {' and '.join(fused.cameras)} see marker "
+                    f"{robot.marker_id} {fused.disagreement_m * 1000:.0f} mm apart: two markers "
+                    "with one id; robot not located"
+                )
+                continue
+            if fused.disagreement_m > warn_m:
+                warnings.append(
+                    f"robot {robot.id}: cameras {' and '.join(fused.cameras)} disagree by "
+                    f"{fused.disagreement_m * 1000:.1f} mm (> {warn_m * 1000:.1f} mm): "
+                    "calibration drift? re-run nsblab calibrate"
+                )
+            poses.append(
+                RobotPose(
+                    id=robot.id,
+                    x=fused.x,
+                    y=fused.y,
+                    theta=fused.theta,
+                    cameras=fused.cameras,
+                    quality=fused.quality,
+                    disagreement_m=fused.disagreement_m,
+                )
+            )
+        return poses
+
+    def _fuse_target(
+        self, results: list[_CameraResult], stamp: float, warnings: list[str]
+    ) -> TargetPose | None:
+        height = self.lab.target.height_m
+        views = []
+        for result in results:
+            if result.blob is None:
+                continue
+            h = self.calibrations[result.camera_id].image_to_plane(height)
+            x, y = disc_centre(result.blob, h)
+            weight = result.blob.area_px
+            views.append(
+                TargetView(result.camera_id, float(x), float(y), weight, result.blob.touches_border)
+            )
+        fused = fuse_target(views)
+        if fused is None:
+            return None
+        centre, cameras, gap = fused
+        if gap > max(self.lab.vision.disagreement_warn_m, self.lab.target.radius_m):
+            warnings.append(
+                f"target: cameras {' and '.join(cameras)} see yellow blobs {gap * 1000:.0f} mm "
+                "apart (something else yellow in view?)"
+            )
+        vx, vy = self.track.update(stamp, float(centre[0]), float(centre[1]))
+        return TargetPose(float(centre[0]), float(centre[1]), vx, vy, cameras)
+
+    def _presence(
+        self, robots: list[RobotPose], warnings: list[str]
+    ) -> tuple[list[int], dict[int, int]]:
+        now_missing, found = self.presence.update(r.id for r in robots)
+        limit = self.lab.vision.missing_after_frames
+        for robot_id in now_missing:
+            warnings.append(f"robot {robot_id}: missing (unseen for {limit} frame sets)")
+        for robot_id, lost in found:
+            warnings.append(f"robot {robot_id}: found again after {lost} frame sets")
+        unseen = {i: c for i, c in self.presence.unseen.items() if c > 0}
+        return self.presence.missing, unseen

@@ -1,0 +1,551 @@
+"""Camera sources chosen by a config string, read concurrently and paired by capture time.
+
+Like python-can's interfaces, one ``CameraSource`` interface has a backend per kind of source and
+the virtual camera is a first-class backend, so tests and the real lab run the same code:
+
+=========================  ==========================================================
+``0``, ``/dev/video2``      a V4L2 / USB camera through ``cv2.VideoCapture``
+``rtsp://…``, ``http://…``  a network stream through ``cv2.VideoCapture``
+``file://DIR``              replay of recorded frames: every image in a folder (sorted by
+``file://GLOB``             name) or matched by a glob, optional ``?period=S&stamp=order|mtime
+                            &loop=1&pace=1``
+``sim://NAME``              frames of the virtual camera NAME, pushed (``SimSource.push``) or
+                            pulled from a provider
+=========================  ==========================================================
+
+Every frame keeps its capture stamp (s): the wall clock right after the grab for live cameras,
+``k·period`` (or the file's mtime) for replayed files, the simulation time for virtual cameras.
+``FramePairer`` pairs the cameras' frames by capture time: frames whose stamps differ by at most
+``vision.pair_tolerance_s`` form one set; a camera with no frame in time leaves an empty slot
+(``Frame.image is None`` with the reason in ``Frame.error``), so a dead camera never stalls the
+other. ``FrameSetReader`` reads every source in its own thread and hands out paired sets.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import queue
+import re
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import parse_qs
+
+import cv2
+import numpy as np
+
+from nsblab.config.schema import Camera
+from nsblab.errors import UserError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image with its capture stamp (s); ``image`` is HxWx3 uint8 BGR or None."""
+
+    camera_id: str
+    stamp: float
+    image: np.ndarray | None
+    error: str | None = None  # why there is no image (dropped, unreadable file, camera silent)
+    origin: str | None = None  # where it came from (a file path), for messages
+
+
+class CameraSource(ABC):
+    """A stream of frames from one camera."""
+
+    def __init__(self, camera_id: str) -> None:
+        self.camera_id = camera_id
+
+    @abstractmethod
+    def read(self, timeout: float | None = None) -> Frame | None:
+        """The next frame, waiting up to ``timeout`` s; None at the end or on timeout."""
+
+    @property
+    def ended(self) -> bool:
+        """True once no more frames can come (end of a replay, device lost, closed)."""
+        return False
+
+    def close(self) -> None:  # noqa: B027 - most sources have nothing to release
+        """Release the device; reading after close returns None."""
+
+    def __enter__(self) -> CameraSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- live cameras ---------------------------------------------------------------------------
+
+
+class CaptureSource(CameraSource):
+    """A USB camera (index or /dev/videoN) or a network stream, through ``cv2.VideoCapture``."""
+
+    def __init__(self, camera_id: str, target: int | str, width: int = 0, height: int = 0) -> None:
+        super().__init__(camera_id)
+        self.target = target
+        self._capture = cv2.VideoCapture(target)
+        if not self._capture.isOpened():
+            raise UserError(f"camera {camera_id}: cannot open source {target!r}")
+        if width and height:
+            self._capture.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+            self._capture.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        self._lock = threading.Lock()
+        self._failures = 0
+
+    MAX_FAILED_GRABS = 25  # consecutive failed grabs before the device counts as lost
+
+    @property
+    def ended(self) -> bool:
+        return self._capture is None or self._failures >= self.MAX_FAILED_GRABS
+
+    def read(self, timeout: float | None = None) -> Frame | None:
+        with self._lock:
+            if self._capture is None or not self._capture.grab():
+                self._failures += 1
+                return None
+            self._failures = 0
+            stamp = time.time()  # right after the grab: the closest we get to capture time
+            ok, image = self._capture.retrieve()
+        if not ok or image is None:
+            return Frame(self.camera_id, stamp, None, error="frame could not be decoded")
+        return Frame(self.camera_id, stamp, _as_bgr(image), origin=str(self.target))
+
+    def close(self) -> None:
+        with self._lock:
+            if self._capture is not None:
+                self._capture.release()
+                self._capture = None
+
+
+# --- recorded frames ------------------------------------------------------------------------
+
+
+class FileSource(CameraSource):
+    """Replay of recorded images: a folder (sorted by name) or a glob.
+
+    Stamps are ``start + k·period_s`` in file order, or each file's mtime with ``stamp="mtime"``.
+    With ``pace`` the frames come out in real time (for feeding a live node); with ``loop`` the
+    sequence repeats (stamps keep increasing). An unreadable or corrupt file yields a frame with
+    no image and an ``error`` naming the file, not an exception.
+    """
+
+    def __init__(
+        self,
+        camera_id: str,
+        pattern: str,
+        period_s: float = 0.07,
+        stamp: str = "order",
+        loop: bool = False,
+        pace: bool = False,
+        start: float = 0.0,
+    ) -> None:
+        super().__init__(camera_id)
+        if stamp not in ("order", "mtime"):
+            raise UserError(
+                f"camera {camera_id}: file source stamp must be order or mtime, got {stamp!r}"
+            )
+        self.paths = list_images(pattern)
+        if not self.paths:
+            raise UserError(f"camera {camera_id}: no images at {pattern!r}")
+        self.period_s = period_s
+        self.stamp_mode = stamp
+        self.loop = loop
+        self.pace = pace
+        self.start = start
+        self._index = 0
+        self._t0: float | None = None
+        self._closed = False
+
+    @property
+    def ended(self) -> bool:
+        return self._closed or (not self.loop and self._index >= len(self.paths))
+
+    def read(self, timeout: float | None = None) -> Frame | None:
+        if self.ended:
+            return None
+        k = self._index
+        path = self.paths[k % len(self.paths)]
+        stamp = self._stamp(k, path)
+        self._wait_until(k)
+        self._index += 1
+        image = read_image(path)
+        if image is None:
+            return Frame(
+                self.camera_id, stamp, None, error=f"{path}: not a readable image", origin=path
+            )
+        return Frame(self.camera_id, stamp, image, origin=path)
+
+    def _stamp(self, k: int, path: str) -> float:
+        if self.stamp_mode == "mtime":
+            lap = (k // len(self.paths)) * len(self.paths) * self.period_s
+            try:
+                return os.stat(path).st_mtime + lap
+            except OSError:
+                return self.start + k * self.period_s
+        return self.start + k * self.period_s
+
+    def _wait_until(self, k: int) -> None:
+        if not self.pace:
+            return
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        delay = self._t0 + k * self.period_s - now
+        if delay > 0:
+            time.sleep(delay)
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def list_images(pattern: str) -> list[str]:
+    """Image files in a folder (natural name order) or matched by a glob."""
+    if os.path.isdir(pattern):
+        names = [os.path.join(pattern, n) for n in os.listdir(pattern)]
+    else:
+        names = glob.glob(pattern)
+    files = [n for n in names if n.lower().endswith(IMAGE_SUFFIXES) and os.path.isfile(n)]
+    return sorted(files, key=_natural_key)
+
+
+def _natural_key(name: str) -> list[object]:
+    """``frame-10.png`` after ``frame-9.png``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
+def read_image(path: str | Path) -> np.ndarray | None:
+    """A BGR uint8 image from a file, or None when it cannot be read or decoded."""
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError:
+        return None
+    if data.size == 0:
+        return None
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    return None if image is None else _as_bgr(image)
+
+
+def _as_bgr(image: np.ndarray) -> np.ndarray:
+    """Grey, BGRA or 16-bit images → 8-bit BGR, which the detectors expect."""
+    if image.dtype != np.uint8:
+        image = cv2.convertScaleAbs(image, alpha=255.0 / max(float(image.max()), 1.0))
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return image
+
+
+# --- virtual cameras ------------------------------------------------------------------------
+
+
+class SimSource(CameraSource):
+    """Frames of a virtual camera: pushed by whoever renders them, or pulled from a provider.
+
+    ``push(stamp, image)`` is the interface for the Zenoh ``sim/camera/{cam}`` subscriber (or any
+    producer thread); a provider is a callable returning the next ``Frame`` (or None), e.g. one
+    that renders the world with ``VirtualCamera.render``. Pushed frames wait in a short queue;
+    when the reader falls behind the oldest is dropped, so latency stays bounded.
+    """
+
+    def __init__(
+        self,
+        camera_id: str,
+        provider: Callable[[], Frame | None] | None = None,
+        max_queue: int = 4,
+    ) -> None:
+        super().__init__(camera_id)
+        self.provider = provider
+        self._queue: deque[Frame] = deque(maxlen=max_queue)
+        self._ready = threading.Condition()
+        self._closed = False
+        self.dropped = 0
+
+    @property
+    def ended(self) -> bool:
+        return self._closed
+
+    def push(self, stamp: float, image: np.ndarray | None, error: str | None = None) -> None:
+        """Hand over one rendered frame (HxWx3 uint8 BGR, or None for a dropped frame)."""
+        frame = Frame(self.camera_id, float(stamp), image, error=error)
+        with self._ready:
+            if len(self._queue) == self._queue.maxlen:
+                self.dropped += 1
+            self._queue.append(frame)
+            self._ready.notify_all()
+
+    def read(self, timeout: float | None = None) -> Frame | None:
+        if self.provider is not None and not self._closed:
+            return self.provider()
+        with self._ready:
+            if not self._ready.wait_for(lambda: self._queue or self._closed, timeout):
+                return None
+            return self._queue.popleft() if self._queue else None
+
+    def close(self) -> None:
+        with self._ready:
+            self._closed = True
+            self._ready.notify_all()
+
+
+def rig_sources(rig: object, world: object) -> list[SimSource]:
+    """Pull sources for a ``VirtualCameraRig``: every read renders that camera's current view.
+
+    The rig renders all cameras at once (``rig.frames(world)``); each source renders the set when
+    it has consumed its previous frame, so both cameras see the same world instant.
+    """
+    lock = threading.Lock()
+    pending: dict[str, deque[Frame]] = {}
+
+    def provider_for(camera_id: str) -> Callable[[], Frame | None]:
+        def provide() -> Frame | None:
+            with lock:
+                if not pending.get(camera_id):
+                    for f in rig.frames(world):  # type: ignore[attr-defined]
+                        pending.setdefault(f.camera_id, deque()).append(_as_frame(f))
+                mine = pending.get(camera_id)
+                return mine.popleft() if mine else None
+
+        return provide
+
+    ids = [c.camera.id if hasattr(c, "camera") else c.id for c in rig.cameras]  # type: ignore[attr-defined]
+    return [SimSource(cid, provider=provider_for(cid)) for cid in ids]
+
+
+def _as_frame(frame: object) -> Frame:
+    """Any object with camera_id, stamp and image (e.g. the virtual rig's frames) as a Frame."""
+    if isinstance(frame, Frame):
+        return frame
+    image = getattr(frame, "image", None)
+    error = getattr(frame, "error", None) or (None if image is not None else "frame dropped")
+    return Frame(str(frame.camera_id), float(frame.stamp), image, error=error)  # type: ignore[attr-defined]
+
+
+# --- choosing a source by its string --------------------------------------------------------
+
+
+def open_source(camera: Camera, base_dir: str | Path | None = None) -> CameraSource:
+    """The source a camera's config string names (see the module docstring for the forms).
+
+    ``base_dir`` resolves relative ``file://`` paths (the config file's folder).
+    """
+    spec = camera.source.strip()
+    if spec.isdigit():
+        return CaptureSource(camera.id, int(spec), camera.width, camera.height)
+    if spec.startswith("/dev/"):
+        return CaptureSource(camera.id, spec, camera.width, camera.height)
+    if re.match(r"^(rtsp|rtsps|http|https|udp|tcp)://", spec):
+        return CaptureSource(camera.id, spec)
+    if spec.startswith("file://"):
+        return _file_source(camera, spec[len("file://") :], base_dir)
+    if spec.startswith("sim://"):
+        if not spec[len("sim://") :]:
+            raise UserError(
+                f"camera {camera.id}: sim:// needs a camera name, e.g. sim://{camera.id}"
+            )
+        return SimSource(camera.id)
+    raise UserError(
+        f"camera {camera.id}: unknown source {spec!r} (expected a device index, /dev/videoN, "
+        "rtsp:// or http:// URL, file://DIR_OR_GLOB or sim://NAME)"
+    )
+
+
+def _file_source(camera: Camera, rest: str, base_dir: str | Path | None) -> FileSource:
+    pattern, _, query = rest.partition("?")
+    options = {k: v[-1] for k, v in parse_qs(query).items()}
+    known = {"period", "stamp", "loop", "pace"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise UserError(
+            f"camera {camera.id}: unknown file:// option(s) {unknown} (known: {sorted(known)})"
+        )
+    if base_dir is not None and not os.path.isabs(pattern):
+        pattern = os.path.join(str(base_dir), pattern)
+    try:
+        period = float(options.get("period", camera.period_s))
+    except ValueError:
+        raise UserError(f"camera {camera.id}: file:// period must be a number of seconds") from None
+    return FileSource(
+        camera.id,
+        pattern,
+        period_s=period,
+        stamp=options.get("stamp", "order"),
+        loop=options.get("loop", "0") in ("1", "true", "yes"),
+        pace=options.get("pace", "0") in ("1", "true", "yes"),
+    )
+
+
+# --- pairing by capture time ----------------------------------------------------------------
+
+
+class FramePairer:
+    """Groups the cameras' frames into sets whose capture stamps agree within a tolerance.
+
+    The anchor of the next set is the oldest unconsumed frame. Each other camera contributes its
+    frame nearest the anchor if within ``tolerance_s``; a camera that cannot (its next frame is
+    already later than the anchor plus the tolerance, or nothing arrived within ``max_wait_s`` of
+    wall time) gets an empty slot. Pure bookkeeping with an explicit clock, so it is testable.
+    """
+
+    def __init__(self, camera_ids: Sequence[str], tolerance_s: float, max_wait_s: float) -> None:
+        self.camera_ids = list(camera_ids)
+        self.tolerance_s = tolerance_s
+        self.max_wait_s = max_wait_s
+        self._pending: dict[str, list[tuple[Frame, float]]] = {c: [] for c in self.camera_ids}
+
+    def add(self, frame: Frame, now: float) -> None:
+        """A frame arrived at wall time ``now`` (s)."""
+        if frame.camera_id not in self._pending:
+            raise KeyError(f"frame from unknown camera {frame.camera_id!r}")
+        self._pending[frame.camera_id].append((frame, now))
+        self._pending[frame.camera_id].sort(key=lambda item: item[0].stamp)
+
+    def pop(self, now: float) -> list[Frame] | None:
+        """The next complete (or given-up-on) set, in camera order; None when it must wait."""
+        heads = [(c, q[0]) for c, q in self._pending.items() if q]
+        if not heads:
+            return None
+        anchor_cam, (anchor, arrived) = min(heads, key=lambda h: h[1][0].stamp)
+        chosen: dict[str, Frame | None] = {}
+        waiting = False
+        for cam in self.camera_ids:
+            if cam == anchor_cam:
+                chosen[cam] = anchor
+                continue
+            match = self._partner(cam, anchor.stamp)
+            if match is not None:
+                chosen[cam] = match
+            elif any(f.stamp > anchor.stamp + self.tolerance_s for f, _ in self._pending[cam]):
+                chosen[cam] = None  # this camera skipped the instant: it will never match
+            else:
+                waiting = True
+                chosen[cam] = None
+        if waiting and now - arrived < self.max_wait_s:
+            return None
+        return self._consume(chosen, anchor.stamp)
+
+    def pop_latest(self, now: float) -> tuple[list[Frame] | None, int]:
+        """The newest set available now, and how many older sets were skipped to reach it."""
+        latest, skipped = None, -1
+        while (frames := self.pop(now)) is not None:
+            latest, skipped = frames, skipped + 1
+        return latest, max(skipped, 0)
+
+    def _partner(self, cam: str, stamp: float) -> Frame | None:
+        candidates = [f for f, _ in self._pending[cam] if abs(f.stamp - stamp) <= self.tolerance_s]
+        return min(candidates, key=lambda f: abs(f.stamp - stamp)) if candidates else None
+
+    def _consume(self, chosen: dict[str, Frame | None], stamp: float) -> list[Frame]:
+        out = []
+        for cam in self.camera_ids:
+            frame = chosen[cam]
+            if frame is not None:
+                self._pending[cam] = [
+                    (f, t) for f, t in self._pending[cam] if f.stamp > frame.stamp
+                ]
+                out.append(frame)
+            else:
+                # Older frames can no longer pair with anything: drop them with the anchor's time.
+                self._pending[cam] = [(f, t) for f, t in self._pending[cam] if f.stamp > stamp]
+                out.append(Frame(cam, stamp, None, error="no frame within the pairing tolerance"))
+        return out
+
+
+class FrameSetReader:
+    """Reads every source in its own thread and hands out frame sets paired by capture time.
+
+    ``next_set(timeout)`` returns the newest complete set (older ones are skipped and counted in
+    ``skipped``, so a slow consumer gets fresh frames rather than a growing lag), or None if no set
+    is ready in time. A source that ends or fails stops its thread; the other cameras go on.
+    """
+
+    def __init__(
+        self,
+        sources: Sequence[CameraSource],
+        tolerance_s: float,
+        max_wait_s: float = 0.1,
+        poll_s: float = 0.2,
+    ) -> None:
+        self.sources = list(sources)
+        self.pairer = FramePairer([s.camera_id for s in self.sources], tolerance_s, max_wait_s)
+        self.poll_s = poll_s
+        self.skipped = 0
+        self.errors: dict[str, str] = {}
+        self._inbox: queue.Queue[Frame] = queue.Queue()
+        self._stop = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._run, args=(s,), name=f"camera-{s.camera_id}", daemon=True)
+            for s in self.sources
+        ]
+
+    def start(self) -> FrameSetReader:
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def _run(self, source: CameraSource) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = source.read(timeout=self.poll_s)
+            except Exception as exc:  # a broken device must not take the other camera down
+                self.errors[source.camera_id] = f"{type(exc).__name__}: {exc}"
+                return
+            if frame is None:
+                if source.ended:
+                    return
+                self._stop.wait(0.002)  # nothing yet: do not spin
+                continue
+            self._inbox.put(frame)
+
+    @property
+    def alive(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
+
+    def next_set(self, timeout: float | None = None) -> list[Frame] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._drain()
+            frames, skipped = self.pairer.pop_latest(time.monotonic())
+            if frames is not None:
+                self.skipped += skipped
+                return frames
+            if not self.alive and self._inbox.empty():
+                frames = self.pairer.pop(float("inf"))  # flush what the ended streams left
+                return frames
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            wait = 0.005 if remaining is None else min(0.005, remaining)
+            try:
+                frame = self._inbox.get(timeout=wait)
+            except queue.Empty:
+                continue
+            self.pairer.add(frame, time.monotonic())
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                frame = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.pairer.add(frame, time.monotonic())
+
+    def stop(self) -> None:
+        self._stop.set()
+        for source in self.sources:
+            source.close()
+        for thread in self._threads:
+            thread.join(timeout=1.0)
+
+    def __enter__(self) -> FrameSetReader:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
