@@ -42,6 +42,7 @@ from enum import Enum
 import numpy as np
 
 from nsblab.config.schema import Lab
+from nsblab.controller.unicycle import control_points
 
 
 class MissionState(str, Enum):
@@ -55,13 +56,6 @@ class MissionState(str, Enum):
 #: Integer codes of the states, for traces (index into this tuple).
 STATE_NAMES: tuple[str, ...] = tuple(s.value for s in MissionState)
 _ACTIVE = (MissionState.ENTRAPPING, MissionState.ESCORTING, MissionState.DONE)
-
-
-def control_points(poses: np.ndarray, delta_p: np.ndarray) -> np.ndarray:
-    """P_i = C_i + Δ_P,i (cos θ_i, sin θ_i) for poses (l, 3) = (x, y, θ) of the axle centres (m)."""
-    poses = np.asarray(poses, dtype=float)
-    heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=1)
-    return poses[:, :2] + np.asarray(delta_p, dtype=float)[:, None] * heading
 
 
 def polar_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -228,7 +222,9 @@ class Mission:
                 self.started_at = t
         ids = self._ids if robot_ids is None else list(robot_ids)
         target = np.asarray(target_position, dtype=float)
-        points = control_points(poses, np.array([self._delta_p[i] for i in ids]))
+        points = control_points(
+            np.asarray(poses, dtype=float), np.array([self._delta_p[i] for i in ids])
+        )
         self.last = entrapment(
             points, target, self.lab.controller.radius_m, self.lab.mission.entrapment_tolerance_m
         )

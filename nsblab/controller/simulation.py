@@ -34,7 +34,8 @@ import numpy as np
 from nsblab.config.loader import validate_config
 from nsblab.config.schema import Lab, Projection, SaturationMethod, SaturationSpace
 from nsblab.controller.controller import Controller
-from nsblab.controller.mission import STATE_NAMES, Mission, MissionState, control_points
+from nsblab.controller.mission import STATE_NAMES, Mission, MissionState
+from nsblab.controller.unicycle import control_points, to_wheels
 from nsblab.errors import UserError
 from nsblab.sim_backend.world import World, overlapping_robots, random_start_poses, start_poses
 
@@ -200,20 +201,6 @@ def _check_no_overlap(lab: Lab, poses: np.ndarray) -> None:
 # --- the loop -------------------------------------------------------------------------------
 
 
-def wheel_demand(
-    poses: np.ndarray, p_velocity: np.ndarray, half_axle: np.ndarray, delta_p: np.ndarray
-) -> np.ndarray:
-    """Rim speeds (l, 2) that eq. (12) asks for v_P, before quantisation and clamping (m/s).
-
-    r (ω_l, ω_r) = [[1, −b/Δ_P], [1, b/Δ_P]] R(θ)^T v_P: the forward part u = c_θ v_x + s_θ v_y
-    drives both wheels, the lateral part w = −s_θ v_x + c_θ v_y turns the robot.
-    """
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    forward = c * p_velocity[:, 0] + s * p_velocity[:, 1]
-    turn = (half_axle / delta_p) * (-s * p_velocity[:, 0] + c * p_velocity[:, 1])
-    return np.stack([forward - turn, forward + turn], axis=1)
-
-
 def simulate(setup: SimSetup) -> SimResult:
     """Run one scenario for ``setup.duration_s`` simulated seconds; return trace and summary."""
     lab = setup.lab
@@ -261,8 +248,8 @@ class _Recorder:
         self.lab = lab
         self.rows: dict[str, list] = {}
         robots = lab.robots
-        self.half_axle = np.array([r.half_axle_m for r in robots])
         self.delta_p = np.array([r.delta_p_m for r in robots])
+        self.ratio = np.array([r.half_axle_m / r.delta_p_m for r in robots])  # b / Δ_P
 
     def add(
         self,
@@ -285,8 +272,13 @@ class _Recorder:
             "alpha": np.asarray(out.alpha, dtype=float),
             "beta": float(out.beta),
             "p_velocity": np.asarray(out.p_velocity, dtype=float),
-            "wheel_demand": wheel_demand(
-                poses, np.asarray(out.p_velocity, dtype=float), self.half_axle, self.delta_p
+            # Eq. (12) of the final v_P before quantisation and clamping: what an unmanaged
+            # command asks of the motors.
+            "wheel_demand": to_wheels(
+                np.asarray(out.p_velocity, dtype=float),
+                np.cos(poses[:, 2]),
+                np.sin(poses[:, 2]),
+                self.ratio,
             ),
             "wheel_cmd": np.asarray(command, dtype=float),
             "wheel_applied": world.wheel_speeds.copy(),
