@@ -301,7 +301,10 @@ def _reply_fields(expected: CommandSpec, line: bytes | str) -> list[bytes]:
         raise ReplyError(f"reply to {expected.letter!r} has non-ASCII or control bytes", line)
     parts = raw.split(b",")
     if parts[0] != expected.reply_letter.encode():
-        raise ReplyError(f"reply to {expected.letter!r} must start {expected.reply_letter!r}", line)
+        letter = expected.reply_letter
+        raise ReplyError(
+            f"reply to {expected.letter!r} must start {letter!r} then ',' or end", line
+        )
     return parts[1:]
 
 

@@ -235,8 +235,8 @@ class Firmware:
         gain = 1.0 if np.any(reference != move.target) else 0.5
         error = reference - position
         error[np.abs(move.target - position) <= ON_TARGET_PULSES / 2] = 0.0
-        pulses_per_10ms = gain * error  # over one 10 ms tick
-        units = pulses_per_10ms * self.robot.encoder_m_per_pulse / self.robot.speed_unit_m_s
+        rim_speed = gain * error * self.robot.encoder_m_per_pulse / TICK_S  # m/s
+        units = rim_speed / self.robot.speed_unit_m_s
         self.state.commanded = (float(units[0]), float(units[1]))
         self.world.set_wheel_rates(self.index, units[0], units[1])
 
