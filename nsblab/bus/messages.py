@@ -12,6 +12,7 @@ bytes. ``json_schema(kind)`` gives the JSON Schema of a kind (for MCAP recording
 
 from __future__ import annotations
 
+import base64
 import struct
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
@@ -22,6 +23,7 @@ from pydantic import (
     TypeAdapter,
     ValidationError,
     ValidationInfo,
+    field_serializer,
     model_validator,
 )
 
@@ -268,7 +270,6 @@ class CameraFrame(Message):
     camera-id length, pad, stamp, seq), the UTF-8 camera id, then the image bytes.
     """
 
-    model_config = ConfigDict(ser_json_bytes="base64", val_json_bytes="base64")
     KIND: ClassVar[str] = "camera_frame"
     kind: Literal["camera_frame"] = "camera_frame"
     camera: Name
@@ -282,6 +283,10 @@ class CameraFrame(Message):
         if not self.data.startswith(_SIGNATURES[self.encoding]):
             raise ValueError(f"data does not start with the {self.encoding} signature")
         return self
+
+    @field_serializer("data", when_used="json")
+    def _data_base64(self, data: bytes) -> str:
+        return base64.b64encode(data).decode()  # the JSON record form (standard alphabet)
 
     def encode(self) -> bytes:
         camera = self.camera.encode()

@@ -224,7 +224,7 @@ class DropStats:
             self._logged.add((kind, key))
         if first:
             log.warning(
-                "dropped invalid %s on %s: %s (further ones counted only)", kind, key, error
+                "dropped invalid %s on %s: %s (further ones only counted)", kind, key, str(error)
             )
 
     def count_handler_error(self, kind: str, key: str) -> None:
@@ -357,6 +357,52 @@ class Bus:
         subscriber = Subscriber(self.session, key, kind, handler, self.stats)
         self._closers.append(subscriber.close)
         return subscriber
+
+    def serve(self, key: str, kind: type[M], handler: Callable[[M], Message]) -> None:
+        """Answer queries on ``key``: the payload decoded as ``kind``, the reply ``handler``'s.
+
+        An invalid request is counted as dropped and answered with an error reply naming the
+        problem; a failing handler is counted and answered with an error reply.
+        """
+
+        def answer(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                request = decode(payload, kind)
+            except MessageError as exc:
+                self.stats.count_dropped(kind.KIND, key, exc)
+                query.reply_err(str(exc))
+                return
+            try:
+                reply = handler(request)
+            except Exception:  # a node's bug must not kill the Zenoh thread
+                self.stats.count_handler_error(kind.KIND, key)
+                query.reply_err(f"{kind.KIND}: the handler failed")
+                return
+            query.reply(key, reply.encode())
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                answer(query)
+            finally:
+                # Final reply now: a reference kept elsewhere (a traceback in a log record)
+                # would otherwise leave the asker waiting for its timeout.
+                query.drop()
+
+        queryable = self.session.declare_queryable(key, on_query)
+        self._closers.append(queryable.undeclare)
+
+    def request(self, key: str, message: Message, reply_kind: type[M], timeout_s: float = 2.0) -> M:
+        """Send ``message`` as a query on ``key`` and return the first reply, decoded.
+
+        BusError when the replier answers with an error or nobody answers within ``timeout_s``;
+        MessageError when the reply is not a valid ``reply_kind``.
+        """
+        for reply in self.session.get(key, payload=message.encode(), timeout=timeout_s):
+            if reply.ok is not None:
+                return decode(reply.ok.payload.to_bytes(), reply_kind)
+            raise BusError(f"{key}: {reply.err.payload.to_string()}")
+        raise BusError(f"{key}: no reply within {timeout_s} s (is its node running?)")
 
     def watch_alive(self, handler: Callable[[str, bool], None], history: bool = True) -> None:
         """``handler(node, alive)`` on every node's token appearing (True) or vanishing (False).
