@@ -260,8 +260,10 @@ class SimSource(CameraSource):
         camera_id: str,
         provider: Callable[[], Frame | None] | None = None,
         max_queue: int = 4,
+        name: str | None = None,
     ) -> None:
         super().__init__(camera_id)
+        self.name = name or camera_id  # the virtual camera whose frames these are (sim://NAME)
         self.provider = provider
         self._queue: deque[Frame] = deque(maxlen=max_queue)
         self._ready = threading.Condition()
@@ -295,37 +297,23 @@ class SimSource(CameraSource):
             self._ready.notify_all()
 
 
-def rig_sources(rig: object, world: object) -> list[SimSource]:
-    """Pull sources for a ``VirtualCameraRig``: every read renders that camera's current view.
+def deliver(sources: Sequence[SimSource], frames: Sequence[object]) -> int:
+    """Push each frame (e.g. ``VirtualCameraRig.frames(world)``) into its camera's source.
 
-    The rig renders all cameras at once (``rig.frames(world)``); each source renders the set when
-    it has consumed its previous frame, so both cameras see the same world instant.
+    Frames are matched by ``camera_id``; frames of other cameras are skipped. Returns how many
+    were delivered.
     """
-    lock = threading.Lock()
-    pending: dict[str, deque[Frame]] = {}
-
-    def provider_for(camera_id: str) -> Callable[[], Frame | None]:
-        def provide() -> Frame | None:
-            with lock:
-                if not pending.get(camera_id):
-                    for f in rig.frames(world):  # type: ignore[attr-defined]
-                        pending.setdefault(f.camera_id, deque()).append(_as_frame(f))
-                mine = pending.get(camera_id)
-                return mine.popleft() if mine else None
-
-        return provide
-
-    ids = [c.camera.id if hasattr(c, "camera") else c.id for c in rig.cameras]  # type: ignore[attr-defined]
-    return [SimSource(cid, provider=provider_for(cid)) for cid in ids]
-
-
-def _as_frame(frame: object) -> Frame:
-    """Any object with camera_id, stamp and image (e.g. the virtual rig's frames) as a Frame."""
-    if isinstance(frame, Frame):
-        return frame
-    image = getattr(frame, "image", None)
-    error = getattr(frame, "error", None) or (None if image is not None else "frame dropped")
-    return Frame(str(frame.camera_id), float(frame.stamp), image, error=error)  # type: ignore[attr-defined]
+    by_id = {s.camera_id: s for s in sources}
+    delivered = 0
+    for frame in frames:
+        source = by_id.get(str(frame.camera_id))  # type: ignore[attr-defined]
+        if source is None:
+            continue
+        image = getattr(frame, "image", None)
+        error = getattr(frame, "error", None) or (None if image is not None else "frame dropped")
+        source.push(float(frame.stamp), image, error=error)  # type: ignore[attr-defined]
+        delivered += 1
+    return delivered
 
 
 # --- choosing a source by its string --------------------------------------------------------
@@ -346,11 +334,12 @@ def open_source(camera: Camera, base_dir: str | Path | None = None) -> CameraSou
     if spec.startswith("file://"):
         return _file_source(camera, spec[len("file://") :], base_dir)
     if spec.startswith("sim://"):
-        if not spec[len("sim://") :]:
+        name = spec[len("sim://") :]
+        if not name:
             raise UserError(
                 f"camera {camera.id}: sim:// needs a camera name, e.g. sim://{camera.id}"
             )
-        return SimSource(camera.id)
+        return SimSource(camera.id, name=name)
     raise UserError(
         f"camera {camera.id}: unknown source {spec!r} (expected a device index, /dev/videoN, "
         "rtsp:// or http:// URL, file://DIR_OR_GLOB or sim://NAME)"

@@ -1,0 +1,268 @@
+"""Camera sources: config strings, file replay, virtual-camera push, pairing by capture time."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from nsblab.config.schema import Camera
+from nsblab.errors import UserError
+from nsblab.vision.sources import (
+    CaptureSource,
+    FileSource,
+    Frame,
+    FramePairer,
+    FrameSetReader,
+    SimSource,
+    deliver,
+    open_source,
+    read_image,
+)
+
+
+def _image(value: int, shape: tuple[int, int] = (24, 32)) -> np.ndarray:
+    img = np.zeros((*shape, 3), dtype=np.uint8)
+    img[:, :, 1] = value  # the value makes each frame recognisable
+    return img
+
+
+def _write_frames(folder, count: int, prefix: str = "frame-") -> list[str]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(count):
+        path = folder / f"{prefix}{k}.png"
+        assert cv2.imwrite(str(path), _image(10 * k))
+        paths.append(str(path))
+    return paths
+
+
+def _camera(source: str, **kw) -> Camera:
+    return Camera(id=kw.pop("id", "left"), source=source, **kw)
+
+
+# --- config strings -------------------------------------------------------------------------
+
+
+def test_file_source_replays_a_folder_in_natural_order_with_period_stamps(tmp_path):
+    _write_frames(tmp_path / "left", 12)
+    source = open_source(_camera("file://left?period=0.1"), base_dir=tmp_path)
+    assert isinstance(source, FileSource)
+    frames = []
+    while (frame := source.read()) is not None:
+        frames.append(frame)
+    assert [f.origin.rsplit("/", 1)[-1] for f in frames][:3] == [
+        "frame-0.png",
+        "frame-1.png",
+        "frame-2.png",
+    ]
+    assert [round(f.stamp, 6) for f in frames] == [round(0.1 * k, 6) for k in range(12)]
+    assert [int(f.image[0, 0, 1]) for f in frames] == [10 * k for k in range(12)]
+    assert source.ended
+
+
+def test_file_source_glob_mtime_stamps_and_loop(tmp_path):
+    paths = _write_frames(tmp_path, 3)
+    for k, path in enumerate(paths):
+        os.utime(path, (1000.0 + k, 1000.0 + k))
+    (tmp_path / "notes.txt").write_text("not an image")
+    source = open_source(_camera(f"file://{tmp_path}/frame-*.png?stamp=mtime&loop=1&period=0.5"))
+    stamps = [source.read().stamp for _ in range(5)]
+    # mtimes, then the second lap continues after the first (3 frames × 0.5 s later)
+    assert stamps == [1000.0, 1001.0, 1002.0, 1001.5, 1002.5]
+    assert not source.ended
+
+
+def test_file_source_corrupt_image_is_a_frame_with_an_error(tmp_path):
+    _write_frames(tmp_path, 2)
+    (tmp_path / "frame-1.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    source = FileSource("left", str(tmp_path))
+    first, second = source.read(), source.read()
+    assert first.image is not None
+    assert second.image is None
+    assert "frame-1.png" in second.error and "not a readable image" in second.error
+    assert source.read() is None
+
+
+def test_file_source_errors_name_the_problem(tmp_path):
+    with pytest.raises(UserError, match="no images"):
+        open_source(_camera(f"file://{tmp_path}/nothing-*.png"))
+    _write_frames(tmp_path, 1)
+    with pytest.raises(UserError, match=r"unknown file:// option\(s\) \['speed'\]"):
+        open_source(_camera(f"file://{tmp_path}?speed=2"))
+    with pytest.raises(UserError, match="stamp must be order or mtime"):
+        open_source(_camera(f"file://{tmp_path}?stamp=exif"))
+
+
+def test_unknown_source_string_is_refused():
+    with pytest.raises(UserError, match=r"camera left: unknown source 'ftp://cam'"):
+        open_source(_camera("ftp://cam"))
+    with pytest.raises(UserError, match="sim:// needs a camera name"):
+        open_source(_camera("sim://"))
+
+
+def test_a_device_that_does_not_exist_is_a_user_error():
+    with pytest.raises(UserError, match="cannot open source '/dev/video-nsblab-none'"):
+        open_source(_camera("/dev/video-nsblab-none"))
+
+
+def test_capture_source_reads_a_video_stream(tmp_path):
+    """cv2.VideoCapture is the backend of devices and URLs; a video file exercises it here."""
+    path = str(tmp_path / "clip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG")
+    for k in range(5):
+        writer.write(_image(40 * k))
+    writer.release()
+    source = CaptureSource("left", path)
+    frames = []
+    while (frame := source.read()) is not None:
+        frames.append(frame)
+        if len(frames) > 10:
+            break
+    source.close()
+    assert len(frames) == 5
+    assert all(f.image.shape == (24, 32, 3) for f in frames)
+    assert [f.stamp for f in frames] == sorted(f.stamp for f in frames)
+    assert source.read() is None and source.ended
+
+
+def test_read_image_handles_grey_16_bit_and_garbage(tmp_path):
+    grey = tmp_path / "grey.png"
+    cv2.imwrite(str(grey), np.full((4, 5), 77, np.uint8))
+    deep = tmp_path / "deep.png"
+    cv2.imwrite(str(deep), np.full((4, 5), 4000, np.uint16))
+    (tmp_path / "bad.png").write_bytes(b"nope")
+    assert read_image(grey).shape == (4, 5, 3)
+    assert read_image(deep).dtype == np.uint8
+    assert read_image(tmp_path / "bad.png") is None
+    assert read_image(tmp_path / "missing.png") is None
+
+
+# --- virtual cameras ------------------------------------------------------------------------
+
+
+def test_sim_source_push_read_and_bounded_queue():
+    source = open_source(_camera("sim://cam-a"))
+    assert isinstance(source, SimSource) and source.name == "cam-a"
+    assert source.read(timeout=0.01) is None
+    for k in range(6):
+        source.push(0.07 * k, _image(k))
+    # the queue keeps the newest 4; the 2 oldest were dropped and counted
+    assert source.dropped == 2
+    assert [round(source.read(timeout=0).stamp, 2) for _ in range(4)] == [0.14, 0.21, 0.28, 0.35]
+    source.push(1.0, None, error="frame dropped")
+    assert source.read(timeout=0).error == "frame dropped"
+    source.close()
+    assert source.read(timeout=1.0) is None and source.ended
+
+
+def test_sim_source_wakes_a_waiting_reader():
+    source = SimSource("left")
+    threading.Timer(0.05, source.push, args=(3.5, _image(1))).start()
+    frame = source.read(timeout=2.0)
+    assert frame is not None and frame.stamp == 3.5
+
+
+def test_deliver_routes_rig_frames_by_camera():
+    left, right = SimSource("left"), SimSource("right")
+    frames = [Frame("right", 0.0, _image(2)), Frame("left", 0.0, _image(1)), Frame("top", 0, None)]
+    assert deliver([left, right], frames) == 2
+    assert int(left.read(0).image[0, 0, 1]) == 1
+    assert int(right.read(0).image[0, 0, 1]) == 2
+
+
+# --- pairing --------------------------------------------------------------------------------
+
+
+def test_pairer_pairs_frames_within_tolerance():
+    pairer = FramePairer(["left", "right"], tolerance_s=0.035, max_wait_s=0.1)
+    pairer.add(Frame("left", 0.00, _image(1)), now=0.0)
+    assert pairer.pop(now=0.0) is None  # waits for the right camera
+    pairer.add(Frame("right", 0.02, _image(2)), now=0.01)
+    pair = pairer.pop(now=0.01)
+    assert [f.camera_id for f in pair] == ["left", "right"]
+    assert [f.stamp for f in pair] == [0.00, 0.02]
+    assert pairer.pop(now=0.01) is None
+
+
+def test_pairer_leaves_a_slot_empty_for_a_skipped_or_silent_camera():
+    pairer = FramePairer(["left", "right"], tolerance_s=0.035, max_wait_s=0.1)
+    # right skipped the instant 0.07: its next frame is already too late to pair with it
+    pairer.add(Frame("left", 0.07, _image(1)), now=0.0)
+    pairer.add(Frame("right", 0.15, _image(2)), now=0.0)
+    pair = pairer.pop(now=0.0)
+    assert pair[0].stamp == 0.07 and pair[1].image is None
+    assert "tolerance" in pair[1].error
+    # a silent camera: the set goes out once max_wait has passed
+    pairer = FramePairer(["left", "right"], tolerance_s=0.035, max_wait_s=0.1)
+    pairer.add(Frame("left", 1.0, _image(1)), now=5.0)
+    assert pairer.pop(now=5.05) is None
+    alone = pairer.pop(now=5.2)
+    assert alone[0].image is not None and alone[1].image is None
+
+
+def test_pairer_pop_latest_skips_stale_sets():
+    pairer = FramePairer(["left", "right"], tolerance_s=0.035, max_wait_s=0.1)
+    for k in range(4):
+        pairer.add(Frame("left", 0.07 * k, _image(k)), now=0.0)
+        pairer.add(Frame("right", 0.07 * k + 0.01, _image(k)), now=0.0)
+    latest, skipped = pairer.pop_latest(now=0.0)
+    assert skipped == 3
+    assert latest[0].stamp == pytest.approx(0.21)
+    assert latest[1].stamp == pytest.approx(0.22)
+
+
+def test_reader_pairs_two_file_replays_concurrently(tmp_path):
+    _write_frames(tmp_path / "left", 6)
+    _write_frames(tmp_path / "right", 6)
+    sources = [
+        FileSource("left", str(tmp_path / "left"), period_s=0.07),
+        FileSource("right", str(tmp_path / "right"), period_s=0.07, start=0.01),
+    ]
+    pairs = []
+    with FrameSetReader(sources, tolerance_s=0.035) as reader:
+        while (frames := reader.next_set(timeout=2.0)) is not None:
+            pairs.append(frames)
+    # the reader hands the newest set, so a slow consumer may skip some; every set is paired
+    assert pairs and pairs[-1][0].stamp == pytest.approx(0.35)
+    assert len(pairs) + reader.skipped == 6
+    for left, right in pairs:
+        assert left.image is not None and right.image is not None
+        assert right.stamp - left.stamp == pytest.approx(0.01)
+        assert int(left.image[0, 0, 1]) == int(right.image[0, 0, 1])
+
+
+def test_reader_goes_on_when_one_camera_is_silent():
+    left, right = SimSource("left"), SimSource("right")
+    reader = FrameSetReader([left, right], tolerance_s=0.035, max_wait_s=0.05).start()
+    try:
+        t0 = time.monotonic()
+        left.push(0.0, _image(1))
+        frames = reader.next_set(timeout=2.0)
+        assert frames is not None and time.monotonic() - t0 < 1.5
+        assert frames[0].image is not None and frames[1].image is None
+
+        # both cameras push from their own threads: pairs come out matched by stamp
+        def produce(source: SimSource, offset: float) -> None:
+            for k in range(1, 4):
+                source.push(0.07 * k + offset, _image(k))
+                time.sleep(0.02)
+
+        pushers = ((left, 0.0), (right, 0.005))
+        threads = [threading.Thread(target=produce, args=pusher) for pusher in pushers]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        frames = reader.next_set(timeout=2.0)
+        assert frames is not None and all(f.image is not None for f in frames)
+        assert abs(frames[0].stamp - frames[1].stamp) <= 0.035
+    finally:
+        reader.stop()
+    assert not reader.alive
