@@ -114,13 +114,20 @@ def fig_snapshots(trace: Trace, indices: Sequence[int] | None = None) -> Figure:
     shades = np.linspace(0.35, 1.0, len(indices))
     for shade, k in zip(shades, indices, strict=True):
         _draw_team(ax, trace, k, colours, float(shade))
+    for where, times in _times_by_place(trace, indices):
         ax.annotate(
-            f"t = {trace['t'][k]:.1f} s",
-            target[k],
+            f"t = {times} s", where, textcoords="offset points", xytext=(8, -14), fontsize=7
+        )
+    last = trace["poses"][indices[-1]]
+    for i, rid in enumerate(ids):  # robot numbers at the last snapshot, as in the paper
+        ax.annotate(
+            str(rid),
+            last[i, :2],
             textcoords="offset points",
-            xytext=(6, -12),
-            fontsize=7,
-            alpha=float(shade),
+            xytext=(7, 7),
+            fontsize=8,
+            color=colours[i],
+            weight="bold",
         )
     ax.set_aspect("equal")
     ax.autoscale_view()
@@ -130,6 +137,20 @@ def fig_snapshots(trace: Trace, indices: Sequence[int] | None = None) -> Figure:
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     return fig
+
+
+def _times_by_place(trace: Trace, indices: Sequence[int]) -> list[tuple[np.ndarray, str]]:
+    """The snapshot times grouped by target position (a target at rest has one label)."""
+    groups: list[tuple[np.ndarray, list[str]]] = []
+    for k in indices:
+        where = trace["target"][k]
+        for place, times in groups:
+            if np.hypot(*(place - where)) < 0.01:
+                times.append(f"{trace['t'][k]:.1f}")
+                break
+        else:
+            groups.append((where, [f"{trace['t'][k]:.1f}"]))
+    return [(place, ", ".join(times)) for place, times in groups]
 
 
 def _draw_team(ax: Axes, trace: Trace, k: int, colours: list[str], shade: float) -> None:
