@@ -107,6 +107,10 @@ def _seconds(value: float | None) -> str:
     return "never" if value is None else f"{value:.2f} s"
 
 
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} m"
+
+
 def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     """A few lines for the terminal: what ran, the mission times, speeds, distances, errors."""
     c = summary["config"]
@@ -124,11 +128,12 @@ def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
         f"  max speed         P {summary['max_robot_speed_m_s']:.3f} m/s (v_max "
         f"{c['v_max_m_s']:.3f}), wheel rim {summary['max_wheel_speed_m_s']:.3f} m/s, "
         f"commanded {summary['max_command_speed_m_s']:.3f} m/s",
-        f"  min distance      robots {summary['min_robot_distance_m']:.3f} m, "
+        f"  min distance      robots {_metres(summary['min_robot_distance_m'])}, "
         f"robot to target {summary['min_target_distance_m']:.3f} m",
         f"  final errors      {errors}",
         f"  controller step   median {summary['controller_step_us']['median']:.0f} us, "
         f"p99 {summary['controller_step_us']['p99']:.0f} us",
         f"  wrote {files} files to {out}",
     ]
+    lines += [f"  note: {note}" for note in summary.get("notes", [])]
     return "\n".join(lines)

@@ -362,6 +362,17 @@ def fig_compare(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Figure:
     vmax = summaries[0]["config"].get("v_max_m_s") if summaries else None
     if vmax:
         b.axhline(vmax, color="tab:red", ls="--", lw=0.8, label="v_max")
+        top = 2.0 * vmax  # an unmanaged command can ask ten times v_max: cut it, print it
+        b.set_ylim(0, top)
+        for bar in b.patches:
+            if bar.get_height() > top:
+                b.annotate(
+                    f"{bar.get_height():.2f}",
+                    (bar.get_x() + bar.get_width() / 2, top),
+                    ha="center",
+                    va="top",
+                    fontsize=7,
+                )
     b.set_ylabel("m/s")
     b.set_title("max speed")
     b.legend(fontsize=7)

@@ -128,7 +128,7 @@ class Mission:
     entrapped: bool = False  # the criterion at the last update
     last: Entrapment | None = None
     t: float | None = None  # mission clock at the last update (s)
-    events: list[tuple[float, str]] = field(default_factory=list)
+    events: list[tuple[float | None, str]] = field(default_factory=list)  # (t or None, what)
     _leg_t: float | None = None  # start of the current leg (start() or a move request)
     _leg_pending: bool = False
     _next_waypoint: int = 0
@@ -270,4 +270,4 @@ class Mission:
         self.entrapped, self.last, self._next_waypoint = False, None, 0
 
     def _log(self, what: str) -> None:
-        self.events.append((math.nan if self.t is None else self.t, what))
+        self.events.append((self.t, what))

@@ -102,7 +102,7 @@ class SimResult:
     setup: SimSetup
     trace: dict[str, np.ndarray]
     summary: dict[str, Any]
-    mission_events: list[tuple[float, str]] = dataclasses.field(default_factory=list)
+    mission_events: list[tuple[float | None, str]] = dataclasses.field(default_factory=list)
 
 
 # --- set-up and validation ------------------------------------------------------------------
@@ -198,6 +198,18 @@ def _check_no_overlap(lab: Lab, poses: np.ndarray) -> None:
     )
 
 
+def formation_notes(lab: Lab) -> list[str]:
+    """Warnings about a mission that cannot succeed as configured (printed, not fatal)."""
+    n = len(lab.robots)
+    widest = 2 * max(r.body_radius_m for r in lab.robots)
+    if n > 1 and lab.polygon_edge_m < widest:
+        return [
+            f"{n} robots cannot stand on a {lab.controller.radius_m:.2f} m circle without touching:"
+            f" its polygon edge {lab.polygon_edge_m:.3f} m is shorter than a body ({widest:.3f} m)"
+        ]
+    return []
+
+
 # --- the loop -------------------------------------------------------------------------------
 
 
@@ -236,6 +248,7 @@ def simulate(setup: SimSetup) -> SimResult:
     wall = time.perf_counter() - wall
     trace = recorder.arrays(out.task_names)
     summary = summarize(trace, setup.describe())
+    summary["notes"] = formation_notes(lab)
     summary["wall_time_s"] = wall
     summary["real_time_factor"] = steps * period / wall if wall > 0 else math.inf
     return SimResult(setup, trace, summary, list(mission.events))
@@ -322,6 +335,11 @@ def _first_time(t: np.ndarray, flags: np.ndarray) -> float | None:
     return float(t[hits[0]]) if hits.size else None
 
 
+def _finite(value: float) -> float | None:
+    """JSON has no infinity: a distance that does not exist (one robot) is null."""
+    return value if math.isfinite(value) else None
+
+
 def pair_distances_min(points: np.ndarray) -> np.ndarray:
     """Smallest distance between two of the l points, for each step: (T, l, 2) → (T,)."""
     if points.shape[1] < 2:
@@ -356,7 +374,7 @@ def summarize(trace: dict[str, np.ndarray], config: dict[str, Any]) -> dict[str,
         "max_command_speed_m_s": float(np.linalg.norm(trace["p_velocity"], axis=-1).max()),
         "max_wheel_demand_m_s": float(np.abs(demand).max()),
         "saturated_fraction": float(beyond.any(axis=(1, 2)).mean()),
-        "min_robot_distance_m": float(pair_distances_min(centres).min()),
+        "min_robot_distance_m": _finite(float(pair_distances_min(centres).min())),
         "min_target_distance_m": float(to_target.min()),
         "final_errors": {n: float(errors[-1, k]) for k, n in enumerate(names)},
         "rms_errors": {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
@@ -393,7 +411,7 @@ def write_run(result: SimResult, out_dir: Path) -> list[Path]:
         **result.summary,
         "mission_events": [{"t": t, "event": what} for t, what in result.mission_events],
     }
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", "utf-8")
     save_trace(result.trace, trace_path)
     return [summary_path, trace_path]
 
@@ -418,8 +436,8 @@ def compare(setup: SimSetup, out_dir: Path) -> list[tuple[str, dict[str, Any]]]:
     return runs
 
 
-def _cell(value: float | None, digits: int = 3) -> str:
-    return "never" if value is None else f"{value:.{digits}f}"
+def _cell(value: float | None, digits: int = 3, missing: str = "never") -> str:
+    return missing if value is None else f"{value:.{digits}f}"
 
 
 def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
@@ -448,7 +466,7 @@ def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
             _cell(s["max_robot_speed_m_s"]),
             _cell(s["max_wheel_speed_m_s"]),
             f"{s['saturated_fraction']:.0%}",
-            _cell(s["min_robot_distance_m"]),
+            _cell(s["min_robot_distance_m"], missing="-"),
         ]
         cells += [f"{s['rms_errors'][k]:.4f}" for k in tasks]
         cells += [f"{s['scaled_fraction'][k]:.0%}" for k in tasks]
