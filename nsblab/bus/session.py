@@ -98,7 +98,7 @@ def zenoh_config(
     }
     if node is not None:
         config["metadata"] = {"name": check_chunk("node name", node)}
-    transport = _transport(zc, mode, user, password, env)
+    transport = _transport(zc, mode, listen, user, password, env)
     if transport:
         config["transport"] = transport
     if zc.acl is not None and mode != "client":
@@ -128,19 +128,37 @@ def open_session(zc: Zenoh, **kwargs: Any) -> zenoh.Session:
 
 
 def _transport(
-    zc: Zenoh, mode: Mode, user: str | None, password: str | None, env: Mapping[str, str]
+    zc: Zenoh,
+    mode: Mode,
+    listen: list[str],
+    user: str | None,
+    password: str | None,
+    env: Mapping[str, str],
 ) -> dict[str, Any]:
     transport: dict[str, Any] = {}
     usrpwd = _usrpwd(zc, mode, user, password, env)
     if usrpwd:
         transport["auth"] = {"usrpwd": usrpwd}
     if zc.tls is not None:
-        tls = zc.tls.model_dump(exclude_none=True)
-        for name, value in tls.items():
-            if name != "enable_mtls" and not Path(value).is_file():
-                raise BusError(f"zenoh.tls.{name}: no such file: {value}")
-        transport["link"] = {"tls": tls}
+        transport["link"] = {"tls": _tls(zc, listen)}
     return transport
+
+
+def _tls(zc: Zenoh, listen: list[str]) -> dict[str, Any]:
+    """The TLS files this process uses; the server pair only where it listens on TLS.
+
+    One lab file serves the router and every client, and a client machine need not hold the
+    router's private key.
+    """
+    assert zc.tls is not None
+    tls = zc.tls.model_dump(exclude_none=True)
+    if not any(e.startswith(("tls/", "quic/")) for e in listen):
+        tls.pop("listen_certificate", None)
+        tls.pop("listen_private_key", None)
+    for name, value in tls.items():
+        if name != "enable_mtls" and not Path(value).is_file():
+            raise BusError(f"zenoh.tls.{name}: no such file: {value}")
+    return tls
 
 
 def _usrpwd(

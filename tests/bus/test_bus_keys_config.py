@@ -134,10 +134,14 @@ def test_tls_files_must_exist(tmp_path: Path) -> None:
     assert tls == {"root_ca_certificate": str(ca), "enable_mtls": False}
     zc = Zenoh(
         mode="router",
+        listen=["tls/127.0.0.1:7447"],
         tls={"root_ca_certificate": str(ca), "listen_certificate": str(tmp_path / "gone.pem")},
     )
     with pytest.raises(BusError, match=r"zenoh\.tls\.listen_certificate: no such file"):
         zenoh_config(zc, env={})
+    # Without a TLS listener the server pair is not needed (a client machine lacks the key).
+    client = zenoh_config(zc, mode="client", connect=["tls/h:1"], replace_endpoints=True, env={})
+    assert client["transport"]["link"]["tls"] == tls
 
 
 ACL = {
