@@ -19,6 +19,10 @@ may be asymmetric); the units are those of q (m/s).
   ‖r_i + α q*_{k,i}‖ ≤ v_i,max (r_i the command already granted to robot i): a quadratic in α
   per robot, solved in closed form; optionally intersected with a box (actuator space).
 
+Float rounding: a residual bound within ``RESIDUAL_TOL`` (relative to the largest bound) of zero
+is snapped to zero, so an exhausted component stays exhausted (ᾱ = 0 for a task that needs it,
+not 1e-9) and rounding never pushes 0 outside the residual box.
+
 ``operational_beta`` is eq. (11)'s β = min(1, min_i v_i,max/‖v_i‖), which turns the per-component
 box of operational space into the Euclidean bound of every robot.
 """
@@ -30,6 +34,8 @@ from collections.abc import Callable
 import numpy as np
 
 from nsblab.errors import UserError
+
+RESIDUAL_TOL = 1e-12
 
 METHODS = ("none", "uniform", "worst_case", "sequential", "sequential_norm")
 SPACES = ("operational", "actuator")
@@ -71,8 +77,9 @@ def box_interval(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[f
     if np.any(zero & ((lower > 0) | (upper < 0))):
         return 1.0, 0.0  # a component that cannot move is outside its bounds
     safe = np.where(zero, 1.0, q)
-    lo_ratio = lower / safe
-    hi_ratio = upper / safe
+    with np.errstate(over="ignore"):  # a tiny command gives an infinite, correct, ratio
+        lo_ratio = lower / safe
+        hi_ratio = upper / safe
     start = np.where(positive, lo_ratio, np.where(negative, hi_ratio, -np.inf))
     stop = np.where(positive, hi_ratio, np.where(negative, lo_ratio, np.inf))
     return max(0.0, float(start.max(initial=-np.inf))), float(stop.min(initial=np.inf))
@@ -105,6 +112,7 @@ def worst_case_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
     """The infinity-norm rule of [12]/[8] with one symmetric capacity (see the module doc)."""
     q, lower, upper = _commands(q, lower, upper)
     capacity = max(0.0, float(min(np.min(-lower, initial=np.inf), np.min(upper, initial=np.inf))))
+    tol = RESIDUAL_TOL * _scale(lower, upper)
     alpha = np.zeros(q.shape[0])
     for k, row in enumerate(q):
         peak = float(np.max(np.abs(row), initial=0.0))
@@ -112,7 +120,8 @@ def worst_case_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
             alpha[k] = 1.0
         elif capacity > 0.0:
             alpha[k] = min(1.0, capacity / peak)
-            capacity = max(0.0, capacity - alpha[k] * peak)
+            capacity -= alpha[k] * peak
+            capacity = 0.0 if capacity <= tol else capacity
     return alpha
 
 
@@ -126,14 +135,26 @@ def sequential_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
     """
     q, lower, upper = _commands(q, lower, upper)
     lo, hi = lower.copy(), upper.copy()
+    tol = RESIDUAL_TOL * _scale(lower, upper)
     alpha = np.zeros(q.shape[0])
     for k, row in enumerate(q):
         a = largest_scale(row, lo, hi)
         if a > 0.0:
             alpha[k] = a
-            lo -= a * row
-            hi -= a * row
+            _shrink(lo, hi, a * row, tol)
     return alpha
+
+
+def _scale(lower: np.ndarray, upper: np.ndarray) -> float:
+    return float(max(np.max(np.abs(lower), initial=0.0), np.max(np.abs(upper), initial=0.0)))
+
+
+def _shrink(lo: np.ndarray, hi: np.ndarray, used: np.ndarray, tol: float) -> None:
+    """c_{k+1} = c_k − ᾱ_k q*_k in place, residuals within tol of zero snapped to zero."""
+    lo -= used
+    hi -= used
+    lo[np.abs(lo) <= tol] = 0.0
+    hi[np.abs(hi) <= tol] = 0.0
 
 
 def disc_interval(r: np.ndarray, q: np.ndarray, radius: np.ndarray) -> tuple[float, float]:
@@ -145,12 +166,13 @@ def disc_interval(r: np.ndarray, q: np.ndarray, radius: np.ndarray) -> tuple[flo
     a = np.sum(q * q, axis=1)
     b = np.sum(r * q, axis=1)
     c = np.sum(r * r, axis=1) - radius * radius
+    c[np.abs(c) <= RESIDUAL_TOL * radius * radius] = 0.0  # on the rim, not outside by rounding
     still = a == 0.0
     if np.any(still & (c > 0.0)):
         return 1.0, 0.0  # a robot outside its disc that this task does not move
     moving = ~still
     a, b, c = a[moving], b[moving], c[moving]
-    disc = b * b - a * c
+    disc = np.maximum(b * b - a * c, 0.0) if np.all(c <= 0.0) else b * b - a * c
     if np.any(disc < 0.0):
         return 1.0, 0.0
     t = -(b + np.copysign(np.sqrt(disc), b))
@@ -185,6 +207,7 @@ def sequential_norm_scaling(
     boxed = q is not None
     if boxed:
         q, lo, hi = _commands(q, lower, upper)
+        tol = RESIDUAL_TOL * _scale(lo, hi)
         lo, hi = lo.copy(), hi.copy()
     granted = np.zeros(v.shape[1:])
     alpha = np.zeros(v.shape[0])
@@ -198,8 +221,7 @@ def sequential_norm_scaling(
             alpha[k] = a
             granted += a * v[k]
             if boxed:
-                lo -= a * q[k]
-                hi -= a * q[k]
+                _shrink(lo, hi, a * q[k], tol)
     return alpha
 
 
