@@ -227,8 +227,8 @@ def simulate(setup: SimSetup) -> SimResult:
     pending = np.zeros((len(lab.robots), 2))
     mission.start()
     wall = time.perf_counter()
-    for _ in range(steps):
-        t = world.t
+    for k in range(steps):
+        t = k * period  # not the world's running sum, so times print as 8.26, not 8.2600…014
         measured = world.poses.copy()
         target = world.target.position.copy()
         mission.update(t, measured, target)
@@ -244,13 +244,13 @@ def simulate(setup: SimSetup) -> SimResult:
         for i, (left, right) in enumerate(applied):
             world.set_wheel_speeds(i, float(left), float(right))
         recorder.add(t, measured, target, world, out, command, mission, step_us)
-        world.step(period)
+        world.advance_to((k + 1) * period)
     wall = time.perf_counter() - wall
     trace = recorder.arrays(out.task_names)
     summary = summarize(trace, setup.describe())
     summary["notes"] = formation_notes(lab)
     summary["wall_time_s"] = wall
-    summary["real_time_factor"] = steps * period / wall if wall > 0 else math.inf
+    summary["real_time_factor"] = steps * period / max(wall, 1e-9)
     return SimResult(setup, trace, summary, list(mission.events))
 
 
@@ -308,23 +308,31 @@ class _Recorder:
 
     def arrays(self, task_names: list[str]) -> dict[str, np.ndarray]:
         trace = {key: np.asarray(values) for key, values in self.rows.items()}
-        robots = self.lab.robots
-        tasks = {t.type: t for t in self.lab.controller.tasks}
-        avoidance = tasks.get("obstacle_avoidance")
-        trace.update(
-            task_names=np.array(task_names),
-            state_names=np.array(STATE_NAMES),
-            robot_ids=np.array([r.id for r in robots]),
-            v_max=np.array([r.v_max_m_s for r in robots]),
-            wheel_limits=np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
-            wheel_radius=np.array([r.wheel_radius_m for r in robots]),
-            body_radius=np.array([r.body_radius_m for r in robots]),
-            radius=np.array(self.lab.controller.radius_m),
-            safety_distance=np.array(avoidance.safety_distance_m if avoidance else math.nan),
-            target_radius=np.array(self.lab.target.radius_m),
-            period=np.array(self.lab.period_s),
-        )
+        trace.update(trace_constants(self.lab, task_names))
         return trace
+
+
+def trace_constants(lab: Lab, task_names: list[str]) -> dict[str, np.ndarray]:
+    """The per-run entries of a trace (names, robots' limits, mission geometry), from the lab.
+
+    Shared with the live recorder, so a live run's trace has the offline one's format.
+    """
+    robots = lab.robots
+    tasks = {t.type: t for t in lab.controller.tasks}
+    avoidance = tasks.get("obstacle_avoidance")
+    return {
+        "task_names": np.array(task_names),
+        "state_names": np.array(STATE_NAMES),
+        "robot_ids": np.array([r.id for r in robots]),
+        "v_max": np.array([r.v_max_m_s for r in robots]),
+        "wheel_limits": np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
+        "wheel_radius": np.array([r.wheel_radius_m for r in robots]),
+        "body_radius": np.array([r.body_radius_m for r in robots]),
+        "radius": np.array(lab.controller.radius_m),
+        "safety_distance": np.array(avoidance.safety_distance_m if avoidance else math.nan),
+        "target_radius": np.array(lab.target.radius_m),
+        "period": np.array(lab.period_s),
+    }
 
 
 # --- metrics --------------------------------------------------------------------------------

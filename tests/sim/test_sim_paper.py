@@ -81,15 +81,16 @@ def test_summary_fields_are_present_and_agree_with_the_trace(paper_run):
     distance = np.linalg.norm(trace["poses"][:, :, :2] - trace["target"][:, None], axis=-1)
     assert summary["min_target_distance_m"] == pytest.approx(distance.min())
     assert 0 < summary["controller_step_us"]["median"] <= summary["controller_step_us"]["p99"]
-    assert summary["config"] | {"start_poses": None} == summary["config"] | {
+    expected = {
         "scenario": "paper-escort",
         "method": "sequential",
         "space": "operational",
         "projection": "nested",
         "robots": 6,
         "seed": None,
-        "start_poses": None,
+        "delay_periods": 0,
     }
+    assert {key: summary["config"][key] for key in expected} == expected
     # Operational space: the commanded ‖v_d‖ of every robot respects v_max.
     assert summary["max_command_speed_m_s"] <= 0.15 + 1e-9
 
