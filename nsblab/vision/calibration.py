@@ -205,7 +205,8 @@ class CameraCalibration:
         w, h = self.image_size
         centre = np.array([[w / 2, h / 2], [w / 2 + 1, h / 2], [w / 2, h / 2 + 1]])
         xy = self.to_plane(centre, z)
-        return float(np.sqrt(abs(np.cross(xy[1] - xy[0], xy[2] - xy[0]))))
+        (ax, ay), (bx, by) = xy[1] - xy[0], xy[2] - xy[0]
+        return float(np.sqrt(abs(ax * by - ay * bx)))
 
     # --- file ------------------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 
 from nsblab.config.schema import Lab, Robot
@@ -105,7 +106,7 @@ class _CameraResult:
     markers: list[MarkerDetection] = field(default_factory=list)
     blob: Blob | None = None
     warnings: list[str] = field(default_factory=list)
-    usable: bool = False
+    image: np.ndarray | None = None  # set when the frame is usable
 
 
 class Localizer:
@@ -182,14 +183,13 @@ class Localizer:
         stamps = [float(f.stamp) for f in by_camera.values() if f is not None]  # type: ignore[attr-defined]
         stamp = float(np.mean(stamps)) if stamps else float("nan")
         results = {c: self._check_frame(c, by_camera.get(c)) for c in self.camera_ids}
-        usable = [r for r in results.values() if r.usable]
-        images = {c: by_camera[c].image for c in (r.camera_id for r in usable)}  # type: ignore[union-attr]
+        usable = [r for r in results.values() if r.image is not None]
 
         t0 = time.perf_counter()
-        for result, found in zip(usable, self._map(self._detect, usable, images), strict=True):
+        for result, found in zip(usable, self._map(self._detect, usable), strict=True):
             result.markers = found
         t1 = time.perf_counter()
-        for result, blob in zip(usable, self._map(self._blob, usable, images), strict=True):
+        for result, blob in zip(usable, self._map(self._blob, usable), strict=True):
             result.blob = blob
         t2 = time.perf_counter()
         for result in results.values():
@@ -219,7 +219,7 @@ class Localizer:
         return by_camera
 
     def _check_frame(self, camera_id: str, frame: object | None) -> _CameraResult:
-        """Whether a camera's frame can be used; the reason as a warning if not."""
+        """Whether a camera's frame can be used (``result.image``); the reason if not."""
         result = _CameraResult(camera_id)
         if frame is None:
             result.warnings.append(f"camera {camera_id}: no frame")
@@ -229,16 +229,24 @@ class Localizer:
             reason = getattr(frame, "error", None) or "frame dropped"
             result.warnings.append(f"camera {camera_id}: no image ({reason})")
             return result
-        expected = self.calibrations[camera_id].image_size
-        if image.ndim not in (2, 3) or (image.shape[1], image.shape[0]) != expected:
+        image = np.asarray(image)
+        if image.ndim == 3 and image.shape[2] in (1, 4):
+            image = image[:, :, 0] if image.shape[2] == 1 else np.ascontiguousarray(image[:, :, :3])
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
             result.warnings.append(
-                f"camera {camera_id}: image is {image.shape[1]}×{image.shape[0]} but the camera "
-                f"was calibrated at {expected[0]}×{expected[1]}; frame ignored"
+                f"camera {camera_id}: not an image (array of shape {image.shape}); frame ignored"
             )
             return result
         if image.dtype != np.uint8:
             result.warnings.append(
                 f"camera {camera_id}: image is {image.dtype}, not 8-bit; ignored"
+            )
+            return result
+        expected = self.calibrations[camera_id].image_size
+        if (image.shape[1], image.shape[0]) != expected:
+            result.warnings.append(
+                f"camera {camera_id}: image is {image.shape[1]}×{image.shape[0]} but the camera "
+                f"was calibrated at {expected[0]}×{expected[1]}; frame ignored"
             )
             return result
         sample = image[::16, ::16]
@@ -248,21 +256,28 @@ class Localizer:
                 "lens covered, lights off or camera fault"
             )
             return result
-        result.usable = True
+        result.image = image
         return result
 
-    def _map(self, fn, results: list[_CameraResult], images: dict[str, np.ndarray]) -> list:
-        """fn(camera_id, image) for every usable camera, concurrently when there are several."""
-        args = [(r.camera_id, images[r.camera_id]) for r in results]
-        if self._pool is None or len(args) < 2:
-            return [fn(*a) for a in args]
-        return list(self._pool.map(lambda a: fn(*a), args))
+    def _map(self, fn, results: list[_CameraResult]) -> list:
+        """fn(result) for every usable camera, concurrently when there are several."""
+        if self._pool is None or len(results) < 2:
+            return [fn(r) for r in results]
+        return list(self._pool.map(fn, results))
 
-    def _detect(self, camera_id: str, image: np.ndarray) -> list[MarkerDetection]:
-        return self.detectors[camera_id].detect(image)
+    def _detect(self, result: _CameraResult) -> list[MarkerDetection]:
+        try:
+            return self.detectors[result.camera_id].detect(result.image)
+        except cv2.error as exc:  # an image OpenCV cannot digest must not stop the node
+            result.warnings.append(f"camera {result.camera_id}: marker detection failed: {exc.err}")
+            return []
 
-    def _blob(self, camera_id: str, image: np.ndarray) -> Blob | None:
-        return self.blobs.detect(image)
+    def _blob(self, result: _CameraResult) -> Blob | None:
+        try:
+            return self.blobs.detect(result.image)
+        except cv2.error as exc:
+            result.warnings.append(f"camera {result.camera_id}: target detection failed: {exc.err}")
+            return None
 
     # --- fusion -----------------------------------------------------------------------------
 

@@ -1,0 +1,228 @@
+"""Calibration from rendered reference-marker images: fit, parallax, outliers, files, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from nsblab.config import load_config
+from nsblab.config.schema import Intrinsics
+from nsblab.errors import UserError
+from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
+from nsblab.vision.calibration import (
+    CalibrationError,
+    CameraCalibration,
+    ReferenceMarker,
+    calibrate_image,
+    load_reference,
+    marker_corners,
+    save_reference,
+)
+from nsblab.vision.detect import MarkerDetector, offset_edges
+
+
+@pytest.fixture(scope="module")
+def lab():
+    return load_config("paper")
+
+
+@pytest.fixture(scope="module")
+def camera(lab):
+    return VirtualCamera(lab.cameras[0], lab, seed=3)
+
+
+@pytest.fixture(scope="module")
+def layout(lab, camera):
+    return reference_layout(lab, lab.cameras[0])
+
+
+@pytest.fixture(scope="module")
+def reference_image(camera, layout):
+    return camera.render_reference(layout)
+
+
+def _reference(lab, layout, changes: dict | None = None) -> list[ReferenceMarker]:
+    size = lab.robots[0].marker_size_m
+    refs = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
+    changes = changes or {}
+    return [ReferenceMarker(**{**m.__dict__, **changes.get(m.id, {})}) for m in refs]
+
+
+@pytest.fixture(scope="module")
+def calibration(lab, layout, reference_image):
+    return calibrate_image(reference_image, _reference(lab, layout), lab.vision, "left")
+
+
+def _grid(lab, z: float) -> np.ndarray:
+    xs = np.linspace(0.05, 0.95, 10)
+    ys = np.linspace(0.1, 1.4, 10)
+    return np.array([[x, y, z] for x in xs for y in ys])
+
+
+def _in_image(camera, uv: np.ndarray) -> np.ndarray:
+    return np.all((uv >= 0) & (uv <= [camera.width - 1, camera.height - 1]), axis=1)
+
+
+def test_reference_corners_follow_the_shared_convention():
+    # direction 90°: up along +y, the marker reads upright in a top view
+    corners = marker_corners(np.array([1.0, 2.0]), 0.04, math.pi / 2)
+    assert np.allclose(corners, [[0.98, 2.02], [1.02, 2.02], [1.02, 1.98], [0.98, 1.98]])
+
+
+def test_fit_recovers_the_camera_and_maps_every_height(lab, camera, calibration):
+    assert calibration.rms_px < 0.6 and calibration.max_px < 1.5
+    assert calibration.rms_mm < 0.8
+    assert calibration.outliers == [] and calibration.not_seen == []
+    assert np.linalg.norm(calibration.camera_centre - camera.position) < 0.01
+    for z in (0.0, lab.robots[0].marker_height_m, lab.target.height_m):
+        grid = _grid(lab, z)
+        uv = camera.project(grid)
+        keep = _in_image(camera, uv)
+        error = np.linalg.norm(calibration.to_plane(uv[keep], z) - grid[keep, :2], axis=1)
+        assert error.max() < 0.001, f"z = {z}: {1000 * error.max():.2f} mm"
+
+
+def test_marker_height_matters_parallax_would_bias_the_floor_homography(lab, camera, calibration):
+    """Mapping a 5 cm high marker with the floor's homography errs by centimetres at the edges."""
+    z = lab.robots[0].marker_height_m
+    grid = _grid(lab, z)
+    uv = camera.project(grid)
+    keep = _in_image(camera, uv)
+    floor = np.linalg.norm(calibration.to_plane(uv[keep], 0.0) - grid[keep, :2], axis=1)
+    right = np.linalg.norm(calibration.to_plane(uv[keep], z) - grid[keep, :2], axis=1)
+    assert floor.max() > 0.015
+    assert right.max() < 0.001
+
+
+def test_a_misplaced_reference_marker_is_rejected(lab, layout, reference_image, camera):
+    moved = layout[5][0]
+    x = layout[5][1]
+    refs = _reference(lab, layout, {moved: {"x": x + 0.03}})
+    cal = calibrate_image(reference_image, refs, lab.vision, "left")
+    assert cal.outliers == [moved]
+    assert moved not in cal.markers_used
+    assert np.linalg.norm(cal.camera_centre - camera.position) < 0.01
+
+
+def test_unseen_reference_markers_are_listed(lab, layout, reference_image):
+    refs = [*_reference(lab, layout), ReferenceMarker(49, 0.5, 0.5, 0.0, 0.04)]
+    cal = calibrate_image(reference_image, refs, lab.vision, "left")
+    assert cal.not_seen == [49]
+
+
+def test_coplanar_references_need_intrinsics(lab, camera, layout):
+    flat = [(i, x, y, 0.0) for i, x, y, _ in layout]
+    image = camera.render_reference(flat)
+    refs = [ReferenceMarker(i, x, y, z, lab.robots[0].marker_size_m) for i, x, y, z in flat]
+    with pytest.raises(CalibrationError, match="second height"):
+        calibrate_image(image, refs, lab.vision, "left")
+    k = camera.K
+    intrinsics = Intrinsics(fx=k[0, 0], fy=k[1, 1], cx=k[0, 2], cy=k[1, 2])
+    cal = calibrate_image(image, refs, lab.vision, "left", intrinsics)
+    assert cal.method.startswith("pnp")
+    assert np.linalg.norm(cal.camera_centre - camera.position) < 0.005
+    z = lab.robots[0].marker_height_m
+    grid = _grid(lab, z)
+    uv = camera.project(grid)
+    keep = _in_image(camera, uv)
+    error = np.linalg.norm(cal.to_plane(uv[keep], z) - grid[keep, :2], axis=1)
+    assert error.max() < 0.001
+
+
+def test_too_few_markers_is_a_clear_error(lab, camera, layout):
+    image = camera.render_reference(layout[:2])
+    refs = _reference(lab, layout[:2])
+    with pytest.raises(CalibrationError, match=r"only 2 reference marker\(s\) seen"):
+        calibrate_image(image, refs, lab.vision, "left")
+
+
+def test_contour_corners_are_unbiased_after_the_edge_correction(lab, camera, layout):
+    image = camera.render_reference(layout)
+    truth = {m.id: camera.project(m.corners()) for m in _reference(lab, layout)}
+    detections = MarkerDetector(lab.vision).detect(image)
+    radial, radial_raw = [], []
+    for d in detections:
+        t = truth[d.marker_id]
+        out = (t - t.mean(axis=0)) / np.linalg.norm(t - t.mean(axis=0), axis=1, keepdims=True)
+        radial.append(np.sum((d.corners - t) * out, axis=1))
+        raw = offset_edges(d.corners, -0.5)  # what CORNER_REFINE_CONTOUR gave
+        radial_raw.append(np.sum((raw - t) * out, axis=1))
+    assert abs(np.mean(radial)) < 0.15  # corrected: no systematic pull
+    assert np.mean(radial_raw) < -0.4  # raw contour fit: corners pulled inward
+
+
+def test_offset_edges_moves_each_edge_by_delta():
+    square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    assert np.allclose(offset_edges(square, 1.0), [[-1, -1], [11, -1], [11, 11], [-1, 11]])
+    assert np.allclose(offset_edges(square[::-1], 1.0), [[-1, 11], [11, 11], [11, -1], [-1, -1]])
+
+
+# --- files ----------------------------------------------------------------------------------
+
+
+def test_calibration_file_round_trip(tmp_path, calibration):
+    path = tmp_path / "calib" / "left.yaml"
+    calibration.save(path)
+    loaded = CameraCalibration.load(path)
+    assert loaded.camera_id == "left" and loaded.image_size == calibration.image_size
+    p0 = calibration.projection / np.linalg.norm(calibration.projection)
+    assert np.allclose(loaded.projection, p0, atol=1e-10)
+    uv = np.array([[100.0, 200.0], [640.0, 480.0]])
+    assert np.allclose(loaded.to_plane(uv, 0.05), calibration.to_plane(uv, 0.05), atol=1e-9)
+    data = yaml.safe_load(path.read_text())
+    assert data["reprojection_error"]["rms_px"] == pytest.approx(calibration.rms_px, abs=1e-4)
+    assert np.allclose(data["camera_centre_m"], calibration.camera_centre, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[1, 2", "not valid YAML"),
+        ("format: something-else\n", "not an nsblab camera calibration"),
+        ("format: nsblab-camera-calibration/1\ncamera: left\nimage_size: [4, 3]\n", "projection"),
+        (
+            "format: nsblab-camera-calibration/1\ncamera: l\nimage_size: [4, 3]\n"
+            "projection: [[1, 2], [3, 4]]\n",
+            "3×4",
+        ),
+    ],
+)
+def test_bad_calibration_files_name_the_file(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(UserError, match=message) as info:
+        CameraCalibration.load(path)
+    assert str(path) in str(info.value)
+    with pytest.raises(UserError, match="cannot read"):
+        CameraCalibration.load(tmp_path / "missing.yaml")
+
+
+def test_reference_files(tmp_path):
+    good = tmp_path / "ref.yaml"
+    good.write_text(
+        "- {id: 20, x: 0.1, y: 0.2, z: 0.0}\n- {id: 21, x: 0.3, y: 0.2, z: 0.05, size: 0.06}\n"
+    )
+    refs = load_reference(good, default_size=0.04)
+    assert [(m.id, m.size) for m in refs] == [(20, 0.04), (21, 0.06)]
+    save_reference(tmp_path / "copy.yaml", refs)
+    assert load_reference(tmp_path / "copy.yaml") == refs
+    mapping = tmp_path / "map.yaml"
+    mapping.write_text("marker_size_m: 0.05\nmarkers:\n  - {id: 1, x: 0, y: 0, z: 0}\n")
+    assert load_reference(mapping)[0].size == 0.05
+    cases = {
+        "- {id: 1, x: 0, y: 0}\n": r"markers\[0\]: missing z",
+        "- {id: 1, x: 0, y: 0, z: 0, colour: red}\n": "unknown key",
+        "- {id: 1, x: a, y: 0, z: 0}\n": "must be numbers",
+        "- {id: 1, x: 0, y: 0, z: 0}\n- {id: 1, x: 1, y: 0, z: 0}\n": "listed twice",
+        "{}\n": "expected a list",
+    }
+    for k, (text, message) in enumerate(cases.items()):
+        path = tmp_path / f"bad{k}.yaml"
+        path.write_text(text)
+        with pytest.raises(UserError, match=message):
+            load_reference(path, default_size=0.04)
+    with pytest.raises(UserError, match="no marker size"):
+        load_reference(good)
