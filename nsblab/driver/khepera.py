@@ -330,6 +330,7 @@ class Khepera:
 
     def raw(self, line: str) -> bytes | None:
         """Send one raw line (``\\r`` appended) and return the first line heard, or None."""
+        self._require_up()
         with self._lock:
             self._require_up()
             try:
@@ -370,6 +371,7 @@ class Khepera:
     # --- exchanges ------------------------------------------------------------------------
 
     def _exchange(self, cmd: str, *args: int, retries: int | None = None) -> Any:
+        self._require_up()  # fail fast rather than wait for a recovery attempt holding the lock
         with self._lock:
             return self._exchange_locked(cmd, args, self.retries if retries is None else retries)
 
@@ -506,6 +508,7 @@ class Khepera:
     def _reboot(self, detail: str) -> None:
         self._count("reboots")
         self.last_speed_units = (0, 0)  # a rebooted firmware starts with its wheels stopped
+        self._counters = None  # zeroed counters are expected now, not a second reboot
         self._event("reboot", detail)
 
     def _event(self, kind: str, detail: str) -> None:

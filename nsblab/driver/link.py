@@ -146,7 +146,7 @@ class Link:
         try:
             port.write(data)
         except (serial.SerialException, OSError) as exc:
-            raise LinkIOError(self.name, self.url, f"write failed: {exc}") from exc
+            raise LinkIOError(self.name, self.url, f"link lost on write: {exc}") from exc
 
     def flush_input(self) -> bytes:
         """Discard everything already received and return it (a late reply, a banner…)."""
@@ -188,7 +188,7 @@ class Link:
             try:
                 ready, _, _ = select.select([self._fd], [], [], timeout)
             except (OSError, ValueError) as exc:
-                raise LinkIOError(self.name, self.url, f"wait failed: {exc}") from exc
+                raise LinkIOError(self.name, self.url, f"link lost: {exc}") from exc
             return bool(ready)
         end = self._clock() + timeout
         while not self._in_waiting(port):
@@ -202,13 +202,13 @@ class Link:
         try:
             return port.read(4096)  # timeout 0: whatever has arrived, possibly nothing
         except (serial.SerialException, OSError) as exc:
-            raise LinkIOError(self.name, self.url, f"read failed: {exc}") from exc
+            raise LinkIOError(self.name, self.url, f"link lost on read: {exc}") from exc
 
     def _in_waiting(self, port: serial.SerialBase) -> bool:
         try:
             return port.in_waiting > 0
         except (serial.SerialException, OSError) as exc:
-            raise LinkIOError(self.name, self.url, f"read failed: {exc}") from exc
+            raise LinkIOError(self.name, self.url, f"link lost on read: {exc}") from exc
 
     def _require_open(self) -> serial.SerialBase:
         if self._port is None:
