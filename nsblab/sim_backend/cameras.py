@@ -1,14 +1,17 @@
 """Virtual overhead cameras: what the lab's cameras would see of the emulated world.
 
-Camera model (pinhole, no lens distortion)
-------------------------------------------
+Camera model (pinhole, optionally with lens distortion)
+-------------------------------------------------------
 A floor point X = (x, y, z) (metres, floor frame: x right, y up, z up) maps to the pixel
 
     u ~ K (R X + t),   K = [[f, 0, c_x], [0, f, c_y], [0, 0, 1]],   f = (W / 2) / tan(fov / 2),
 
 with c = ((W − 1) / 2, (H − 1) / 2): pixel centres sit at integer coordinates, as in OpenCV and
-``cv2.aruco`` corner output. The rows of R are the camera axes in the floor frame (OpenCV camera
-frame: x right in the image, y down, z along the optical axis):
+``cv2.aruco`` corner output. If the camera config gives ``intrinsics``, K is theirs (fx, fy, cx,
+cy; ``fov_deg`` is then unused) and a non-zero ``intrinsics.dist`` bends the view through
+OpenCV's lens model (as ``cv2.projectPoints``), so a localizer's undistortion can be tested; the
+built-in labs have no distortion. The rows of R are the camera axes in the floor frame (OpenCV
+camera frame: x right in the image, y down, z along the optical axis):
 
     z_c = (look_at − position) / ‖·‖            look_at is a point on the floor (z = 0)
     x_0 = z_c × e_y / ‖·‖,   y_0 = z_c × x_0     roll 0: image right = floor +x, image up = floor +y
@@ -24,9 +27,9 @@ Scene and conventions (the localizer must use the same ones)
   Khepera II) centred on its wheel-axle centre C, with a red dot at the front rim of its top as a
   heading cue for people.
 - It wears its ArUco marker (``vision.aruco_dictionary``, id ``marker_id``, black square of side
-  ``marker_size_m``) printed on a white card with a quiet zone of one marker cell (side/6) all
-  round (reference cards: two cells). The card is horizontal with its face at height
-  ``marker_height_m`` and the **marker centre exactly above C** (no offset).
+  ``marker_size_m``) printed on a white card with a quiet zone of one marker cell (a sixth of
+  the side for 4×4 markers) all round (reference cards: two cells). The card is horizontal with
+  its face at height ``marker_height_m`` and the **marker centre exactly above C** (no offset).
 - Orientation: the marker's "up" — from its bottom edge to its top edge, where the top edge runs
   from corner 0 to corner 1 in OpenCV's corner order — points along the floor direction
   φ = θ + yaw_offset_rad. So the localizer recovers θ = atan2(up) − yaw_offset_rad, with
@@ -49,7 +52,9 @@ supersampled ``SUPERSAMPLE`` times and then area-averaged, so each pixel holds t
 of what it sees (edges are unbiased to a small fraction of a pixel). The static scene (floor,
 walls, obstacles) is drawn once; per frame only the regions of the moving items are redrawn,
 then the optics (vignetting, Gaussian blur of σ = ``blur_px``) are applied to those regions and
-sensor noise (Gaussian, σ = ``noise_std`` grey levels) to the whole frame.
+sensor noise (Gaussian, σ = ``noise_std`` grey levels) to the whole frame. With lens distortion
+the scene is drawn on an undistorted canvas and the redrawn regions are remapped through the
+lens (bilinear) into the frame.
 """
 
 from __future__ import annotations
@@ -253,9 +258,9 @@ def _fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) 
 
 
 class _Projector:
-    """Floor → canvas pixels for a canvas that is an image region supersampled s times."""
+    """Floor → pixels of a region of the camera's canvas (see ``VirtualCamera``), supersampled."""
 
-    def __init__(self, camera: CameraGeometry, x0: int, y0: int, scale: int) -> None:
+    def __init__(self, camera: VirtualCamera, x0: int, y0: int, scale: int) -> None:
         offset = (scale - 1) / 2  # canvas pixel p covers image [x0 + p/s − ½, x0 + (p+1)/s − ½]
         self.affine = np.array(
             [[scale, 0.0, offset - scale * x0], [0.0, scale, offset - scale * y0], [0.0, 0.0, 1.0]]
@@ -263,10 +268,10 @@ class _Projector:
         self.camera = camera
 
     def __call__(self, xyz: np.ndarray) -> np.ndarray:
-        return self.camera.project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
+        return self.camera.canvas_project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
 
     def homography(self, z: float) -> np.ndarray:
-        return self.affine @ self.camera.homography(z)
+        return self.affine @ self.camera.canvas_homography(z)
 
 
 # --- the floor ------------------------------------------------------------------------------
@@ -336,23 +341,47 @@ class CameraGeometry:
         self.camera = camera
         self.width, self.height = camera.width, camera.height
         self.K, self.R, self.t, self.position = _camera_model(camera)
+        self.dist = _distortion(camera)
 
     def project(self, xyz: np.ndarray) -> np.ndarray:
-        """Floor points (N, 3) → pixels (N, 2), pixel centres at integer coordinates."""
+        """Floor points (N, 3) → pixels (N, 2), lens distortion included (as cv2.projectPoints)."""
+        ideal = self.project_ideal(xyz)
+        return ideal if self.dist is None else self.distort(ideal)
+
+    def project_ideal(self, xyz: np.ndarray) -> np.ndarray:
+        """Floor points (N, 3) → undistorted pixels (N, 2): the pinhole K (R X + t)."""
         cam = np.asarray(xyz, dtype=float) @ self.R.T + self.t
         uvw = cam @ self.K.T
         return uvw[:, :2] / uvw[:, 2:3]
 
     def homography(self, z: float) -> np.ndarray:
-        """3×3 map from floor (x, y, 1) on the plane at height z to pixels: K [r1, r2, z r3 + t]."""
+        """Floor (x, y, 1) on the plane at height z → undistorted pixels: K [r1, r2, z r3 + t].
+
+        Undistorted pixels are the pixels of a camera without lens distortion (the default).
+        """
         m = np.column_stack([self.R[:, 0], self.R[:, 1], z * self.R[:, 2] + self.t])
         return self.K @ m
 
     def pixel_to_floor(self, uv: np.ndarray, z: float = 0.0) -> np.ndarray:
         """Pixels (N, 2) → floor points (N, 2) on the plane at height z."""
-        pts = np.column_stack([np.asarray(uv, dtype=float), np.ones(len(uv))])
+        ideal = np.asarray(uv, dtype=float) if self.dist is None else self.undistort(uv)
+        pts = np.column_stack([ideal, np.ones(len(ideal))])
         xyw = pts @ np.linalg.inv(self.homography(z)).T
         return xyw[:, :2] / xyw[:, 2:3]
+
+    def distort(self, uv: np.ndarray) -> np.ndarray:
+        """Undistorted pixels (N, 2) → pixels, through OpenCV's lens model (``intrinsics.dist``)."""
+        uv = np.asarray(uv, dtype=float)
+        rays = np.column_stack([(uv - self.K[:2, 2]) / np.diag(self.K)[:2], np.ones(len(uv))])
+        out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.K, self.dist)
+        return out.reshape(-1, 2)
+
+    def undistort(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) → undistorted pixels, iterated to 1e-9 px."""
+        pts = np.asarray(uv, dtype=float).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
+        out = cv2.undistortPoints(pts, self.K, self.dist, R=np.eye(3), P=self.K, criteria=criteria)
+        return out.reshape(-1, 2)
 
     def in_view(self, xyz: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """Whether each floor point projects inside the image, ``margin_px`` from its border."""
@@ -361,7 +390,7 @@ class CameraGeometry:
         return np.all((uv >= lo) & (uv <= hi), axis=1)
 
     def footprint(self, z: float = 0.0) -> np.ndarray:
-        """Floor polygon (4, 2) the image covers on the plane at height z (image corners)."""
+        """Floor polygon (4, 2) the image corners see on the plane at height z."""
         w, h = self.width - 0.5, self.height - 0.5
         return self.pixel_to_floor(np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]]), z)
 
@@ -383,11 +412,81 @@ class VirtualCamera(CameraGeometry):
         self._check_marker_ids(lab)
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
+        self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._raw = self._static_scene()
-        self._static = self._optics(self._raw, 0, 0)
+        self._static_canvas = self._optics(self._raw, 0, 0)
+        self._static = self._to_image(self._static_canvas)
         self._noise = self._noise_fields()
+
+    # --- the canvas -------------------------------------------------------------------------
+    #
+    # Scenes are drawn on a canvas of undistorted pixels (shifted by an origin so that it holds
+    # every pixel a distorted view needs); without lens distortion the canvas is the image.
+
+    def canvas_project(self, xyz: np.ndarray) -> np.ndarray:
+        """Floor points (N, 3) → canvas pixels."""
+        return self.project_ideal(xyz) - self._canvas_origin
+
+    def canvas_homography(self, z: float) -> np.ndarray:
+        """Floor plane at height z → canvas pixels."""
+        shift = np.array(
+            [
+                [1.0, 0.0, -self._canvas_origin[0]],
+                [0.0, 1.0, -self._canvas_origin[1]],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        return shift @ self.homography(z)
+
+    def _canvas_layout(self) -> tuple[np.ndarray, tuple[int, int], tuple | None]:
+        """Canvas origin (undistorted pixel of canvas pixel 0), size, and remap maps (or None)."""
+        if self.dist is None:
+            return np.zeros(2), (self.width, self.height), None
+        u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
+        ideal = self.undistort(np.column_stack([u.ravel(), v.ravel()]))  # seen by each pixel
+        origin = np.floor(ideal.min(axis=0)) - 2
+        size = tuple(int(n) for n in np.ceil(ideal.max(axis=0) - origin) + 3)
+        at = (ideal - origin).astype(np.float32).reshape(self.height, self.width, 2)
+        maps = cv2.convertMaps(at[..., 0], at[..., 1], cv2.CV_16SC2)
+        return origin, size, maps
+
+    def _to_image(
+        self, canvas: np.ndarray, box: tuple[int, int, int, int] | None = None
+    ) -> np.ndarray:
+        """The image (or its box x0, y0, x1, y1) seen through the lens from a canvas."""
+        if self._maps is None:
+            return canvas if box is None else canvas[box[1] : box[3], box[0] : box[2]]
+        x0, y0, x1, y1 = (0, 0, self.width, self.height) if box is None else box
+        fixed, fraction = self._maps
+        return cv2.remap(
+            canvas,
+            fixed[y0:y1, x0:x1],
+            fraction[y0:y1, x0:x1],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+
+    def _image_box(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        """Image box holding every pixel that sees into a canvas box (through the lens)."""
+        if self._maps is None:
+            return box
+        x0, y0, x1, y1 = box
+        edge = np.linspace(0.0, 1.0, 16)
+        xs, ys = x0 + edge * (x1 - x0), y0 + edge * (y1 - y0)
+        ring = np.vstack(
+            [
+                np.column_stack([xs, np.full(16, y0)]),
+                np.column_stack([xs, np.full(16, y1)]),
+                np.column_stack([np.full(16, x0), ys]),
+                np.column_stack([np.full(16, x1), ys]),
+            ]
+        )
+        uv = self.distort(ring + self._canvas_origin)
+        lo = np.floor(uv.min(axis=0)).astype(int) - 2
+        hi = np.ceil(uv.max(axis=0)).astype(int) + 3
+        return (max(lo[0], 0), max(lo[1], 0), min(hi[0], self.width), min(hi[1], self.height))
 
     # --- rendering --------------------------------------------------------------------------
 
@@ -460,12 +559,18 @@ class VirtualCamera(CameraGeometry):
     def _compose(self, groups: Iterable[list], t: float) -> np.ndarray:
         """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
         frame = self._static.copy()
+        canvas = frame if self._maps is None else self._static_canvas.copy()
         obstacles = _obstacles(self.lab)
+        redrawn = []
         for (x0, y0, x1, y1), inner, items in self._clusters(groups):
             items += [o for o in obstacles if self._overlaps(o, (x0, y0, x1, y1))]
             region = self._draw_region(items, x0, y0, x1, y1)
             ix0, iy0, ix1, iy1 = inner
-            frame[iy0:iy1, ix0:ix1] = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            canvas[iy0:iy1, ix0:ix1] = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            redrawn.append(inner)
+        if self._maps is not None:  # through the lens, once the canvas is complete
+            for bx0, by0, bx1, by1 in map(self._image_box, redrawn):
+                frame[by0:by1, bx0:bx1] = self._to_image(canvas, (bx0, by0, bx1, by1))
         self._add_noise(frame, t)
         return frame
 
@@ -490,10 +595,11 @@ class VirtualCamera(CameraGeometry):
         pad = self._pad
         boxes: list[list] = []
         for items in groups:
-            uv = self.project(np.vstack([i.points() for i in items]))
+            uv = self.canvas_project(np.vstack([i.points() for i in items]))
             x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad
             x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad
-            if x1 <= 0 or y1 <= 0 or x0 >= self.width or y0 >= self.height:
+            width, height = self._canvas_size
+            if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
             boxes.append([x0, y0, x1, y1, list(items)])
         merged = True
@@ -523,10 +629,11 @@ class VirtualCamera(CameraGeometry):
             )
 
     def _clip(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
-        return (max(x0, 0), max(y0, 0), min(x1, self.width), min(y1, self.height))
+        width, height = self._canvas_size
+        return (max(x0, 0), max(y0, 0), min(x1, width), min(y1, height))
 
     def _overlaps(self, item: _Prism, box: tuple[int, int, int, int]) -> bool:
-        uv = self.project(item.points())
+        uv = self.canvas_project(item.points())
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         return bool(lo[0] < box[2] and hi[0] > box[0] and lo[1] < box[3] and hi[1] > box[1])
 
@@ -537,8 +644,8 @@ class VirtualCamera(CameraGeometry):
         texture, to_floor = _floor_texture(self.lab.arena.width_m, self.lab.arena.height_m)
         image = cv2.warpPerspective(
             texture,
-            self.homography(0.0) @ to_floor,
-            (self.width, self.height),
+            self.canvas_homography(0.0) @ to_floor,
+            self._canvas_size,
             flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=LAB_FLOOR,
@@ -549,9 +656,11 @@ class VirtualCamera(CameraGeometry):
         return image
 
     def _vignetting_map(self) -> np.ndarray:
-        """Gain 1 − v ρ² with ρ the distance from the image centre over its half-diagonal."""
-        u = (np.arange(self.width) - (self.width - 1) / 2) / (self.width / 2)
-        v = (np.arange(self.height) - (self.height - 1) / 2) / (self.height / 2)
+        """Canvas gain 1 − v ρ², ρ: distance from the principal point over the half-diagonal."""
+        width, height = self._canvas_size
+        cx, cy = self.K[:2, 2] - self._canvas_origin
+        u = (np.arange(width) - cx) / (self.width / 2)
+        v = (np.arange(height) - cy) / (self.height / 2)
         rho2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
         return (1.0 - self.camera.vignetting * rho2).astype(np.float32)[..., None]
 
@@ -673,11 +782,28 @@ def _camera_model(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     down0 = np.cross(forward, right0)
     c, s = math.cos(mount.roll_rad), math.sin(mount.roll_rad)
     R = np.stack([c * right0 + s * down0, -s * right0 + c * down0, forward])
-    f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
-    K = np.array(
-        [[f, 0.0, (camera.width - 1) / 2], [0.0, f, (camera.height - 1) / 2], [0.0, 0.0, 1.0]]
-    )
+    if camera.intrinsics is not None:
+        i = camera.intrinsics
+        K = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
+    else:
+        f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+        K = np.array(
+            [[f, 0.0, (camera.width - 1) / 2], [0.0, f, (camera.height - 1) / 2], [0.0, 0.0, 1.0]]
+        )
     return K, R, -R @ position, position
+
+
+def _distortion(camera: Camera) -> np.ndarray | None:
+    """The lens's OpenCV distortion coefficients (``intrinsics.dist``), None if there are none."""
+    dist = [] if camera.intrinsics is None else list(camera.intrinsics.dist)
+    if not any(dist):
+        return None
+    if len(dist) not in (4, 5, 8, 12, 14):
+        raise UserError(
+            f"cameras[{camera.id}].intrinsics.dist: OpenCV takes 4, 5, 8, 12 or 14 "
+            f"coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [τx τy]]]]), got {len(dist)}"
+        )
+    return np.array(dist, dtype=float)
 
 
 # --- calibration layout ---------------------------------------------------------------------

@@ -15,6 +15,7 @@ import yaml
 
 from nsblab.cli import main
 from nsblab.config import load_config
+from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import (
     CARD_WHITE,
@@ -241,6 +242,41 @@ def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
         for marker_id, x, y, z in layout:
             truth = cam.project(marker_corners(x, y, z, math.pi / 2, lab.robots[0].marker_size_m))
             assert np.linalg.norm(markers[marker_id].mean(axis=0) - truth.mean(axis=0)) < 0.15
+
+
+def test_a_distorting_lens_bends_the_view_as_opencv_models_it(lab):
+    """Undistorting the frame with OpenCV gives the pinhole camera's frame; markers still land
+    where project() (lens included, as cv2.projectPoints) puts them."""
+    clean = {"noise_std": 0.0, "vignetting": 0.0}
+    pinhole = VirtualCamera(lab.cameras[0].model_copy(update=clean), lab)
+    fx, fy, cx, cy = pinhole.K[0, 0], pinhole.K[1, 1], pinhole.K[0, 2], pinhole.K[1, 2]
+    intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.001, -0.0005, 0.0])
+    lens = VirtualCamera(lab.cameras[0].model_copy(update={**clean, "intrinsics": intrinsics}), lab)
+    world = World(lab, poses=random_start_poses(lab, 0))
+    image = lens.render(world)
+    size = (lens.width, lens.height)
+    maps = cv2.initUndistortRectifyMap(lens.K, lens.dist, None, lens.K, size, cv2.CV_32FC1)
+    undistorted = cv2.remap(image, *maps, cv2.INTER_LINEAR)
+    smooth = [
+        cv2.GaussianBlur(i.astype(np.float32), (0, 0), 1.0)  # soften resampling noise
+        for i in (undistorted, pinhole.render(world))
+    ]
+    diff = np.abs(smooth[0] - smooth[1])[40:-40, 40:-40]
+    assert diff.mean() < 0.3 and np.percentile(diff, 99.9) < 9  # ~6 here; 12 if 0.25 px off
+    assert np.abs(image.astype(int) - pinhole.render(world)).mean() > 5  # the lens does bend
+    markers = detect(image)
+    assert len(markers) >= 3
+    for k, robot in enumerate(world.robots):
+        if robot.marker_id in markers:
+            centre = markers[robot.marker_id].mean(axis=0)
+            assert np.linalg.norm(centre - true_corners(lens, world, k).mean(axis=0)) < 0.3
+
+
+def test_bad_distortion_coefficients_are_a_clear_error(lab):
+    intrinsics = Intrinsics(fx=900, fy=900, cx=640, cy=480, dist=[0.1, 0.0, 0.0])
+    camera = lab.cameras[0].model_copy(update={"intrinsics": intrinsics})
+    with pytest.raises(UserError, match=r"cameras\[left\]\.intrinsics\.dist: .* got 3"):
+        CameraGeometry(camera)
 
 
 # --- errors ---------------------------------------------------------------------------------
