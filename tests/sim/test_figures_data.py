@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from matplotlib.image import imread
 from matplotlib.patches import Circle
 
 from nsblab.controller import figures
@@ -81,15 +80,6 @@ def test_fig1_draws_every_robot_target_and_safety_circle_at_each_snapshot(synthe
     )
     trajectory = lines_by_label(fig.axes[0])["robot 1"]
     np.testing.assert_allclose(trajectory.get_xdata(), synthetic_trace["p"][:, 0, 0])
-
-
-def test_write_figures_writes_six_pngs(tmp_path, synthetic_trace):
-    paths = figures.write_figures(synthetic_trace, tmp_path / "figs", robot_id=5)
-    assert [p.name for p in paths] == list(figures.FIGURES)
-    for path in paths:
-        image = imread(path)
-        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
-        assert image[..., :3].std() > 0.05  # not a blank canvas
 
 
 def test_fig_compare_shows_each_run_side_by_side(synthetic_trace):

@@ -103,6 +103,14 @@ def invalid_config(tmp_path: Path) -> Path:
     return path
 
 
+def small_arena(tmp_path: Path) -> Path:
+    data = yaml.safe_load(builtin_configs()["paper"].read_text(encoding="utf-8"))
+    data["arena"] = {"width_m": 0.45, "height_m": 0.45}  # room for 9 bodies, not 12
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(data), encoding="utf-8")
+    return path
+
+
 BAD = [
     (
         ["--saturation", "bogus"],
@@ -120,7 +128,7 @@ BAD = [
     ),
     (["--duration", "0"], "--duration must be a positive number of seconds"),
     (["--robots", "0"], "--robots must be at least 1"),
-    (["--robots", "300", "--seed", "1"], "cannot place 300 robots without overlap"),
+    (["--config", small_arena, "--robots", "12"], "cannot place 12 robots without overlap"),
     (["--robot", "9"], "--robot 9: no such robot in the team"),
 ]
 

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from matplotlib.image import imread
 
 from nsblab.cli import main
 from nsblab.config import load_config
@@ -98,7 +99,9 @@ def test_summary_fields_are_present_and_agree_with_the_trace(paper_run):
 def test_the_paper_figures_are_written_and_plot_the_trace(paper_run):
     out, _, trace = paper_run
     for name in figures.FIGURES:
-        assert (out / name).stat().st_size > 10_000, name
+        image = imread(out / name)
+        assert image.ndim == 3 and image.shape[0] > 300 and image.shape[1] > 600, name
+        assert image[..., :3].std() > 0.05, name  # not a blank canvas
     fig = figures.fig_speed(trace)  # robot 4
     line = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}["‖v_d‖ commanded"]
     np.testing.assert_allclose(line.get_ydata(), np.linalg.norm(trace["p_velocity"][:, 3], axis=-1))
