@@ -1,4 +1,4 @@
-"""The Khepera II client: one method per protocol command, over a :class:`~nsblab.driver.link.Link`.
+r"""The Khepera II client: one method per protocol command, over a ``Link``.
 
 Each exchange flushes stale input, writes one request and waits up to ``timeout_s`` for a line
 that parses as the reply to that very command; anything else (silence, a corrupted line, another
@@ -14,8 +14,12 @@ hears after losing its link is a stop. Commands given while the link is down fai
 A reboot is noticed from the firmware's banner line or from position counters that jump back to
 about zero faster than the wheels can turn (|Δ| > 127 pulses per 10 ms), and reported.
 
-Limitation of the protocol: replies carry no checksum, so a corrupted *digit* inside a numeric
-reply still parses; only the letter, the separators and the field count are checkable.
+A reply must end with ``\r\n``: a line whose ``\r`` was corrupted is rejected even if its
+letter survived. Limitations of the protocol: replies carry no checksum, so a corrupted *digit*
+inside a numeric reply still parses (only the letter, separators, field count and ranges are
+checkable); and they carry no sequence number, so a reply that arrives after its attempt timed
+out may confirm the next attempt of the same letter (harmless for D: the robot executes the
+requests in order, and every one it executes is one the driver sent).
 """
 
 from __future__ import annotations
@@ -179,9 +183,8 @@ class Khepera:
         self.on_event = on_event
         self.version_info: tuple[str, str] | None = None
         self.last_speed_units: tuple[int, int] | None = None
-        # (request, accepted reply line) of the last exchanges, for debugging and tests.
-        self.history: deque[tuple[bytes, bytes]] = deque(maxlen=history or None)
-        self._keep_history = history > 0
+        # (request, accepted reply line) of the last ``history`` exchanges (0: none kept).
+        self.history: deque[tuple[bytes, bytes]] = deque(maxlen=history)
         self._stats = LinkStats()
         self._rtt = RttWindow()
         self._events: deque[Event] = deque(maxlen=256)
@@ -425,8 +428,7 @@ class Khepera:
             with self._stats_lock:
                 self._stats.confirmed += 1
                 self._rtt.add(rtt)
-            if self._keep_history:
-                self.history.append((request, line))
+            self.history.append((request, line))
             return _Outcome(line=line, value=value, accepted=True)
         self._count("timeouts")
         return _Outcome()
