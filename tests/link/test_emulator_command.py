@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from nsblab.cli import main
 from nsblab.config.loader import BUILTIN_DIR
 from nsblab.driver import protocol as kp
 
@@ -104,11 +105,10 @@ def test_emulate_on_tcp_extends_the_team_from_robot_defaults(lab_file):
     [
         (("--robots", "0"), "--robots 0: need at least one robot"),
         (("--config", "no-such-lab"), "no-such-lab: no such file"),
+        (("--tcp", "65535"), "--tcp 65535: ports 65535..+5 are invalid"),
     ],
 )
-def test_emulate_refuses_bad_arguments_in_one_line(args, message):
-    proc = start_emulate(*args)
-    _, err = proc.communicate(timeout=STARTUP_TIMEOUT_S)
-    err = err.decode()
-    assert proc.returncode == 2
+def test_emulate_refuses_bad_arguments_in_one_line(args, message, capsys):
+    assert main(["emulate", *args]) == 2
+    err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
