@@ -317,3 +317,8 @@ def test_nsblab_render_reports_an_unwritable_folder(tmp_path, capsys):
     blocker.write_text("")
     assert main(["render", "--out", str(blocker / "sub")]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_nsblab_render_reports_a_missing_config(tmp_path, capsys):
+    assert main(["render", "--config", str(tmp_path / "nope.yaml"), "--out", str(tmp_path)]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
