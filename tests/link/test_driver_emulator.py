@@ -9,7 +9,8 @@ import time
 
 import pytest
 
-from nsblab.driver.khepera import Khepera, Team
+from nsblab.driver.khepera import Khepera, SpeedOutOfRangeError, Team
+from nsblab.driver.link import PortOpenError
 
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}
 
@@ -79,3 +80,23 @@ def test_six_robots_driven_at_once_from_one_process(emulator):
         assert all(team.stop_all().values())
     truth = emu.snapshot().robots
     assert all(truth[i].wheel_units == (0, 0) for i in ids)
+
+
+def test_team_refuses_a_round_with_an_out_of_range_speed(emulator):
+    emu = emulator(QUIET, "pty", robots=3)
+    with Team(emu.lab, urls=emu.urls, timeout_s=1.0) as team:
+        before = {i: len(emu.history(i)) for i in team.clients}
+        with pytest.raises(SpeedOutOfRangeError) as err:
+            team.send_round({1: (0.05, 0.05), 2: (0.05, 0.16), 3: (0.0, 0.0)})
+        assert str(err.value).startswith(f"robot 2 at {emu.urls[2]}: right wheel speed 0.16")
+        assert {i: len(emu.history(i)) for i in team.clients} == before  # nothing sent at all
+
+
+def test_team_connect_names_each_robot_that_fails(emulator, tmp_path):
+    emu = emulator(QUIET, "pty", robots=3)
+    urls = {**emu.urls, 3: str(tmp_path / "rfcomm9")}
+    team = Team(emu.lab, urls=urls, timeout_s=0.2)
+    with pytest.raises(PortOpenError, match=rf"^robot 3 at {tmp_path}/rfcomm9: cannot open port"):
+        team.connect()
+    # The robots that did connect were released (and stopped) again.
+    assert all(not k.link.is_open for k in team.clients.values())
