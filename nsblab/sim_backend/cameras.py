@@ -389,11 +389,6 @@ class CameraGeometry:
         lo, hi = margin_px - 0.5, np.array([self.width, self.height]) - 0.5 - margin_px
         return np.all((uv >= lo) & (uv <= hi), axis=1)
 
-    def footprint(self, z: float = 0.0) -> np.ndarray:
-        """Floor polygon (4, 2) the image corners see on the plane at height z."""
-        w, h = self.width - 0.5, self.height - 0.5
-        return self.pixel_to_floor(np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]]), z)
-
     def pixels_per_metre(self, x: float, y: float, z: float) -> float:
         """Local image scale (px/m) of the horizontal plane at height z around (x, y)."""
         d = 0.005
@@ -457,7 +452,7 @@ class VirtualCamera(CameraGeometry):
     ) -> np.ndarray:
         """The image (or its box x0, y0, x1, y1) seen through the lens from a canvas."""
         if self._maps is None:
-            return canvas if box is None else canvas[box[1] : box[3], box[0] : box[2]]
+            return canvas
         x0, y0, x1, y1 = (0, 0, self.width, self.height) if box is None else box
         fixed, fraction = self._maps
         return cv2.remap(
@@ -470,8 +465,6 @@ class VirtualCamera(CameraGeometry):
 
     def _image_box(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
         """Image box holding every pixel that sees into a canvas box (through the lens)."""
-        if self._maps is None:
-            return box
         x0, y0, x1, y1 = box
         edge = np.linspace(0.0, 1.0, 16)
         xs, ys = x0 + edge * (x1 - x0), y0 + edge * (y1 - y0)
