@@ -186,7 +186,9 @@ class Controller:
             return self._empty_output()
         cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         centres = poses[:, :2]
-        points = centres + team.delta_p[:, None] * np.column_stack((cos, sin))
+        points = np.empty((size, 2))
+        points[:, 0] = centres[:, 0] + team.delta_p * cos
+        points[:, 1] = centres[:, 1] + team.delta_p * sin
         formation = Formation(points, centres, target, velocity, self._obstacles)
         steps = [task.linearize(formation) for task in self.tasks]
         v_bar = self._compose(steps)
@@ -232,7 +234,7 @@ class Controller:
             else:
                 q = v_bar.reshape(n_tasks, 2 * size)
                 alpha = BOX_STRATEGIES[self.method](q, -team.speed_bound, team.speed_bound)
-            v_final = np.tensordot(alpha, v_bar, axes=1)
+            v_final = (alpha @ v_bar.reshape(n_tasks, 2 * size)).reshape(size, 2)
             beta = 1.0
             if self.method in ("uniform", "worst_case", "sequential"):
                 beta = operational_beta(v_final, team.v_max)
@@ -245,7 +247,7 @@ class Controller:
             )
         else:
             alpha = BOX_STRATEGIES[self.method](q, team.wheel_lower, team.wheel_upper)
-        return alpha, 1.0, np.tensordot(alpha, v_bar, axes=1)
+        return alpha, 1.0, (alpha @ v_bar.reshape(n_tasks, 2 * size)).reshape(size, 2)
 
     def _empty_output(self) -> ControlOutput:
         n = len(self.tasks)

@@ -91,6 +91,16 @@ def largest_scale(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
     return _pick(start, stop)
 
 
+def _largest_scale_around_zero(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """``largest_scale`` for a box with lo ≤ 0 ≤ hi, where only each moving component's room
+    in its own direction binds: min(1, min_j room_j / q_j)."""
+    room = np.where(q > 0.0, hi, lo)
+    with np.errstate(over="ignore"):
+        ratio = np.divide(room, q, out=np.full(q.shape, np.inf), where=q != 0.0)
+    stop = min(1.0, float(ratio.min(initial=np.inf)))
+    return stop if stop > 0.0 else 0.0
+
+
 def _pick(start: float, stop: float) -> float:
     stop = min(stop, 1.0)
     return stop if stop > 0.0 and stop >= start else 0.0
@@ -136,9 +146,11 @@ def sequential_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
     q, lower, upper = _commands(q, lower, upper)
     lo, hi = lower.copy(), upper.copy()
     tol = RESIDUAL_TOL * _scale(lower, upper)
+    # A box around 0 stays around 0 (every granted command fits), so the cheaper rule holds.
+    scale = _largest_scale_around_zero if lower.max() <= 0.0 <= upper.min() else largest_scale
     alpha = np.zeros(q.shape[0])
     for k, row in enumerate(q):
-        a = largest_scale(row, lo, hi)
+        a = scale(row, lo, hi)
         if a > 0.0:
             alpha[k] = a
             _shrink(lo, hi, a * row, tol)
@@ -155,6 +167,7 @@ def _shrink(lo: np.ndarray, hi: np.ndarray, used: np.ndarray, tol: float) -> Non
     hi -= used
     lo[np.abs(lo) <= tol] = 0.0
     hi[np.abs(hi) <= tol] = 0.0
+    # (a bound crossing 0 by more than tol is a box that never contained 0: left as it is)
 
 
 def disc_interval(r: np.ndarray, q: np.ndarray, radius: np.ndarray) -> tuple[float, float]:
@@ -163,9 +176,9 @@ def disc_interval(r: np.ndarray, q: np.ndarray, radius: np.ndarray) -> tuple[flo
     Per row, ‖q‖² α² + 2 (r·q) α + ‖r‖² − ρ² ≤ 0; its roots are taken in the cancellation-free
     form t = −(b + sign(b)√D), α = t/a and c/t.
     """
-    a = np.sum(q * q, axis=1)
-    b = np.sum(r * q, axis=1)
-    c = np.sum(r * r, axis=1) - radius * radius
+    a = (q * q).sum(axis=1)
+    b = (r * q).sum(axis=1)
+    c = (r * r).sum(axis=1) - radius * radius
     c[np.abs(c) <= RESIDUAL_TOL * radius * radius] = 0.0  # on the rim, not outside by rounding
     still = a == 0.0
     if np.any(still & (c > 0.0)):
@@ -227,7 +240,7 @@ def sequential_norm_scaling(
 
 def operational_beta(v: np.ndarray, v_max: np.ndarray) -> float:
     """β = min(1, min_i v_i,max / ‖v_i‖), eq. (11); v (l, 2) in m/s, v_max (l,)."""
-    speed = np.sqrt(np.sum(v * v, axis=1))
+    speed = np.sqrt((v * v).sum(axis=1))
     over = speed > v_max
     if not over.any():
         return 1.0

@@ -82,18 +82,58 @@ def quantise_wheels(
     ratio: (l,) b/Δ_P; v_max: (l,) bound on ‖v_P‖, or None for wheel limits only.
     """
     x = wheels / unit[:, None]
-    base = np.floor(x)
-    cand = base[:, None, :] + _CORNERS[None, :, :]  # (l, 4, 2) in units
-    lo = lower_units[:, None, None]
-    hi = upper_units[:, None, None]
-    ok = np.all((cand >= lo) & (cand <= hi), axis=2)
+    # The nearest corner is the per-wheel rounding; search the others only where it fails.
+    units = np.rint(x)
+    ok = _admissible(units, unit, lower_units, upper_units, ratio, v_max)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        units[bad] = _nearest_admissible(
+            x[bad],
+            unit[bad],
+            lower_units[bad],
+            upper_units[bad],
+            ratio[bad],
+            None if v_max is None else v_max[bad],
+        )
+    return units * unit[:, None]
+
+
+def _admissible(
+    units: np.ndarray,
+    unit: np.ndarray,
+    lower_units: np.ndarray,
+    upper_units: np.ndarray,
+    ratio: np.ndarray,
+    v_max: np.ndarray | None,
+) -> np.ndarray:
+    """Which lattice points (…, l, 2) keep both wheels in their limits and ‖v_P‖ ≤ v_max."""
+    ok = ((units >= lower_units[..., None]) & (units <= upper_units[..., None])).all(axis=-1)
     if v_max is not None:
-        speed = point_speed(cand * unit[:, None, None], ratio[:, None])
-        ok &= speed <= v_max[:, None] + _SPEED_TOL
-    dist = np.sum((cand - x[:, None, :]) ** 2, axis=2)
+        ok &= point_speed(units * unit[..., None], ratio) <= v_max + _SPEED_TOL
+    return ok
+
+
+def _nearest_admissible(
+    x: np.ndarray,
+    unit: np.ndarray,
+    lower_units: np.ndarray,
+    upper_units: np.ndarray,
+    ratio: np.ndarray,
+    v_max: np.ndarray | None,
+) -> np.ndarray:
+    """The nearest admissible of the four lattice points around x, else ``_toward_zero``."""
+    cand = np.floor(x)[:, None, :] + _CORNERS[None, :, :]  # (k, 4, 2) in units
+    ok = _admissible(
+        cand,
+        unit[:, None],
+        lower_units[:, None],
+        upper_units[:, None],
+        ratio[:, None],
+        None if v_max is None else v_max[:, None],
+    )
+    dist = ((cand - x[:, None, :]) ** 2).sum(axis=2)
     dist[~ok] = np.inf
-    best = np.argmin(dist, axis=1)
-    chosen = cand[np.arange(cand.shape[0]), best]
+    chosen = cand[np.arange(cand.shape[0]), np.argmin(dist, axis=1)]
     stuck = ~ok.any(axis=1)
     if stuck.any():
         chosen[stuck] = _toward_zero(
@@ -104,7 +144,7 @@ def quantise_wheels(
             ratio[stuck],
             None if v_max is None else v_max[stuck],
         )
-    return chosen * unit[:, None]
+    return chosen
 
 
 def _toward_zero(

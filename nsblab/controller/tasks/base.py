@@ -65,6 +65,7 @@ class TaskStep(ABC):
         self.gain = gain  # Λ = gain · I
         self.damping = damping  # λ of the damped inverse
         self.sigma_dot_d = sigma_dot_d  # feed-forward σ̇_d, shape (m,), or None for 0
+        self._velocity: np.ndarray | None = None  # v_k, computed once per step
 
     @property
     def rows(self) -> int:
@@ -123,10 +124,13 @@ class TaskStep(ABC):
         return rhs if self.sigma_dot_d is None else rhs + self.sigma_dot_d
 
     def velocity(self) -> np.ndarray:
-        """v_k = J^# (σ̇_d + Λ σ̃), eq. (2), shape (l, 2) in m/s."""
-        if self.rows == 0:
-            return np.zeros((self.size, 2))
-        return self.apply_pinv(self.reference())
+        """v_k = J^# (σ̇_d + Λ σ̃), eq. (2), shape (l, 2) in m/s (do not modify it)."""
+        if self._velocity is None:
+            if self.rows == 0:
+                self._velocity = np.zeros((self.size, 2))
+            else:
+                self._velocity = self.apply_pinv(self.reference())
+        return self._velocity
 
     def sparse_jacobian(self) -> sparse.csr_matrix:
         rows, cols, vals = self.entries()

@@ -24,24 +24,26 @@ class CentroidTask(Task):
         self.feed_forward = bool(feed_forward)
 
     def linearize(self, formation: Formation) -> CentroidStep:
-        error = formation.target - np.mean(formation.points, axis=0)
+        error = formation.target - formation.points.sum(axis=0) / formation.size
         sigma_dot_d = formation.target_velocity if self.feed_forward else None
         return CentroidStep(formation.size, error, self.gain, self.damping, sigma_dot_d)
 
 
 class CentroidStep(TaskStep):
     def apply(self, v: np.ndarray) -> np.ndarray:
-        return np.mean(v, axis=0)
+        return v.sum(axis=0) / self.size
 
     def apply_transpose(self, y: np.ndarray) -> np.ndarray:
-        return np.broadcast_to(y / self.size, (self.size, 2)).copy()
+        out = np.empty((self.size, 2))
+        out[:] = y / self.size
+        return out
 
     def solve_gram(self, y: np.ndarray) -> np.ndarray:
         return y / (1.0 / self.size + self.damping**2)
 
     def project(self, v: np.ndarray) -> np.ndarray:
         shrink = (1.0 / self.size) / (1.0 / self.size + self.damping**2)
-        return v - shrink * np.mean(v, axis=0)
+        return v - (shrink / self.size) * v.sum(axis=0)
 
     def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.size

@@ -25,7 +25,7 @@ class CircumferenceTask(Task):
 
     def linearize(self, formation: Formation) -> CircumferenceStep:
         diff = formation.points - formation.target
-        sq = np.sum(diff * diff, axis=1)
+        sq = (diff * diff).sum(axis=1)
         error = 0.5 * self.radius**2 - 0.5 * sq
         return CircumferenceStep(formation.size, diff, sq, error, self.gain, self.damping)
 
@@ -45,7 +45,7 @@ class CircumferenceStep(TaskStep):
         self.gram = sq + damping**2  # diagonal of J Jᵀ + λ² I
 
     def apply(self, v: np.ndarray) -> np.ndarray:
-        return np.sum(self.diff * v, axis=1)
+        return (self.diff * v).sum(axis=1)
 
     def apply_transpose(self, y: np.ndarray) -> np.ndarray:
         return self.diff * y[:, None]

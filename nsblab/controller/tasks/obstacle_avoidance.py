@@ -39,9 +39,10 @@ def nearest_obstacles(
     """For each robot: its nearest obstacle's position (l, 2), rim radius (l,), clearance (l,)."""
     p = formation.points
     n = p.shape[0]
-    best = np.broadcast_to(formation.target, (n, 2)).copy()
+    best = np.empty((n, 2))
+    best[:] = formation.target
     rim = np.zeros(n)
-    clearance = np.sqrt(np.sum((p - formation.target) ** 2, axis=1))
+    clearance = np.sqrt(((p - formation.target) ** 2).sum(axis=1))
     if n >= 2:
         brute = n <= BRUTE_FORCE_MAX if brute_force is None else brute_force
         other, gap = (_nearest_robot_brute if brute else _nearest_robot_tree)(p, formation.centres)
@@ -58,7 +59,7 @@ def nearest_obstacles(
 
 
 def _nearest_robot_brute(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d2 = np.sum((p[:, None, :] - centres[None, :, :]) ** 2, axis=2)
+    d2 = ((p[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
     np.fill_diagonal(d2, np.inf)
     other = np.argmin(d2, axis=1)
     return other, np.sqrt(d2[np.arange(p.shape[0]), other])
@@ -98,7 +99,7 @@ class ObstacleAvoidanceTask(Task):
         obstacle, rim, clearance = nearest_obstacles(formation, self.brute_force)
         active = np.flatnonzero(clearance < self.safety_distance)
         diff = formation.points[active] - obstacle[active]
-        dist = np.sqrt(np.sum(diff * diff, axis=1))
+        dist = np.sqrt((diff * diff).sum(axis=1))
         defined = dist > self.threshold
         u = np.zeros_like(diff)
         u[defined] = diff[defined] / dist[defined, None]
@@ -138,11 +139,11 @@ class ObstacleStep(TaskStep):
 
     def refine(self, rest: np.ndarray) -> ObstacleStep:
         """Keep robot i's row unless u_iᵀ rest_i ≥ Λ (d − σ_i) (rest already opens the gap)."""
-        opening = np.sum(self.u * rest[self.robots], axis=1)
+        opening = (self.u * rest[self.robots]).sum(axis=1)
         return self._subset(opening < self.gain * self.error)
 
     def apply(self, v: np.ndarray) -> np.ndarray:
-        return np.sum(self.u * v[self.robots], axis=1)
+        return (self.u * v[self.robots]).sum(axis=1)
 
     def apply_transpose(self, y: np.ndarray) -> np.ndarray:
         out = np.zeros((self.size, 2))
@@ -150,7 +151,7 @@ class ObstacleStep(TaskStep):
         return out
 
     def solve_gram(self, y: np.ndarray) -> np.ndarray:
-        return y / (np.sum(self.u * self.u, axis=1) + self.damping**2)
+        return y / ((self.u * self.u).sum(axis=1) + self.damping**2)
 
     def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = np.repeat(np.arange(self.rows), 2)

@@ -9,8 +9,9 @@ ties keep the config order); edge j joins a_j to a_{j+1} (indices mod l):
 Consecutive rows share one robot, so J Jᵀ is cyclic tridiagonal: diagonal 2‖u_j‖², off-diagonal
 −u_j·u_{j+1} (the corner couples edge l−1 with edge 0). With the damping it is positive
 definite and ``solve_cyclic_spd`` solves it in O(l). For two robots both edges join the same pair
-and J Jᵀ is a full 2×2; a single robot has no edge. An edge shorter than ``threshold`` has an
-undefined direction and a zero row.
+and J Jᵀ is a full 2×2; a single robot has no edge. Small teams invert the l×l Gram matrix
+once per step instead (cheaper in Python than the banded solver's call overhead). An edge
+shorter than ``threshold`` has an undefined direction and a zero row.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import numpy as np
 
 from nsblab.controller.pinv import solve_cyclic_spd
 from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
+
+SMALL_TEAM = 24  # up to this many robots the l×l Gram is inverted once per step
 
 
 def angular_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -52,8 +55,8 @@ class PolygonTask(Task):
             return PolygonStep(size, empty, np.zeros((0, 2)), np.zeros(0), self.gain, self.damping)
         order = angular_order(formation.points, formation.target)
         ordered = formation.points[order]
-        edge = np.roll(ordered, -1, axis=0) - ordered
-        length = np.sqrt(np.sum(edge * edge, axis=1))
+        edge = np.concatenate((ordered[1:], ordered[:1])) - ordered
+        length = np.sqrt((edge * edge).sum(axis=1))
         defined = length > self.threshold
         u = np.zeros_like(edge)
         u[defined] = edge[defined] / length[defined, None]
@@ -75,25 +78,36 @@ class PolygonStep(TaskStep):
         self.order = order  # a_0 … a_{l−1}
         self.u = u  # (l, 2) edge directions, in angular order
         if size >= 2:
-            self.diag = 2.0 * np.sum(u * u, axis=1) + damping**2
-            self.off = -np.sum(u * np.roll(u, -1, axis=0), axis=1)
+            self.head = np.concatenate((order[1:], order[:1]))  # a_{j+1}
+            self.diag = 2.0 * (u * u).sum(axis=1) + damping**2
+            self.off = -(u * np.concatenate((u[1:], u[:1]))).sum(axis=1)
+        self._inverse: np.ndarray | None = None  # G^{-1} of a small team, built on first use
 
     def apply(self, v: np.ndarray) -> np.ndarray:
-        ordered = v[self.order]
-        return np.sum(self.u * (np.roll(ordered, -1, axis=0) - ordered), axis=1)
+        return (self.u * (v[self.head] - v[self.order])).sum(axis=1)
 
     def apply_transpose(self, y: np.ndarray) -> np.ndarray:
         w = self.u * y[:, None]
         out = np.empty((self.size, 2))
-        out[self.order] = np.roll(w, 1, axis=0) - w
+        out[self.order] = np.concatenate((w[-1:], w[:-1])) - w
         return out
 
     def solve_gram(self, y: np.ndarray) -> np.ndarray:
-        if self.size == 2:  # both edges join the same two robots
-            coupling = self.off[0] + self.off[1]
-            gram = np.array([[self.diag[0], coupling], [coupling, self.diag[1]]])
-            return np.linalg.solve(gram, y)
-        return solve_cyclic_spd(self.diag, self.off, y)
+        if self.size > SMALL_TEAM:
+            return solve_cyclic_spd(self.diag, self.off, y)
+        if self._inverse is None:
+            self._inverse = np.linalg.inv(self._dense_gram())
+        return self._inverse @ y
+
+    def _dense_gram(self) -> np.ndarray:
+        """J Jᵀ + λ² I as a matrix (small teams; two robots share both edges)."""
+        n = self.size
+        gram = np.diag(self.diag)
+        rows = np.arange(n)
+        nxt = np.concatenate((rows[1:], rows[:1]))
+        np.add.at(gram, (rows, nxt), self.off)
+        np.add.at(gram, (nxt, rows), self.off)
+        return gram
 
     def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = self.rows
