@@ -41,6 +41,7 @@ from nsblab.driver.units import speed_limits_units
 from nsblab.errors import UserError
 
 PROJECTIONS = ("nested", "augmented")
+_TEAM_CACHE = 64  # per-robot parameter sets kept for the subsets of robots seen
 
 
 @dataclass
@@ -128,6 +129,8 @@ class Controller:
         key = self._all_ids if robot_ids is None else tuple(int(i) for i in robot_ids)
         team = self._teams.get(key)
         if team is None:
+            if len(self._teams) >= _TEAM_CACHE:  # robots coming and going: keep it bounded
+                self._teams.clear()
             team = self._teams[key] = self._make_team(key)
         return team
 
@@ -217,7 +220,7 @@ class Controller:
     def _compose(self, steps: list[TaskStep]) -> np.ndarray:
         """v̄_k for every task, (n_tasks, l, 2)."""
         if self.projection == "nested":
-            return nsb.compose(steps, nsb.nested)
+            return nsb.compose_nested(steps)
         return nsb.compose(steps, lambda s: nsb.augmented(s, self.damping))
 
     def _wheels(self, v_p: np.ndarray, cos: np.ndarray, sin: np.ndarray, team: _Team) -> np.ndarray:

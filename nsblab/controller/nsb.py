@@ -54,10 +54,38 @@ def nested(steps: Sequence[TaskStep]) -> np.ndarray:
     """v̄_k = N_1 … N_{k−1} v_k for every k, shape (n_tasks, l, 2)."""
     out = np.empty((len(steps), steps[0].size, 2))
     for k, step in enumerate(steps):
-        v = step.velocity()
-        for step in reversed(steps[:k]):
-            v = step.project(v)
-        out[k] = v
+        out[k] = _through(step.velocity(), steps[:k])
+    return out
+
+
+def _through(v: np.ndarray, projectors: Sequence[TaskStep]) -> np.ndarray:
+    """N_a … N_b v for the given steps a … b, applied right to left."""
+    for step in reversed(projectors):
+        v = step.project(v)
+    return v
+
+
+def compose_nested(steps: Sequence[TaskStep]) -> np.ndarray:
+    """``compose(steps, nested)`` without repeating the products the two passes share.
+
+    With one conditional task c, v̄_k = N_1 … N_{c−1} N_c w_k for k > c where
+    w_k = N_{c+1} … N_{k−1} v_k does not depend on task c's rows: the first pass (task c
+    released, N_c = I) and the second share every w_k, so both cost one nested pass.
+    """
+    conditional = [k for k, step in enumerate(steps) if step.conditional]
+    if len(conditional) != 1:
+        return compose(steps, nested)
+    c = conditional[0]
+    outer, below = steps[:c], steps[c + 1 :]
+    inner = [_through(step.velocity(), below[:j]) for j, step in enumerate(below)]
+    rest = sum(_through(w, outer) for w in inner) if inner else np.zeros((steps[0].size, 2))
+    refined = steps[c].refine(rest)
+    out = np.empty((len(steps), steps[0].size, 2))
+    for k in range(c):
+        out[k] = _through(steps[k].velocity(), steps[:k])
+    out[c] = _through(refined.velocity(), outer)
+    for j, w in enumerate(inner):
+        out[c + 1 + j] = _through(refined.project(w), outer)
     return out
 
 
