@@ -119,6 +119,8 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted(
         json.dumps({"v": 99, "kind": "wheel_command"}).encode(),
         b"[" * 10_000,
     ]
+    for key, message in traffic(a):  # every subscription has reached a before it puts
+        assert a.publisher(key, type(message)).wait_matching(5.0), key
     for key, message in traffic(a):
         for payload in garbage:
             a.session.put(key, payload)
@@ -150,7 +152,7 @@ def test_a_failing_handler_is_counted_and_the_subscriber_goes_on(
     assert publisher.wait_matching(5.0)
     for seq in (0, 1, 0, 2):
         publisher.put(PoseSet(seq=seq, stamp=NOW, robots=[]))
-    assert wait_for(lambda: seqs == [1, 2])
+    assert wait_for(lambda: seqs == [1, 2]), (seqs, b.stats.received)
     assert b.stats.handler_errors["pose_set"] == 2
     assert b.stats.received["pose_set"] == 4
 
