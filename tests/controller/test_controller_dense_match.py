@@ -91,3 +91,31 @@ def test_projections_differ_when_projectors_do_not_commute(make_lab, make_format
     a = Controller(lab, projection="nested").step(poses, [0.8, 0.75])
     b = Controller(lab, projection="augmented").step(poses, [0.8, 0.75])
     assert np.abs(a.task_velocities[2:] - b.task_velocities[2:]).max() > 1e-4
+
+
+ORDERS = [
+    ["circumference", "obstacle_avoidance", "centroid", "polygon"],
+    ["polygon", "centroid", "obstacle_avoidance", "circumference"],
+    ["centroid", "polygon"],
+]
+
+
+@pytest.mark.parametrize("order", ORDERS, ids=["-".join(o) for o in ORDERS])
+@pytest.mark.parametrize("projection", ["nested", "augmented"])
+def test_any_task_order_and_static_obstacles_match_the_reference(
+    order, projection, make_lab, make_formation
+) -> None:
+    size = 40  # above the small-team thresholds: cyclic solver and sparse augmented LU
+    tasks = [{"type": name} for name in order]
+    lab = make_lab(size, controller={"tasks": tasks}).model_copy(deep=True)
+    lab.arena.obstacles = [{"x": 0.7, "y": 0.7, "radius_m": 0.05}, {"x": 1.0, "y": 0.9}]
+    rng = np.random.default_rng(len(order))
+    for method, space in [("sequential", "operational"), ("sequential_norm", "actuator")]:
+        poses = make_formation(rng, size, 0.6)
+        kwargs = {"method": method, "space": space, "projection": projection}
+        structured = Controller(lab, **kwargs)
+        assert structured.task_names == order
+        compare(
+            structured.step(poses, [0.8, 0.75], [0.01, 0.01]),
+            DenseController(lab, **kwargs).step(poses, [0.8, 0.75], [0.01, 0.01]),
+        )

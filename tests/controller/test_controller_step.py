@@ -243,3 +243,57 @@ def test_closed_loop_entraps_the_target_safely(paper_lab, method, space) -> None
             entrapped = world.t
             break
     assert entrapped is not None and entrapped < 15.0
+
+
+# --- the hierarchy ---------------------------------------------------------------------------
+
+
+def _steps(ctrl: Controller, poses: np.ndarray, target: np.ndarray):
+    from nsblab.controller.tasks import Formation
+
+    theta = poses[:, 2]
+    points = poses[:, :2] + 0.0265 * np.column_stack((np.cos(theta), np.sin(theta)))
+    f = Formation(points, poses[:, :2], target, np.zeros(2), np.zeros((0, 3)))
+    return [task.linearize(f) for task in ctrl.tasks]
+
+
+@pytest.mark.parametrize("projection", ["nested", "augmented"])
+@pytest.mark.parametrize("seed", range(5))
+def test_lower_tasks_do_not_disturb_the_first_one(make_lab, projection, seed) -> None:
+    """J_1 v̄_k ≈ 0 for k > 1, so the sent command moves σ_1 as β ᾱ_1 J_1 v_1 (paper §II)."""
+    lab = make_lab(
+        8,
+        controller={
+            "tasks": [
+                {"type": "obstacle_avoidance", "activation": "distance"},
+                {"type": "circumference"},
+                {"type": "centroid"},
+                {"type": "polygon"},
+            ]
+        },
+    )
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack((0.8 + rng.uniform(-0.2, 0.2, (8, 2)), rng.uniform(-3, 3, 8)))
+    target = np.array([0.8, 0.75])
+    ctrl = Controller(lab, projection=projection)
+    out = ctrl.step(poses, target)
+    first = _steps(ctrl, poses, target)[0]
+    assert first.rows > 0
+    for k in range(1, 4):
+        assert np.abs(first.apply(out.task_velocities[k])).max() < 1e-4
+    expected = out.beta * out.alpha[0] * first.apply(out.task_velocities[0])
+    np.testing.assert_allclose(first.apply(out.p_velocity), expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_augmented_projection_keeps_every_level_of_the_hierarchy(make_lab, seed) -> None:
+    lab = make_lab(8)
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack((0.8 + rng.uniform(-0.3, 0.3, (8, 2)), rng.uniform(-3, 3, 8)))
+    target = np.array([0.8, 0.75])
+    ctrl = Controller(lab, projection="augmented", method="none")
+    out = ctrl.step(poses, target)
+    steps = _steps(ctrl, poses, target)[1:]  # circumference, centroid, polygon
+    for j, step in enumerate(steps):
+        for k in range(j + 2, 4):  # v̄_k for tasks below step j (task index j + 1)
+            assert np.abs(step.apply(out.task_velocities[k])).max() < 1e-4
