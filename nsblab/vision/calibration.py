@@ -51,6 +51,7 @@ from nsblab.errors import UserError
 from nsblab.vision.detect import MarkerDetection, MarkerDetector, camera_matrix
 
 FORMAT = "nsblab-camera-calibration/1"
+LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
 
 
 # --- reference markers ----------------------------------------------------------------------
@@ -382,18 +383,44 @@ def _fit_dlt(
     inlier_px: float,
     seed: int,
 ) -> tuple[np.ndarray, list[int]]:
-    """RANSAC over markers (3 per sample) around the DLT, then LM on the inliers."""
+    """LO-RANSAC over markers around the DLT, then LM on the inliers.
+
+    A 3-marker DLT is poorly conditioned (its depth comes from a few pixels of parallax), so
+    each sample's model only *proposes* inliers within a loose ``LOOSE × inlier_px``; the DLT
+    of all those proposed inliers is then scored with the strict threshold (the local
+    optimisation step of LO-RANSAC, Chum et al. 2003).
+    """
+
+    xyz_all = np.stack([world[i] for i in ids])  # (n, 4, 3)
+    uv_all = np.stack([image[i] for i in ids])  # (n, 4, 2)
+
+    def fit(markers: list[int]) -> np.ndarray | None:
+        return dlt(np.vstack([world[i] for i in markers]), np.vstack([image[i] for i in markers]))
+
+    def errors(p: np.ndarray) -> np.ndarray:
+        """Largest corner reprojection error of every marker (px)."""
+        uv = project(p, xyz_all.reshape(-1, 3)).reshape(uv_all.shape)
+        return np.linalg.norm(uv - uv_all, axis=2).max(axis=1)
+
+    def inliers_of(p: np.ndarray, threshold: float) -> list[int]:
+        return [i for i, e in zip(ids, errors(p), strict=True) if e <= threshold]
+
     best: tuple[int, float, list[int]] | None = None
+    tried: set[tuple[int, ...]] = set()
     for sample in _samples(ids, 3, seed):
-        heights = {round(float(world[i][0, 2]), 4) for i in sample}
-        if len(heights) < 2:
+        if len({round(float(world[i][0, 2]), 4) for i in sample}) < 2:
             continue  # three coplanar markers cannot fix P
-        p = dlt(np.vstack([world[i] for i in sample]), np.vstack([image[i] for i in sample]))
+        p = fit(list(sample))
+        proposed = [] if p is None else inliers_of(p, LOOSE * inlier_px)
+        if len(proposed) < 3 or tuple(proposed) in tried:
+            continue
+        tried.add(tuple(proposed))
+        p = fit(proposed)
         if p is None:
             continue
-        errors = {i: _max_error(p, world[i], image[i]) for i in ids}
-        inliers = [i for i in ids if errors[i] <= inlier_px]
-        score = (len(inliers), -sum(errors[i] for i in inliers))
+        e = errors(p)
+        inliers = [i for i, err in zip(ids, e, strict=True) if err <= inlier_px]
+        score = (len(inliers), -float(e[e <= inlier_px].sum()))
         if best is None or score > best[:2]:
             best = (*score, inliers)
     if best is None or len(best[2]) < 3:
@@ -402,13 +429,14 @@ def _fit_dlt(
             f"{inlier_px} px (check their positions, heights and sizes in REF)"
         )
     inliers = best[2]
-    for _ in range(2):  # refine, then re-decide inliers with the refined P
-        p = refine_projection(
-            dlt(np.vstack([world[i] for i in inliers]), np.vstack([image[i] for i in inliers])),
-            np.vstack([world[i] for i in inliers]),
-            np.vstack([image[i] for i in inliers]),
-        )
-        inliers = [i for i in ids if _max_error(p, world[i], image[i]) <= inlier_px]
+    for _ in range(5):  # refine, then re-decide the inliers with the refined P, until stable
+        xyz = np.vstack([world[i] for i in inliers])
+        uv = np.vstack([image[i] for i in inliers])
+        p = refine_projection(dlt(xyz, uv), xyz, uv)
+        updated = inliers_of(p, inlier_px)
+        if updated == inliers or len(updated) < 3:
+            break
+        inliers = updated
     _require_heights("(inliers)", [float(world[i][0, 2]) for i in inliers])
     return p, inliers
 
