@@ -588,7 +588,9 @@ def calibrate_virtual(lab: Lab, seed: int = 0) -> dict[str, CameraCalibration]:
     What an emulated lab's vision node uses in place of calibration files: each mounted camera
     renders the reference layout of ``sim_backend.cameras`` (markers on the floor and at the
     robots' marker height), and the camera is calibrated from that image exactly as a real one
-    would be — never from the renderer's true projection.
+    would be — never from the renderer's true projection. A camera with configured
+    ``intrinsics`` (a lens) is undistorted with them and fitted by PnP, as ``nsblab calibrate``
+    does.
     """
     from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
 
@@ -601,5 +603,5 @@ def calibrate_virtual(lab: Lab, seed: int = 0) -> dict[str, CameraCalibration]:
         virtual = VirtualCamera(camera, lab, seed=seed)
         image = virtual.render_reference(layout)
         reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
-        out[camera.id] = calibrate_image(image, reference, lab.vision, camera.id)
+        out[camera.id] = calibrate_image(image, reference, lab.vision, camera.id, camera.intrinsics)
     return out

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
 from nsblab.config import load_config
+from nsblab.config.schema import Intrinsics
 from nsblab.sim_backend.cameras import VirtualCamera, marker_corners
 from nsblab.sim_backend.world import World, random_start_poses
-from nsblab.vision.calibration import calibrate_virtual
+from nsblab.vision.calibration import CameraCalibration, calibrate_virtual
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import Frame
 
@@ -187,3 +189,47 @@ def test_target_velocity_follows_the_moving_disc(lab, cameras, calibrations):
     assert estimates[0] == (0.0, 0.0)  # one sample: no velocity yet
     assert vx == pytest.approx(-speed, abs=0.004)  # heading to smaller x at 2 cm/s
     assert abs(vy) < 0.004
+
+
+def test_a_distorting_lens_is_undistorted_with_the_configured_intrinsics(lab):
+    """Barrel distortion that bends straight edges by pixels at the image corners."""
+    lens = lab.model_copy(deep=True)
+    for camera in lens.cameras:
+        f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+        camera.intrinsics = Intrinsics(
+            fx=f,
+            fy=f,
+            cx=(camera.width - 1) / 2,
+            cy=(camera.height - 1) / 2,
+            dist=[-0.12, 0.03, 0.0005, -0.0003, 0.0],
+        )
+    calibrations = calibrate_virtual(lens, seed=3)
+    assert all(c.method.startswith("pnp") and c.rms_px < 0.6 for c in calibrations.values())
+    cameras = [VirtualCamera(c, lens, seed=20 + k) for k, c in enumerate(lens.cameras)]
+    errors, ignored = [], []
+    blind = {
+        c: CameraCalibration(c, cal.image_size, cal.projection) for c, cal in calibrations.items()
+    }
+    rendered = 0
+    with Localizer(lens, calibrations) as localizer, Localizer(lens, blind) as naive:
+        for k in range(10):
+            world = _random_world(lens, seed=100 + k)
+            try:
+                frames = [Frame(c.camera.id, 0.07 * k, c.render(world, 0.07 * k)) for c in cameras]
+            except cv2.error:
+                # Known renderer issue with a lens: an item outside the view, inside the
+                # undistorted canvas, makes an empty remap box. Not the localizer's concern.
+                continue
+            rendered += 1
+            for loc, out in ((localizer, errors), (naive, ignored)):
+                poses = loc.locate(frames)
+                for i, robot in enumerate(lens.robots):
+                    pose = poses.robot(robot.id)
+                    if pose is not None:
+                        x, y, _ = world.poses[i]
+                        out.append(math.hypot(pose.x - x, pose.y - y))
+    assert rendered >= 4
+    errors, ignored = 1000 * np.array(errors), 1000 * np.array(ignored)
+    assert len(errors) == rendered * len(lens.robots)
+    assert np.median(errors) <= 2.0 and errors.max() <= 5.0
+    assert ignored.max() > 5.0  # the same frames with the lens ignored: far off at the edges
