@@ -18,6 +18,8 @@ COMMAND_MODULES = [
     "nsblab.driver.commands",  # khepera
     "nsblab.sim_backend.render_command",  # render
     "nsblab.vision.commands",  # calibrate, locate
+    "nsblab.bus.commands",  # router, estop
+    "nsblab.system.commands",  # node, run, demo
 ]
 
 

@@ -49,6 +49,7 @@ class Keys:
         self.cmd_all = f"{self.prefix}/robot/*/cmd"
         self.state_all = f"{self.prefix}/robot/*/state"
         self.camera_all = f"{self.prefix}/sim/camera/*"
+        self.truth = f"{self.prefix}/sim/truth"  # the emulator's true world (emulated labs)
         self.alive_all = f"{self.prefix}/alive/*"
 
     def cmd(self, robot_id: int) -> str:

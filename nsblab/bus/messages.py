@@ -40,6 +40,9 @@ WheelSpeed = Annotated[
     float, Field(ge=-MAX_WHEEL_SPEED_M_S, le=MAX_WHEEL_SPEED_M_S, allow_inf_nan=False)
 ]
 Name = Annotated[str, Field(min_length=1, max_length=64)]
+Vector2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+Wheels = Annotated[list[WheelSpeed], Field(min_length=2, max_length=2)]
+Pose3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
 MissionPhase = Literal["waiting", "entrapping", "escorting", "paused", "done", "stopped"]
 
@@ -168,6 +171,13 @@ class RobotState(Message):
     stopped: Text = Field(default="", description="why the driver holds it stopped, '' if not")
 
 
+class Point2(_Part):
+    """A floor point (m)."""
+
+    x: Finite
+    y: Finite
+
+
 # --- controller -------------------------------------------------------------------------------
 
 
@@ -190,6 +200,18 @@ class Telemetry(Message):
     robots: list[Count]
     velocity_norms: list[list[NonNegative]]
     mission: MissionPhase
+    task_velocities: list[list[Vector2]] = Field(
+        default_factory=list, description="v̄_k of each robot before scaling, m/s [task][robot]"
+    )
+    p_velocity: list[Vector2] = Field(
+        default_factory=list, description="final commanded v_P per robot, m/s"
+    )
+    wheel_speeds: list[Wheels] = Field(
+        default_factory=list, description="commanded rim speeds (left, right) per robot, m/s"
+    )
+    entrapped: bool = False
+    target_arrived: bool = False
+    goal: Point2 | None = Field(default=None, description="where the target is being taken (m)")
 
     @model_validator(mode="after")
     def _aligned(self) -> Telemetry:
@@ -202,12 +224,14 @@ class Telemetry(Message):
                 raise ValueError(
                     f"velocity_norms[{k}] has {len(row)} entries for {len(self.robots)} robots"
                 )
+        per_robot = [("p_velocity", self.p_velocity), ("wheel_speeds", self.wheel_speeds)]
+        per_robot += [(f"task_velocities[{k}]", row) for k, row in enumerate(self.task_velocities)]
+        for name, rows in per_robot:
+            if rows and len(rows) != len(self.robots):
+                raise ValueError(f"{name} has {len(rows)} entries for {len(self.robots)} robots")
+        if self.task_velocities and len(self.task_velocities) != n:
+            raise ValueError(f"task_velocities has {len(self.task_velocities)} rows for {n} tasks")
         return self
-
-
-class Point2(_Part):
-    x: Finite
-    y: Finite
 
 
 class MissionCommand(Message):
@@ -252,6 +276,37 @@ class EStop(Message):
     by: Name
     stamp: Stamp
     reason: Text = ""
+
+
+# --- emulated lab ---------------------------------------------------------------------------
+
+
+class SimTruth(Message):
+    """``sim/truth``: the emulator's true world (emulated labs only), for judging a live run.
+
+    Per robot (``robots`` order): the axle-centre pose (x, y, θ), the wheel rim speeds the world
+    applies (left, right, m/s) and ‖v_P‖ (m/s); the target's true position (m).
+    """
+
+    KIND: ClassVar[str] = "sim_truth"
+    kind: Literal["sim_truth"] = "sim_truth"
+    stamp: Stamp
+    t: NonNegative = Field(description="emulator time since start, s")
+    robots: list[Count]
+    poses: list[Pose3]
+    wheel_speeds: list[Vector2]
+    p_speeds: list[NonNegative]
+    target: Vector2
+    target_moving: bool = False
+
+    @model_validator(mode="after")
+    def _aligned(self) -> SimTruth:
+        for name in ("poses", "wheel_speeds", "p_speeds"):
+            if len(getattr(self, name)) != len(self.robots):
+                raise ValueError(
+                    f"{name} has {len(getattr(self, name))} entries for {len(self.robots)} robots"
+                )
+        return self
 
 
 # --- camera frames (binary) -------------------------------------------------------------------
@@ -328,11 +383,19 @@ JSON_KINDS: tuple[type[Message], ...] = (
     MissionCommand,
     MissionState,
     EStop,
+    SimTruth,
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {m.KIND: m for m in (*JSON_KINDS, CameraFrame)}
 _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
     Annotated[
-        PoseSet | WheelCommand | RobotState | Telemetry | MissionCommand | MissionState | EStop,
+        PoseSet
+        | WheelCommand
+        | RobotState
+        | Telemetry
+        | MissionCommand
+        | MissionState
+        | EStop
+        | SimTruth,
         Field(discriminator="kind"),
     ]
 )

@@ -7,6 +7,7 @@ stop order: the drivers first — they bring every robot to ``D,0,0`` on SIGTERM
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -15,6 +16,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import IO
 
 from nsblab.logs import event
 
@@ -37,8 +39,14 @@ class NodeSpec:
         return STOP_ORDER.get(self.kind, 9)
 
 
+def nsblab_command(*args: str) -> list[str]:
+    """``python -m nsblab ARGS`` that cannot pick up a stray ``nsblab`` folder from the cwd."""
+    safe_path = ["-P"] if sys.version_info >= (3, 11) else []
+    return [sys.executable, *safe_path, "-m", "nsblab", *args]
+
+
 def node_command(kind: str, config: str, extra: Sequence[str] = ()) -> list[str]:
-    return [sys.executable, "-m", "nsblab", "node", kind, "--config", config, *extra]
+    return nsblab_command("node", kind, "--config", config, *extra)
 
 
 @dataclass
@@ -61,7 +69,10 @@ class Supervisor:
         stable_after_s: float = 30.0,
         stop_timeout_s: float = 5.0,
         on_restart: Callable[[str, int], None] | None = None,
+        stdout: IO[str] | None = None,
+        stderr: IO[str] | None = None,
     ) -> None:
+        self.stdout, self.stderr = stdout, stderr
         self.children = [Child(spec) for spec in specs]
         self.backoff_s = backoff_s
         self.backoff_max_s = backoff_max_s
@@ -92,8 +103,15 @@ class Supervisor:
                 child.restarts += 1
                 child.next_start = now + delay
                 child.process = None
-                event(log, "node exited", logging.WARNING, node_kind=child.spec.kind,
-                      code=code, uptime_s=round(uptime, 2), restart_in_s=round(delay, 2))
+                event(
+                    log,
+                    "node exited",
+                    logging.WARNING,
+                    node_kind=child.spec.kind,
+                    code=code,
+                    uptime_s=round(uptime, 2),
+                    restart_in_s=round(delay, 2),
+                )
             if child.process is None and now >= child.next_start:
                 self._spawn(child)
                 if self.on_restart is not None and child.restarts:
@@ -110,23 +128,31 @@ class Supervisor:
             deadline = time.monotonic() + self.stop_timeout_s
             for child in group:
                 codes[child.spec.kind] = _wait(child.process, deadline)
-                event(log, "node stopped", node_kind=child.spec.kind,
-                      code=codes[child.spec.kind])
+                event(log, "node stopped", node_kind=child.spec.kind, code=codes[child.spec.kind])
         return codes
 
     def _spawn(self, child: Child) -> None:
         env = {**os.environ, **child.spec.env}
-        child.process = subprocess.Popen(child.spec.argv, env=env, stdin=subprocess.DEVNULL)
+        child.process = subprocess.Popen(
+            child.spec.argv,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=self.stdout,
+            stderr=self.stderr,
+        )
         child.started_at = time.monotonic()
-        event(log, "node started", node_kind=child.spec.kind, pid=child.process.pid,
-              restarts=child.restarts)
+        event(
+            log,
+            "node started",
+            node_kind=child.spec.kind,
+            pid=child.process.pid,
+            restarts=child.restarts,
+        )
 
 
 def _signal(process: subprocess.Popen, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError):
         process.send_signal(sig)
-    except ProcessLookupError:
-        pass
 
 
 def _wait(process: subprocess.Popen, deadline: float) -> int | None:

@@ -1,0 +1,1 @@
+"""The live system: node processes, the lab daemon and the emulated demo."""

@@ -1,0 +1,64 @@
+"""The lab daemon (``nsblab run``): starts the configured nodes, supervises them, stops safely.
+
+It watches each node twice: its process (a crash is restarted with backoff) and its liveliness
+token on Zenoh (a node that vanished from the bus is reported). On SIGINT or SIGTERM it stops
+the drivers first — each brings its robots to ``D,0,0`` — and the other nodes after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+from nsblab.bus.session import Bus
+from nsblab.config import load_config, resolve_config_path
+from nsblab.errors import UserError
+from nsblab.logs import event, setup_logging
+from nsblab.system.runtime import NODE_KINDS, bus_overrides, stop_on_signals
+from nsblab.system.supervisor import NodeSpec, Supervisor, node_command
+
+DEFAULT_NODES = ("vision", "controller", "driver")
+
+
+def node_specs(config: str, kinds: list[str], bus_args: list[str]) -> list[NodeSpec]:
+    return [NodeSpec(kind, node_command(kind, config, bus_args)) for kind in kinds]
+
+
+def parse_nodes(text: str | None) -> list[str]:
+    kinds = [k.strip() for k in text.split(",")] if text else list(DEFAULT_NODES)
+    unknown = [k for k in kinds if k not in NODE_KINDS]
+    if unknown or not kinds:
+        raise UserError(f"--nodes: unknown node kind(s) {unknown}; known: {', '.join(NODE_KINDS)}")
+    return kinds
+
+
+def forwarded_bus_args(args: argparse.Namespace) -> list[str]:
+    out: list[str] = []
+    for endpoint in args.connect or []:
+        out += ["--connect", endpoint]
+    return out
+
+
+def run_daemon(args: argparse.Namespace) -> int:
+    path = resolve_config_path(args.config)
+    lab = load_config(path)
+    kinds = parse_nodes(args.nodes)
+    log = setup_logging("daemon", args.log_level.upper())
+    stop = threading.Event()
+    stop_on_signals(stop)
+    bus = Bus(lab, "daemon", **bus_overrides(args))
+    bus.watch_alive(
+        lambda node, alive: event(log, "node joined" if alive else "node left", node_name=node)
+    )
+    supervisor = Supervisor(node_specs(str(path), kinds, forwarded_bus_args(args)))
+    event(log, "daemon starting", lab=lab.lab, nodes=",".join(kinds))
+    try:
+        supervisor.start()
+        while not stop.wait(0.2):
+            supervisor.poll()
+    finally:
+        event(log, "daemon stopping: drivers first", logging.WARNING)
+        supervisor.stop()
+        bus.close()
+    return 0

@@ -1,0 +1,199 @@
+"""What a live emulated run really did: the trace, the offline metrics and the loop figures.
+
+``LiveRecorder`` listens to the bus like any observer: the emulator's true world
+(``sim/truth``), the controller's telemetry, the pose sets and the drivers' robot states. Each
+control cycle becomes one trace row in the offline simulation's format — the poses, speeds and
+wheels of the *true* world at that moment beside what the controller computed — so the same
+``summarize`` and the same figures serve both, and a speed limit is checked against what the
+emulated robots really did.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import threading
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nsblab.bus.messages import PoseSet, RobotState, SimTruth, Telemetry
+from nsblab.bus.session import Bus
+from nsblab.config.schema import Lab
+from nsblab.controller.figures import write_figures
+from nsblab.controller.mission import STATE_NAMES
+from nsblab.controller.simulation import save_trace, summarize, trace_constants
+from nsblab.controller.unicycle import control_points, to_wheels
+
+
+def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p99": None}
+    data = np.asarray(values) * scale
+    return {"median": float(np.median(data)), "p99": float(np.percentile(data, 99))}
+
+
+class LiveRecorder:
+    def __init__(self, lab: Lab, bus: Bus) -> None:
+        self.lab = lab
+        self._lock = threading.Lock()
+        self._ids = [r.id for r in lab.robots]
+        self._delta_p = np.array([r.delta_p_m for r in lab.robots])
+        self._ratio = np.array([r.half_axle_m / r.delta_p_m for r in lab.robots])
+        self.rows: list[dict[str, Any]] = []
+        self.truth: SimTruth | None = None
+        self.truth_speeds_max = 0.0
+        self.truth_wheels_max = 0.0
+        self.pose_stamps: dict[int, float] = {}
+        self.poses_received = 0
+        self.states: dict[int, RobotState] = {}
+        self.write_stamps: dict[int, list[float]] = defaultdict(list)
+        self.latencies_s: list[float] = []
+        self.mission = "waiting"
+        self.task_names: list[str] = []
+        self.last_errors: list[float] = []
+        self._t0: float | None = None
+        bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
+        bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
+        bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
+        bus.subscribe(bus.keys.telemetry, Telemetry, self._on_telemetry)
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def _on_truth(self, truth: SimTruth, key: str) -> None:
+        with self._lock:
+            self.truth = truth
+            if self.mission != "waiting":
+                self.truth_speeds_max = max(self.truth_speeds_max, max(truth.p_speeds))
+                self.truth_wheels_max = max(
+                    self.truth_wheels_max, float(np.abs(truth.wheel_speeds).max())
+                )
+
+    def _on_poses(self, poses: PoseSet, key: str) -> None:
+        with self._lock:
+            self.poses_received += 1
+            self.pose_stamps[poses.seq] = poses.stamp
+
+    def _on_state(self, state: RobotState, key: str) -> None:
+        with self._lock:
+            previous = self.states.get(state.robot)
+            self.states[state.robot] = state
+            command = state.last_command
+            if command is None or command.stamp == 0.0:
+                return
+            if (
+                previous is not None
+                and previous.last_command is not None
+                and (previous.last_command.stamp == command.stamp)
+            ):
+                return  # the same write, reported again
+            self.write_stamps[state.robot].append(command.stamp)
+            capture = self.pose_stamps.get(command.seq)
+            if capture is not None and self.mission != "waiting":
+                self.latencies_s.append(command.stamp - capture)
+
+    def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
+        with self._lock:
+            self.mission = telemetry.mission
+            self.task_names = list(telemetry.tasks)
+            self.last_errors = list(telemetry.task_errors)
+            truth = self.truth
+            if truth is None or telemetry.mission == "waiting" or telemetry.robots != self._ids:
+                return  # rows need the whole team and the truth beside them
+            if self._t0 is None:
+                self._t0 = telemetry.stamp
+            self.rows.append(self._row(telemetry, truth))
+
+    def _row(self, telemetry: Telemetry, truth: SimTruth) -> dict[str, Any]:
+        poses = np.array(truth.poses)
+        p_velocity = np.array(telemetry.p_velocity)
+        return {
+            "t": telemetry.stamp - self._t0,
+            "poses": poses,
+            "p": control_points(poses, self._delta_p),
+            "target": np.array(truth.target),
+            "target_velocity": np.zeros(2),
+            "task_velocities": np.array(telemetry.task_velocities),
+            "alpha": np.array(telemetry.alpha),
+            "beta": telemetry.beta,
+            "p_velocity": p_velocity,
+            "wheel_demand": to_wheels(
+                p_velocity, np.cos(poses[:, 2]), np.sin(poses[:, 2]), self._ratio
+            ),
+            "wheel_cmd": np.array(telemetry.wheel_speeds),
+            "wheel_applied": np.array(truth.wheel_speeds),
+            "p_speed": np.array(truth.p_speeds),
+            "errors": np.array(telemetry.task_errors),
+            "state": STATE_NAMES.index(telemetry.mission),
+            "entrapped": telemetry.entrapped,
+            "entrapment_error": math.nan,
+            "target_arrived": telemetry.target_arrived,
+            "step_us": telemetry.cycle_s * 1e6,
+        }
+
+    # --- reading it -------------------------------------------------------------------------
+
+    def links_up(self) -> set[int]:
+        with self._lock:
+            return {i for i, s in self.states.items() if s.link == "up"}
+
+    def progress_line(self, elapsed_s: float) -> str:
+        with self._lock:
+            errors = ", ".join(
+                f"{n} {e:.3f}" for n, e in zip(self.task_names, self.last_errors, strict=False)
+            )
+            up = sum(1 for s in self.states.values() if s.link == "up")
+            speed = max(self.truth.p_speeds) if self.truth else 0.0
+            return (
+                f"t={elapsed_s:5.1f}s  {self.mission:<10}  links {up}/{len(self._ids)}  "
+                f"poses {self.poses_received}  max |v_P| now {speed * 100:4.1f} cm/s  "
+                f"errors: {errors}"
+            )
+
+    def loop_figures(self) -> dict[str, Any]:
+        with self._lock:
+            seqs = sorted(self.pose_stamps)
+            expected = seqs[-1] - seqs[0] + 1 if seqs else 0
+            period = self.lab.period_s
+            jitter = [
+                abs(b - a - period)
+                for stamps in self.write_stamps.values()
+                for a, b in itertools.pairwise(stamps)
+            ]
+            return {
+                "poses_received": len(seqs),
+                "poses_lost": max(expected - len(seqs), 0),
+                "jitter_ms": quantiles(jitter, 1e3),
+                "latency_ms": quantiles(self.latencies_s, 1e3),
+                "commands_retried": sum(s.retries for s in self.states.values()),
+                "commands_failed": sum(s.failures for s in self.states.values()),
+            }
+
+    def trace(self) -> dict[str, np.ndarray]:
+        with self._lock:
+            rows = list(self.rows)
+        trace = {key: np.asarray([row[key] for row in rows]) for key in rows[0]}
+        trace.update(trace_constants(self.lab, self.task_names))
+        return trace
+
+    def write_run(self, run_dir: Path) -> dict[str, Any]:
+        """summary.json, trace.npz and the figures of the run; returns the summary."""
+        summary: dict[str, Any] = {"loop": self.loop_figures()}
+        if self.rows:
+            trace = self.trace()
+            summary = {**summarize(trace, {"mode": "live", "lab": self.lab.lab}), **summary}
+            summary["max_robot_speed_m_s"] = max(
+                summary["max_robot_speed_m_s"], self.truth_speeds_max
+            )
+            summary["max_wheel_speed_m_s"] = max(
+                summary["max_wheel_speed_m_s"], self.truth_wheels_max
+            )
+            save_trace(trace, run_dir / "trace.npz")
+            write_figures(trace, run_dir)
+        (run_dir / "summary.json").write_text(
+            json.dumps(summary, indent=2) + "\n", encoding="utf-8"
+        )
+        return summary
