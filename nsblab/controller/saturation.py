@@ -91,16 +91,6 @@ def largest_scale(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
     return _pick(start, stop)
 
 
-def _largest_scale_around_zero(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    """``largest_scale`` for a box with lo ≤ 0 ≤ hi, where only each moving component's room
-    in its own direction binds: min(1, min_j room_j / q_j)."""
-    room = np.where(q > 0.0, hi, lo)
-    with np.errstate(over="ignore"):
-        ratio = np.divide(room, q, out=np.full(q.shape, np.inf), where=q != 0.0)
-    stop = min(1.0, float(ratio.min(initial=np.inf)))
-    return stop if stop > 0.0 else 0.0
-
-
 def _pick(start: float, stop: float) -> float:
     stop = min(stop, 1.0)
     return stop if stop > 0.0 and stop >= start else 0.0
@@ -146,14 +136,37 @@ def sequential_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
     q, lower, upper = _commands(q, lower, upper)
     lo, hi = lower.copy(), upper.copy()
     tol = RESIDUAL_TOL * _scale(lower, upper)
-    # A box around 0 stays around 0 (every granted command fits), so the cheaper rule holds.
-    scale = _largest_scale_around_zero if lower.max() <= 0.0 <= upper.min() else largest_scale
+    if lower.max() <= 0.0 <= upper.min():
+        return _sequential_around_zero(q, lo, hi, tol)
     alpha = np.zeros(q.shape[0])
     for k, row in enumerate(q):
-        a = scale(row, lo, hi)
+        a = largest_scale(row, lo, hi)
         if a > 0.0:
             alpha[k] = a
             _shrink(lo, hi, a * row, tol)
+    return alpha
+
+
+def _sequential_around_zero(
+    q: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float
+) -> np.ndarray:
+    """Eq. (10) for a box around 0, which stays around 0 (every granted command fits): only each
+    moving component's room in its own direction binds, ᾱ_k = min(1, min_j room_j / q_kj)."""
+    up = q > 0.0
+    moving = q != 0.0
+    safe = np.where(moving, q, 1.0)
+    alpha = np.zeros(q.shape[0])
+    for k in range(q.shape[0]):
+        with np.errstate(over="ignore"):  # a tiny command gives an infinite, correct, ratio
+            ratio = np.where(up[k], hi, lo) / safe[k]
+        a = min(1.0, float(ratio[moving[k]].min(initial=np.inf)))
+        if a > 0.0:
+            alpha[k] = a
+            used = a * q[k]
+            lo -= used
+            hi -= used
+            lo[lo >= -tol] = 0.0  # exhausted stays exhausted; rounding never excludes 0
+            hi[hi <= tol] = 0.0
     return alpha
 
 

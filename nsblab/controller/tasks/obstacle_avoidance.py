@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
 
-BRUTE_FORCE_MAX = 64
+BRUTE_FORCE_MAX = 32  # above this a k-d tree is faster than all pairs
 
 
 def nearest_obstacles(
@@ -124,6 +124,7 @@ class ObstacleStep(TaskStep):
         self.robots = robots  # indices of the active robots, one row each
         self.u = u  # (m, 2) unit directions away from the obstacles
         self.set_based = set_based
+        self.gram = (u * u).sum(axis=1) + damping**2  # diagonal of J Jᵀ + λ² I
 
     @property
     def conditional(self) -> bool:
@@ -151,7 +152,7 @@ class ObstacleStep(TaskStep):
         return out
 
     def solve_gram(self, y: np.ndarray) -> np.ndarray:
-        return y / ((self.u * self.u).sum(axis=1) + self.damping**2)
+        return y / self.gram
 
     def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = np.repeat(np.arange(self.rows), 2)

@@ -23,7 +23,7 @@ import numpy as np
 from nsblab.controller.pinv import solve_cyclic_spd
 from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
 
-SMALL_TEAM = 24  # up to this many robots the l×l Gram is inverted once per step
+SMALL_TEAM = 12  # up to this many robots the l×l Gram is inverted once per step
 
 
 def angular_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
