@@ -43,6 +43,7 @@ class Keys:
         self.prefix = f"{ROOT}/{lab}"
         self.everything = f"{self.prefix}/**"
         self.poses = f"{self.prefix}/vision/poses"
+        self.vision_status = f"{self.prefix}/vision/status"
         self.telemetry = f"{self.prefix}/controller/telemetry"
         self.mission = f"{self.prefix}/controller/mission"
         self.estop = f"{self.prefix}/control/estop"

@@ -122,6 +122,28 @@ class PoseSet(Message):
         return self
 
 
+class CameraStatus(_Part):
+    """One camera over the last second: frame rate and the robots' markers it detected."""
+
+    camera: Name
+    fps: NonNegative
+    markers: Count = 0
+
+
+class VisionStatus(Message):
+    """``vision/status``: the localizer's health, about once a second (for the monitor)."""
+
+    KIND: ClassVar[str] = "vision_status"
+    kind: Literal["vision_status"] = "vision_status"
+    stamp: Stamp
+    cameras: list[CameraStatus]
+    robots_seen_by_both: Count = 0
+    disagreement_m: NonNegative = Field(default=0.0, description="largest two-camera gap, m")
+    missing: list[Count] = Field(default_factory=list, description="robots reported missing")
+    locate_ms: NonNegative = Field(default=0.0, description="median localizer time per set")
+    warnings: list[Text] = Field(default_factory=list, max_length=20)
+
+
 # --- commands and robot state -----------------------------------------------------------------
 
 
@@ -384,6 +406,7 @@ JSON_KINDS: tuple[type[Message], ...] = (
     MissionState,
     EStop,
     SimTruth,
+    VisionStatus,
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {m.KIND: m for m in (*JSON_KINDS, CameraFrame)}
 _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
@@ -395,7 +418,8 @@ _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
         | MissionCommand
         | MissionState
         | EStop
-        | SimTruth,
+        | SimTruth
+        | VisionStatus,
         Field(discriminator="kind"),
     ]
 )

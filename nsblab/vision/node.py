@@ -10,12 +10,21 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
+from collections import Counter
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from nsblab.bus.messages import CameraFrame, PoseSet, RobotPose, TargetEstimate
+from nsblab.bus.messages import (
+    CameraFrame,
+    CameraStatus,
+    PoseSet,
+    RobotPose,
+    TargetEstimate,
+    VisionStatus,
+)
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
@@ -63,8 +72,10 @@ class VisionNode:
         self.localizer = Localizer(lab, load_calibrations(lab, config_dir))
         self.reader = FrameSetReader(self.sources, lab.vision.pair_tolerance_s)
         self._poses = bus.publisher(bus.keys.poses, PoseSet)
+        self._status = bus.publisher(bus.keys.vision_status, VisionStatus)
         self.seq = 0
         self._warned: set[str] = set()
+        self._window = StatusWindow([c.id for c in lab.cameras])
 
     def start(self) -> None:
         for source in self.sources:
@@ -86,10 +97,14 @@ class VisionNode:
             frames = self.reader.next_set(timeout=0.5)
             if frames is None:
                 continue
+            started = time.perf_counter()
             located = self.localizer.locate(frames)
             self._report_warnings(located)
             self.seq += 1
             self._poses.put(self._message(located))
+            self._window.add(frames, located, time.perf_counter() - started)
+            if self._window.due():
+                self._status.put(self._window.status())
 
     def _message(self, located: Localization) -> PoseSet:
         target = located.target
@@ -122,3 +137,65 @@ class VisionNode:
     def close(self) -> None:
         self.reader.stop()
         self.localizer.close()
+
+
+class StatusWindow:
+    """Per-camera frame rates and detections over about a second, for ``vision/status``."""
+
+    PERIOD_S = 1.0
+
+    def __init__(self, camera_ids: list[str]) -> None:
+        self.camera_ids = camera_ids
+        self._reset(time.monotonic())
+
+    def _reset(self, now: float) -> None:
+        self._start = now
+        self._frames: Counter[str] = Counter()
+        self._markers: Counter[str] = Counter()
+        self._sets = 0
+        self._both = 0
+        self._disagreement = 0.0
+        self._missing: list[int] = []
+        self._warnings: list[str] = []
+        self._times: list[float] = []
+
+    def add(self, frames, located: Localization, seconds: float) -> None:
+        for frame in frames:
+            if getattr(frame, "image", None) is not None:
+                self._frames[frame.camera_id] += 1
+        for robot in located.robots:
+            for camera in robot.cameras:
+                self._markers[camera] += 1
+        self._sets += 1
+        self._both = sum(1 for r in located.robots if len(r.cameras) > 1)
+        self._disagreement = max([self._disagreement, *(r.disagreement_m for r in located.robots)])
+        self._missing = list(located.missing)
+        self._warnings = [w[:200] for w in located.warnings][:20]
+        self._times.append(seconds)
+
+    def due(self) -> bool:
+        return time.monotonic() - self._start >= self.PERIOD_S
+
+    def status(self) -> VisionStatus:
+        now = time.monotonic()
+        span = max(now - self._start, 1e-6)
+        sets = max(self._sets, 1)
+        times = sorted(self._times)
+        message = VisionStatus(
+            stamp=time.time(),
+            cameras=[
+                CameraStatus(
+                    camera=c,
+                    fps=self._frames[c] / span,
+                    markers=round(self._markers[c] / sets),
+                )
+                for c in self.camera_ids
+            ],
+            robots_seen_by_both=self._both,
+            disagreement_m=self._disagreement,
+            missing=self._missing,
+            locate_ms=1e3 * times[len(times) // 2] if times else 0.0,
+            warnings=self._warnings,
+        )
+        self._reset(now)
+        return message
