@@ -20,6 +20,8 @@ COMMAND_MODULES = [
     "nsblab.vision.commands",  # calibrate, locate
     "nsblab.bus.commands",  # router, estop
     "nsblab.system.commands",  # node, run, demo
+    "nsblab.monitor.commands",  # monitor
+    "nsblab.recording.commands",  # record, replay, plot
 ]
 
 
