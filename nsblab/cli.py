@@ -1,4 +1,9 @@
-"""The ``nsblab`` command: one sub-command per capability, each registered by its own package."""
+"""The ``nsblab`` command: one sub-command per capability, each registered by its own package.
+
+Only the module of the sub-command being run is imported (OpenCV, SciPy and Zenoh take seconds
+to import on a small machine, and every node is a process of its own); ``nsblab --help`` lists
+them all from the table below without importing any.
+"""
 
 from __future__ import annotations
 
@@ -10,41 +15,52 @@ from collections.abc import Sequence
 from nsblab import __version__
 from nsblab.errors import UserError
 
-# Each module defines ``register(subparsers)``, adding its sub-commands with a ``func`` default
-# that takes the parsed arguments and returns an exit code.
-COMMAND_MODULES = [
-    "nsblab.controller.commands",  # sim
-    "nsblab.sim_backend.emulate_command",  # emulate
-    "nsblab.driver.commands",  # khepera
-    "nsblab.sim_backend.render_command",  # render
-    "nsblab.vision.commands",  # calibrate, locate
-    "nsblab.bus.commands",  # router, estop
-    "nsblab.system.commands",  # node, run, demo
-    "nsblab.monitor.commands",  # monitor
-    "nsblab.recording.commands",  # record, replay, plot
-]
+# Sub-command → (module defining ``register(subparsers)``, one-line help). A module's
+# ``register`` adds its sub-commands with a ``func`` default that takes the parsed arguments
+# and returns an exit code.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("nsblab.system.commands", "the escort mission on the built-in emulated lab"),
+    "run": ("nsblab.system.commands", "the lab daemon: start and supervise the nodes"),
+    "node": ("nsblab.system.commands", "run one node (vision, controller, driver, emulator)"),
+    "sim": ("nsblab.controller.commands", "the escort mission offline, faster than real time"),
+    "emulate": ("nsblab.sim_backend.emulate_command", "emulate a Khepera II team"),
+    "khepera": ("nsblab.driver.commands", "send one command to one robot over its serial link"),
+    "render": ("nsblab.sim_backend.render_command", "write the virtual cameras' views as PNG"),
+    "calibrate": ("nsblab.vision.commands", "fit a camera's image→floor mapping"),
+    "locate": ("nsblab.vision.commands", "the floor poses seen in still images, as JSON"),
+    "router": ("nsblab.bus.commands", "run a Zenoh router joining the lab's machines"),
+    "estop": ("nsblab.bus.commands", "stop every robot of the lab (latched until --reset)"),
+    "monitor": ("nsblab.monitor.commands", "the live terminal monitor"),
+    "record": ("nsblab.recording.commands", "record every message of the lab to MCAP"),
+    "replay": ("nsblab.recording.commands", "republish a recording on Zenoh"),
+    "plot": ("nsblab.recording.commands", "the paper's figures from a recording"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; the chosen command's module defines its arguments, the others are listed."""
     parser = argparse.ArgumentParser(
         prog="nsblab",
         description="NSB control with actuator-saturation management for a Khepera II team.",
     )
     parser.add_argument("--version", action="version", version=f"nsblab {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue  # during development a capability may not exist yet
-        module.register(subparsers)
+    chosen = COMMANDS[command][0] if command in COMMANDS else None
+    if chosen is not None:
+        importlib.import_module(chosen).register(subparsers)
+    for name, (module, help_text) in COMMANDS.items():
+        if module != chosen:
+            subparsers.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
+def _command_of(argv: Sequence[str]) -> str | None:
+    return next((arg for arg in argv if not arg.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
