@@ -18,18 +18,16 @@ import yaml
 from nsblab.bus import Bus, BusError, EStop, PoseSet, open_session
 from nsblab.config import Lab, resolve_config_path
 
-# The real command line with only the bus commands registered (the others import OpenCV and
-# SciPy, seconds per process on a busy machine).
-RUN = (
-    "import sys; from nsblab import cli; cli.COMMAND_MODULES[:] = ['nsblab.bus.commands']; "
-    "sys.exit(cli.main(sys.argv[1:]))"
-)
 NOW = 1_700_000_000.0
 
 
 def nsblab(*args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-c", RUN, *args], capture_output=True, text=True, timeout=60, **kw
+        [sys.executable, "-P", "-m", "nsblab", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        **kw,
     )
 
 
@@ -48,7 +46,7 @@ class Router:
     def __init__(self, config: Path, *listen: str) -> None:
         args = [a for ep in listen for a in ("--listen", ep)]
         self.process = subprocess.Popen(
-            [sys.executable, "-c", RUN, "router", "--config", str(config), *args],
+            [sys.executable, "-P", "-m", "nsblab", "router", "--config", str(config), *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
