@@ -135,9 +135,10 @@ def sequential_scaling(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> n
     """
     q, lower, upper = _commands(q, lower, upper)
     lo, hi = lower.copy(), upper.copy()
-    tol = RESIDUAL_TOL * _scale(lower, upper)
-    if lower.max() <= 0.0 <= upper.min():
+    if lower.size and lower.max() <= 0.0 <= upper.min():
+        tol = RESIDUAL_TOL * max(-float(lower.min()), float(upper.max()))
         return _sequential_around_zero(q, lo, hi, tol)
+    tol = RESIDUAL_TOL * _scale(lower, upper)
     alpha = np.zeros(q.shape[0])
     for k, row in enumerate(q):
         a = largest_scale(row, lo, hi)

@@ -10,11 +10,13 @@ and its inverse f = (v_l + v_r)/2, s = (Δ_P/b)(v_r − v_l)/2, v_P = R(θ) (f, 
 ‖v_P‖² = f² + s² (with Δ_P = b, ‖v_P‖² = (v_l² + v_r²)/2).
 
 The firmware takes integer speeds (one unit = ``speed_unit_m_s``, 8 mm/s on the Khepera II, see
-``nsblab.driver.units``). ``quantise_wheels`` picks, per robot, the nearest of the (up to four)
-lattice points around the continuous command that keeps both wheels inside their limits and,
-when asked, ‖v_P‖ ≤ v_max; if none qualifies it starts from the point toward zero and steps the
-faster wheel toward zero until both constraints hold (at worst the robot stops), so the world
-never sees a wheel beyond its limit nor, when bounded, a point P faster than v_max.
+``nsblab.driver.units``). ``quantise_wheels`` first clips each wheel into its limits, as the
+motors would (only commands whose saturation was not managed in wheel space get there), then
+picks, per robot, the nearest of the (up to four) lattice points around it that keeps both wheels
+inside their limits and, when asked, ‖v_P‖ ≤ v_max; if none qualifies it starts from the point
+toward zero and steps the faster wheel toward zero until both constraints hold (at worst the
+robot stops). So the world never sees a wheel beyond its limit nor, when bounded, a point P
+faster than v_max.
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ def quantise_wheels(
     unit: (l,) m/s per firmware unit; lower_units, upper_units: (l,) integer wheel limits;
     ratio: (l,) b/Δ_P; v_max: (l,) bound on ‖v_P‖, or None for wheel limits only.
     """
-    x = wheels / unit[:, None]
+    x = np.clip(wheels / unit[:, None], lower_units[:, None], upper_units[:, None])
     # The nearest corner is the per-wheel rounding; search the others only where it fails.
     units = np.rint(x)
     ok = _admissible(units, unit, lower_units, upper_units, ratio, v_max)

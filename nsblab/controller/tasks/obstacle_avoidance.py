@@ -12,7 +12,7 @@ Each active robot contributes one row u_iᵀ = (p_i − o_i)ᵀ/‖p_i − o_i�
 obstacle is treated as fixed over the step). Rows of different robots never share a column, so
 J Jᵀ = diag(‖u_i‖²) and everything is O(l). Below ``threshold`` the direction is undefined and
 the row is zero (the damped inverse then gives no command). The nearest search is brute force
-for small teams and a k-d tree above ``BRUTE_FORCE_MAX`` robots (O(l log l)).
+over all pairs for small teams and a k-d tree above ``BRUTE_FORCE_MAX`` robots (O(l log l)).
 
 Activation. With ``distance`` (the paper's literal rule) a row is active whenever σ_i < d; the
 task then drives σ_i to d exponentially from below and, while active, removes every lower-priority
@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
 
-BRUTE_FORCE_MAX = 32  # above this a k-d tree is faster than all pairs
+BRUTE_FORCE_MAX = 200  # above this a k-d tree is faster than all pairs
 
 
 def nearest_obstacles(
@@ -59,10 +59,12 @@ def nearest_obstacles(
 
 
 def _nearest_robot_brute(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d2 = ((p[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+    # All pairs as ‖p‖² + ‖c‖² − 2 p·c (one matrix product); the gap is then recomputed exactly.
+    d2 = (p * p).sum(axis=1)[:, None] + (centres * centres).sum(axis=1)[None, :] - 2 * p @ centres.T
     np.fill_diagonal(d2, np.inf)
     other = np.argmin(d2, axis=1)
-    return other, np.sqrt(d2[np.arange(p.shape[0]), other])
+    diff = p - centres[other]
+    return other, np.sqrt((diff * diff).sum(axis=1))
 
 
 def _nearest_robot_tree(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,9 +102,8 @@ class ObstacleAvoidanceTask(Task):
         active = np.flatnonzero(clearance < self.safety_distance)
         diff = formation.points[active] - obstacle[active]
         dist = np.sqrt((diff * diff).sum(axis=1))
-        defined = dist > self.threshold
-        u = np.zeros_like(diff)
-        u[defined] = diff[defined] / dist[defined, None]
+        u = diff / np.maximum(dist, self.threshold)[:, None]
+        u[dist <= self.threshold] = 0.0
         error = self.safety_distance - (dist - rim[active])
         return ObstacleStep(
             formation.size, active, u, error, self.gain, self.damping, self.set_based

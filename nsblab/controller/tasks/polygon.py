@@ -57,9 +57,8 @@ class PolygonTask(Task):
         ordered = formation.points[order]
         edge = np.concatenate((ordered[1:], ordered[:1])) - ordered
         length = np.sqrt((edge * edge).sum(axis=1))
-        defined = length > self.threshold
-        u = np.zeros_like(edge)
-        u[defined] = edge[defined] / length[defined, None]
+        u = edge / np.maximum(length, self.threshold)[:, None]
+        u[length <= self.threshold] = 0.0
         error = self.edge_length(size) - length
         return PolygonStep(size, order, u, error, self.gain, self.damping)
 
