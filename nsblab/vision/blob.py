@@ -67,35 +67,35 @@ class BlobDetector:
         if image.ndim != 3:
             return None  # a grey image has no colour to find
         k = self.step
-        small = np.ascontiguousarray(image[::k, ::k]) if k > 1 else image
-        count, _, stats, _ = cv2.connectedComponentsWithStats(self.mask(small), connectivity=8)
-        scale = k * k
-        # A blob shows in the subsampled mask if it spans a few samples; keep generous bounds.
-        candidates = [
-            k
-            for k in range(1, count)
-            if stats[k, cv2.CC_STAT_AREA] * scale >= 0.25 * self.min_area
-            and stats[k, cv2.CC_STAT_AREA] * scale <= 4.0 * self.max_area
-        ]
-        candidates.sort(key=lambda k: -stats[k, cv2.CC_STAT_AREA])
+        height, width = image.shape[:2]
+        # Every k-th pixel (nearest-neighbour resize: much faster than a strided copy).
+        small = cv2.resize(image, (width // k, height // k), interpolation=cv2.INTER_NEAREST)
+        # Outer contours are much cheaper than labelling the whole mask; each candidate's
+        # bounding box (in full-resolution px) bounds its area from above.
+        contours, _ = cv2.findContours(self.mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        boxes = [cv2.boundingRect(c) for c in contours]
+        area = [(w + 1) * (h + 1) * k * k for _, _, w, h in boxes]
+        order = sorted(
+            (i for i in range(len(boxes)) if area[i] >= 0.5 * self.min_area),
+            key=lambda i: -area[i],
+        )
         best: Blob | None = None
-        for c in candidates:
-            if best is not None and stats[c, cv2.CC_STAT_AREA] * scale < 0.25 * best.area_px:
-                break  # much smaller than the best measured already
-            blob = self._measure(image, stats[c])
+        for i in order:
+            if best is not None and area[i] < best.area_px:
+                break  # cannot beat the best measured already
+            blob = self._measure(image, boxes[i])
             if blob is not None and (best is None or blob.area_px > best.area_px):
                 best = blob
         return best
 
-    def _measure(self, image: np.ndarray, stat: np.ndarray) -> Blob | None:
-        """The full-resolution blob inside a candidate's (padded) window."""
+    def _measure(self, image: np.ndarray, box: tuple[int, int, int, int]) -> Blob | None:
+        """The full-resolution blob inside a candidate's box (subsampled px), padded."""
         height, width = image.shape[:2]
         k = self.step
+        x, y, w, h = box
         pad = 2 * k
-        x0 = max(int(stat[cv2.CC_STAT_LEFT]) * k - pad, 0)
-        y0 = max(int(stat[cv2.CC_STAT_TOP]) * k - pad, 0)
-        x1 = min(int(stat[cv2.CC_STAT_LEFT] + stat[cv2.CC_STAT_WIDTH]) * k + pad, width)
-        y1 = min(int(stat[cv2.CC_STAT_TOP] + stat[cv2.CC_STAT_HEIGHT]) * k + pad, height)
+        x0, y0 = max(x * k - pad, 0), max(y * k - pad, 0)
+        x1, y1 = min((x + w) * k + pad, width), min((y + h) * k + pad, height)
         return self._largest(self.mask(image[y0:y1, x0:x1]), (x0, y0), (width, height))
 
     def _largest(

@@ -201,11 +201,12 @@ class CameraCalibration:
         c = vt[-1]
         return c[:3] / c[3]
 
-    def metres_per_pixel(self, z: float) -> float:
-        """Floor distance of one pixel at the image centre, on the plane at height z (m/px)."""
+    def metres_per_pixel(self, z: float, at: tuple[float, float] | None = None) -> float:
+        """Floor size of one pixel at image point ``at`` (default: the centre), on the plane at
+        height z (m/px; the square root of the pixel's floor area)."""
         w, h = self.image_size
-        centre = np.array([[w / 2, h / 2], [w / 2 + 1, h / 2], [w / 2, h / 2 + 1]])
-        xy = self.to_plane(centre, z)
+        u, v = at if at is not None else (w / 2, h / 2)
+        xy = self.to_plane(np.array([[u, v], [u + 1, v], [u, v + 1]]), z)
         (ax, ay), (bx, by) = xy[1] - xy[0], xy[2] - xy[0]
         return float(np.sqrt(abs(ax * by - ay * bx)))
 

@@ -79,6 +79,8 @@ class MarkerDetector:
 
     ``coarse_scale`` (0 < s ≤ 1): find markers at s× resolution, then measure each at full
     resolution (see the module docstring). ``intrinsics``: undistort the corners.
+    ``max_side_px``: the largest marker side expected in the image, if known (it bounds the
+    adaptive-threshold window; OpenCV's default windows otherwise).
     """
 
     FINE_MARGIN = 0.6  # of the marker side, around each coarse detection
@@ -88,6 +90,7 @@ class MarkerDetector:
         vision: Vision,
         intrinsics: Intrinsics | None = None,
         coarse_scale: float = 1.0,
+        max_side_px: float | None = None,
     ) -> None:
         if not 0 < coarse_scale <= 1:
             raise ValueError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
@@ -95,6 +98,12 @@ class MarkerDetector:
         self.coarse_scale = coarse_scale
         fine = cv2.aruco.DetectorParameters()
         fine.cornerRefinementMethod = REFINEMENT[vision.corner_refinement]
+        if max_side_px is not None:
+            # Adaptive-threshold windows 3, 13, … up to ~0.4 of the largest marker side: a
+            # window much wider than a marker's cells adds cost and no detections (measured:
+            # windows 3 and 13 find every marker 16–36 px wide that windows 3, 13, 23 find, in
+            # 60 % of the time).
+            fine.adaptiveThreshWinSizeMax = max(13, int(0.4 * max_side_px))
         self._fine = cv2.aruco.ArucoDetector(self.dictionary, fine)
         coarse = cv2.aruco.DetectorParameters()
         coarse.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # only to find them
@@ -113,9 +122,14 @@ class MarkerDetector:
             found = self._detect_coarse_to_fine(gray)
         else:
             found = self._detect(self._fine, gray)
+        if not found:
+            return []
+        ids = [i for i, _ in found]
+        corners = np.stack([c for _, c in found])  # (n, 4, 2)
         if self.edge_bias_px:
-            found = [(i, offset_edges(c, self.edge_bias_px)) for i, c in found]
-        return [MarkerDetection(i, self._undistort(c)) for i, c in found]
+            corners = offset_edges(corners, self.edge_bias_px)
+        corners = self._undistort(corners)
+        return [MarkerDetection(i, c) for i, c in zip(ids, corners, strict=True)]
 
     @staticmethod
     def _detect(
@@ -151,28 +165,35 @@ class MarkerDetector:
         return [(i, c) for i, cs in out.items() for c in cs]
 
     def _undistort(self, corners: np.ndarray) -> np.ndarray:
+        """Corners (n, 4, 2) of the lens's image → those of the ideal pinhole camera K."""
         if self._k is None:
             return corners
         points = cv2.undistortPoints(corners.reshape(-1, 1, 2), self._k, self._dist, P=self._k)
-        return points.reshape(4, 2).astype(float)
+        return points.reshape(corners.shape).astype(float)
+
+
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
 
 
 def offset_edges(corners: np.ndarray, delta: float) -> np.ndarray:
-    """The quad (4, 2) with every edge line moved outward by ``delta`` px, corners re-intersected.
+    """Quads (..., 4, 2) with every edge line moved outward by ``delta`` px, corners re-intersected.
 
     Corner i joins edges i−1 and i; with their outward unit normals n₁, n₂ the new corner c'
-    solves n₁·(c' − c) = n₂·(c' − c) = delta.
+    solves n₁·(c' − c) = n₂·(c' − c) = delta, i.e. by Cramer's rule
+    c' − c = delta (n₂ᵧ − n₁ᵧ, n₁ₓ − n₂ₓ) / (n₁ₓ n₂ᵧ − n₁ᵧ n₂ₓ).
     """
-    edges = np.roll(corners, -1, axis=0) - corners
-    normals = np.column_stack([edges[:, 1], -edges[:, 0]])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    x, y = corners[:, 0], corners[:, 1]
-    if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:
-        normals = -normals  # the quad runs the other way round: flip to point outward
-    a = np.stack([np.roll(normals, 1, axis=0), normals], axis=1)  # (4, 2, 2)
-    if np.any(np.abs(np.linalg.det(a)) < 1e-6):
-        return corners  # degenerate quad: leave it alone
-    return corners + np.linalg.solve(a, np.full((4, 2, 1), delta))[..., 0]
+    edges = corners[..., _NEXT, :] - corners
+    normals = np.stack([edges[..., 1], -edges[..., 0]], axis=-1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    x, y = corners[..., 0], corners[..., 1]
+    area2 = np.sum(x * y[..., _NEXT] - x[..., _NEXT] * y, axis=-1)  # twice the signed area
+    normals *= np.where(area2 < 0, -1.0, 1.0)[..., None, None]  # point them outward
+    n1, n2 = normals[..., _PREV, :], normals
+    det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
+    ok = np.abs(det) > 1e-6  # parallel edges at a corner: a degenerate quad, left alone
+    shift = np.stack([n2[..., 1] - n1[..., 1], n1[..., 0] - n2[..., 0]], axis=-1)
+    return corners + np.where(ok[..., None], delta * shift / np.where(ok, det, 1.0)[..., None], 0)
 
 
 def _window_parameters(fine: cv2.aruco.DetectorParameters) -> cv2.aruco.DetectorParameters:

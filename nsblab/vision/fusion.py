@@ -61,15 +61,15 @@ class SquareFit:
 
 def fit_square(corners: np.ndarray, size: float) -> SquareFit:
     """Least-squares square of side ``size`` through corners (4, 2) in ArUco order."""
-    centre = corners.mean(axis=0)
+    centre = corners.sum(axis=0) / 4
     p = corners - centre
     q = size * _UNIT_SQUARE
-    cross = float(np.sum(q[:, 0] * p[:, 1] - q[:, 1] * p[:, 0]))
-    dot = float(np.sum(q * p))
+    cross = float(q[:, 0] @ p[:, 1] - q[:, 1] @ p[:, 0])
+    dot = float(q[:, 0] @ p[:, 0] + q[:, 1] @ p[:, 1])
     phi = math.atan2(cross, dot)
     c, s = math.cos(phi), math.sin(phi)
-    fitted = q @ np.array([[c, s], [-s, c]])
-    rms = float(np.sqrt(np.mean(np.sum((p - fitted) ** 2, axis=1))))
+    residual = p - q @ np.array([[c, s], [-s, c]])
+    rms = math.sqrt(float(np.einsum("ij,ij->", residual, residual)) / 4)
     return SquareFit(centre, phi, rms)
 
 
@@ -107,7 +107,8 @@ def marker_view(
 def polygon_area(points: np.ndarray) -> float:
     """Area of a simple polygon (shoelace), in the points' units squared."""
     x, y = points[:, 0], points[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)))
+    xn, yn = np.append(x[1:], x[0]), np.append(y[1:], y[0])
+    return 0.5 * abs(float(x @ yn - xn @ y))
 
 
 @dataclass(frozen=True)

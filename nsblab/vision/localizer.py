@@ -114,7 +114,7 @@ class Localizer:
 
     ``calibrations``: one ``CameraCalibration`` per configured camera (a mapping by camera id or
     a sequence). ``coarse_scale``: the detection's coarse pass (``MarkerDetector``); by default
-    chosen per camera so the robots' markers stay ≥ 20 px in it. ``threads``: detect the cameras
+    chosen per camera so the robots' markers stay ≥ 24 px in it. ``threads``: detect the cameras
     concurrently.
     """
 
@@ -133,14 +133,13 @@ class Localizer:
         if missing:
             raise UserError(f"no calibration for camera(s) {', '.join(missing)}")
         self.calibrations = {c: calibrations[c] for c in self.camera_ids}
-        self.detectors = {
-            c: MarkerDetector(
-                lab.vision,
-                cal.intrinsics,
-                coarse_scale if coarse_scale is not None else self._auto_scale(cal),
-            )
-            for c, cal in self.calibrations.items()
-        }
+        self.detectors = {}
+        for camera_id, cal in self.calibrations.items():
+            smallest, largest = self._marker_sides_px(cal)
+            scale = coarse_scale
+            if scale is None:  # coarse pass only where the markers stay big enough in it
+                scale = 0.5 if 0.5 * smallest >= COARSE_MIN_SIDE_PX else 1.0
+            self.detectors[camera_id] = MarkerDetector(lab.vision, cal.intrinsics, scale, largest)
         self.blobs = BlobDetector(lab.vision)
         self.robots_by_marker: dict[int, Robot] = {r.marker_id: r for r in lab.robots}
         self.presence = Presence([r.id for r in lab.robots], lab.vision.missing_after_frames)
@@ -154,14 +153,17 @@ class Localizer:
             else None
         )
 
-    def _auto_scale(self, calibration: CameraCalibration) -> float:
-        """Coarse-pass scale keeping the smallest marker ≥ COARSE_MIN_SIDE_PX; 1 if too small."""
+    def _marker_sides_px(self, calibration: CameraCalibration) -> tuple[float, float]:
+        """Smallest and largest robot-marker side (px) in a camera's image: at its corners and
+        at its centre."""
+        w, h = calibration.image_size
+        spots = [(w / 2, h / 2), (0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)]
         sides = [
-            r.marker_size_m / calibration.metres_per_pixel(r.marker_height_m)
+            r.marker_size_m / calibration.metres_per_pixel(r.marker_height_m, spot)
             for r in self.lab.robots
+            for spot in spots
         ]
-        scale = COARSE_MIN_SIDE_PX / min(sides)
-        return 0.5 if scale <= 0.5 else 1.0
+        return min(sides), max(sides)
 
     def close(self) -> None:
         if self._pool is not None:
