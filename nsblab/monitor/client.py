@@ -1,0 +1,120 @@
+"""The monitor's bus side: one session that feeds a :class:`LabModel` and sends operator acts.
+
+``MonitorClient(lab, connect=[…])`` opens a Zenoh session from the lab's ``zenoh`` section (peer
+mode, or client through the router) plus extra connect endpoints, subscribes to everything the
+model reads, watches liveliness and asks the controller for the mission state every
+``MISSION_POLL_S`` (telemetry carries the phase too, but not while the controller is idle).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Sequence
+
+from nsblab.bus.messages import (
+    EStop,
+    MissionCommand,
+    MissionState,
+    PoseSet,
+    RobotState,
+    Telemetry,
+    VisionStatus,
+    WheelCommand,
+)
+from nsblab.bus.session import Bus, BusError, DropStats
+from nsblab.config.schema import Lab
+from nsblab.monitor.model import LabModel
+
+MISSION_POLL_S = 2.0
+MISSION_TIMEOUT_S = 2.0
+ESTOP_REPEATS = 5  # as `nsblab estop`: one lost datagram must not lose an e-stop
+ESTOP_INTERVAL_S = 0.02
+MATCH_WAIT_S = 1.0
+
+
+def drop_counts(stats: DropStats) -> dict[str, int]:
+    """Invalid and handler-failed messages per kind (the latter as ``kind (handler)``)."""
+    for _ in range(3):  # a Zenoh thread may add a key while we copy
+        try:
+            counts = {k: n for k, n in dict(stats.dropped).items() if n}
+            counts |= {f"{k} (handler)": n for k, n in dict(stats.handler_errors).items() if n}
+            return counts
+        except RuntimeError:
+            continue
+    return {}
+
+
+class MonitorClient:
+    """The monitor's session on the lab's bus and its model; ``close()`` ends both."""
+
+    def __init__(
+        self,
+        lab: Lab,
+        connect: Sequence[str] = (),
+        stale_frames: int | None = None,
+        node: str | None = None,
+        poll_mission: bool = True,
+    ) -> None:
+        self.lab = lab
+        self.bus = Bus(lab, node or f"monitor-{os.getpid()}", connect=list(connect))
+        self.model = LabModel(lab, stale_frames, drop_counts=lambda: drop_counts(self.bus.stats))
+        keys, model = self.bus.keys, self.model
+        self.bus.subscribe(keys.poses, PoseSet, model.on_poses)
+        self.bus.subscribe(keys.cmd_all, WheelCommand, model.on_command)
+        self.bus.subscribe(keys.state_all, RobotState, model.on_state)
+        self.bus.subscribe(keys.telemetry, Telemetry, model.on_telemetry)
+        self.bus.subscribe(keys.vision_status, VisionStatus, model.on_vision)
+        self.bus.subscribe(keys.estop, EStop, model.on_estop)
+        self.bus.watch_alive(model.on_alive)
+        self._estop = self.bus.publisher(keys.estop, EStop)
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        if poll_mission:
+            self._poller = threading.Thread(target=self._poll, name="mission-poll", daemon=True)
+            self._poller.start()
+
+    def _poll(self) -> None:
+        while not self._stop.is_set():
+            # No controller (yet): telemetry or the next poll will tell.
+            with contextlib.suppress(BusError):
+                self.mission("state")
+            self._stop.wait(MISSION_POLL_S)
+
+    def mission(self, action: str) -> MissionState:
+        """Send ``action`` (start, pause, resume, state) to the controller; its reply.
+
+        BusError when no controller answers or the reply is an error.
+        """
+        reply = self.bus.request(
+            self.bus.keys.mission,
+            MissionCommand(action=action, by="monitor", stamp=time.time()),
+            MissionState,
+            timeout_s=MISSION_TIMEOUT_S,
+        )
+        self.model.on_mission(reply, action)
+        return reply
+
+    def estop(self, engaged: bool, reason: str = "") -> bool:
+        """Publish an e-stop (engaged) or its reset, several times; False if nobody listened."""
+        matched = self._estop.wait_matching(MATCH_WAIT_S)
+        for _ in range(ESTOP_REPEATS):
+            message = EStop(engaged=engaged, by="monitor", stamp=time.time(), reason=reason)
+            self._estop.put(message)
+            self.model.on_estop(message)  # shown at once (a local echo is harmless)
+            time.sleep(ESTOP_INTERVAL_S)
+        return matched
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(MISSION_TIMEOUT_S + 1)
+        self.bus.close()
+
+    def __enter__(self) -> MonitorClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
