@@ -4,7 +4,10 @@
 camera's projection from one image of reference markers (see ``nsblab.vision.calibration``) and
 writes the calibration file: ``--out``, else the camera's ``calibration:`` path in the config
 (relative to the config file). REF markers without a ``size`` take the first robot's
-``marker_size_m`` (or ``--marker-size``).
+``marker_size_m`` (or ``--marker-size``). A lens is modelled with the camera's configured
+``intrinsics``, or with intrinsics estimated from ChArUco board images (``--charuco IMG…``,
+``--board``, ``--square``, ``--marker``); either way they are stored in the calibration file and
+the corners are undistorted with them.
 
 ``nsblab locate --config FILE IMAGE [IMAGE]`` runs the localizer on one image per camera, in the
 config's camera order, and prints the pose set as JSON: ``{"robots": [{"id", "x", "y", "theta",
@@ -23,7 +26,12 @@ from pathlib import Path
 from nsblab.config.loader import load_config, resolve_config_path
 from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
-from nsblab.vision.calibration import CameraCalibration, calibrate_image, load_reference
+from nsblab.vision.calibration import (
+    CameraCalibration,
+    calibrate_image,
+    intrinsics_from_charuco,
+    load_reference,
+)
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import Frame, read_image
 
@@ -48,6 +56,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.add_argument(
         "--inlier-px", type=float, default=2.0, help="RANSAC inlier threshold (px, default 2)"
     )
+    charuco = calibrate.add_argument_group(
+        "lens intrinsics from ChArUco images (optional; else the camera's config intrinsics)"
+    )
+    charuco.add_argument("--charuco", nargs="+", type=Path, metavar="IMG", help="board images")
+    charuco.add_argument("--board", default="7x5", help="squares, COLUMNSxROWS (default 7x5)")
+    charuco.add_argument("--square", type=float, default=0.04, help="square side (m)")
+    charuco.add_argument("--marker", type=float, default=0.03, help="marker side (m)")
     calibrate.set_defaults(func=run_calibrate)
 
     locate = subparsers.add_parser(
@@ -87,7 +102,23 @@ def run_calibrate(args: argparse.Namespace) -> int:
         raise UserError("--marker-size must be positive (metres)")
     size = args.marker_size if args.marker_size is not None else lab.robots[0].marker_size_m
     reference = load_reference(args.reference, default_size=size)
-    calibration = calibrate_image(image, reference, lab.vision, camera.id, camera.intrinsics)
+    intrinsics = camera.intrinsics
+    if args.charuco:
+        intrinsics, rms = intrinsics_from_charuco(
+            [_read(path) for path in args.charuco],
+            _board(args.board),
+            args.square,
+            args.marker,
+            lab.vision.aruco_dictionary,
+        )
+        print(
+            f"{camera.id}: intrinsics from {len(args.charuco)} ChArUco image(s): "
+            f"fx {intrinsics.fx:.1f} fy {intrinsics.fy:.1f} cx {intrinsics.cx:.1f} "
+            f"cy {intrinsics.cy:.1f} px, rms {rms:.3f} px"
+        )
+    calibration = calibrate_image(
+        image, reference, lab.vision, camera.id, intrinsics, args.inlier_px
+    )
     calibration.source = {"image": str(args.image), "reference": str(args.reference)}
     height, width = image.shape[:2]
     if (width, height) != (camera.width, camera.height):
@@ -199,6 +230,13 @@ def _camera(lab: Lab, camera_id: str, config: str) -> tuple[int, Camera]:
             return index, camera
     known = ", ".join(c.id for c in lab.cameras) or "none"
     raise UserError(f"--camera {camera_id}: no such camera in {config} (cameras: {known})")
+
+
+def _board(text: str) -> tuple[int, int]:
+    cols, sep, rows = text.lower().partition("x")
+    if not sep or not cols.isdigit() or not rows.isdigit() or min(int(cols), int(rows)) < 2:
+        raise UserError(f"--board {text!r}: expected COLUMNSxROWS, e.g. 7x5")
+    return int(cols), int(rows)
 
 
 def _read(path: Path):

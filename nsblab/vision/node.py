@@ -9,6 +9,7 @@ their rendered reference-marker image when they are virtual (never from the rend
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from collections import Counter
@@ -18,12 +19,14 @@ import cv2
 import numpy as np
 
 from nsblab.bus.messages import (
+    RAW_HEADER,
     CameraFrame,
     CameraStatus,
     PoseSet,
     RobotPose,
     TargetEstimate,
     VisionStatus,
+    raw_shape,
 )
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
@@ -64,6 +67,23 @@ def load_calibrations(lab: Lab, config_dir: Path | None) -> dict[str, CameraCali
     return calibrations
 
 
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def warning_kind(warning: str) -> str:
+    """A warning with its numbers blanked: one kind per message template."""
+    return _NUMBER.sub("#", warning)
+
+
+def frame_image(frame: CameraFrame) -> np.ndarray | None:
+    """The BGR image of a received frame; None if it cannot be decoded."""
+    if frame.encoding == "raw":
+        height, width = raw_shape(frame.data)
+        pixels = np.frombuffer(frame.data, np.uint8, offset=RAW_HEADER.size)
+        return pixels.reshape(height, width, 3)
+    return cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+
+
 class VisionNode:
     def __init__(self, lab: Lab, bus: Bus, config_dir: Path | None = None) -> None:
         self.lab = lab
@@ -74,7 +94,7 @@ class VisionNode:
         self._poses = bus.publisher(bus.keys.poses, PoseSet)
         self._status = bus.publisher(bus.keys.vision_status, VisionStatus)
         self.seq = 0
-        self._warned: set[str] = set()
+        self.warnings_seen: Counter[str] = Counter()
         self._window = StatusWindow([c.id for c in lab.cameras])
 
     def start(self) -> None:
@@ -87,7 +107,7 @@ class VisionNode:
 
     def _pusher(self, source: SimSource):
         def push(frame: CameraFrame, key: str) -> None:
-            image = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+            image = frame_image(frame)
             source.push(frame.stamp, image, None if image is not None else "undecodable image")
 
         return push
@@ -97,20 +117,24 @@ class VisionNode:
             frames = self.reader.next_set(timeout=0.5)
             if frames is None:
                 continue
+            frames_at = time.time()
             started = time.perf_counter()
             located = self.localizer.locate(frames)
+            locate_s = time.perf_counter() - started
             self._report_warnings(located)
             self.seq += 1
-            self._poses.put(self._message(located))
-            self._window.add(frames, located, time.perf_counter() - started)
+            self._poses.put(self._message(located, frames_at, locate_s))
+            self._window.add(frames, located, locate_s)
             if self._window.due():
                 self._status.put(self._window.status())
 
-    def _message(self, located: Localization) -> PoseSet:
+    def _message(self, located: Localization, frames_at: float, locate_s: float) -> PoseSet:
         target = located.target
         return PoseSet(
             seq=self.seq,
             stamp=located.stamp,
+            frames_at=frames_at,
+            locate_s=locate_s,
             robots=[
                 RobotPose(
                     id=r.id,
@@ -128,11 +152,21 @@ class VisionNode:
         )
 
     def _report_warnings(self, located: Localization) -> None:
-        """Log each distinct warning once, so a covered camera does not flood the log."""
+        """Log each kind of warning once, so a covered camera does not flood the log.
+
+        Warnings carry changing numbers ("robot 3: cameras disagree by 1.3 cm"); their kind is
+        the text with the numbers blanked. Repeats are counted in ``warnings_seen``.
+        """
         for warning in located.warnings:
-            if warning not in self._warned:
-                self._warned.add(warning)
-                event(log, "localizer warning", logging.WARNING, warning=warning)
+            kind = warning_kind(warning)
+            self.warnings_seen[kind] += 1
+            if self.warnings_seen[kind] == 1:
+                event(
+                    log,
+                    "localizer warning (further ones counted)",
+                    logging.WARNING,
+                    warning=warning,
+                )
 
     def close(self) -> None:
         self.reader.stop()
