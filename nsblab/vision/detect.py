@@ -45,17 +45,6 @@ class MarkerDetection:
     marker_id: int
     corners: np.ndarray
 
-    @property
-    def centre(self) -> np.ndarray:
-        return self.corners.mean(axis=0)
-
-    @property
-    def side_px(self) -> float:
-        """Mean side length in the image (px)."""
-        return float(
-            np.linalg.norm(self.corners - np.roll(self.corners, -1, axis=0), axis=1).mean()
-        )
-
 
 def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     """A predefined dictionary by its OpenCV name, e.g. ``DICT_4X4_50``."""

@@ -211,9 +211,6 @@ class TargetTrack:
         vy = float(t @ (s[:, 2] - s[:, 2].mean()) / denom)
         return vx, vy
 
-    def reset(self) -> None:
-        self._samples.clear()
-
 
 @dataclass
 class Presence:

@@ -297,6 +297,34 @@ class SimSource(CameraSource):
             self._ready.notify_all()
 
 
+def rig_sources(rig: object, world: object, lock: threading.Lock | None = None) -> list[SimSource]:
+    """Pull sources for a ``VirtualCameraRig`` watching ``world``, one per virtual camera.
+
+    A read polls ``rig.frames(world)`` — the rig captures each camera when its period has come
+    by ``world.t`` — and hands out this camera's next capture; captures of the other cameras
+    wait for their sources. ``lock`` guards the world: hold it too while stepping the world in
+    another thread, so a frame never shows a half-updated world.
+    """
+    lock = lock or threading.Lock()
+    pending: dict[str, deque[Frame]] = {}
+
+    def provider_for(camera_id: str) -> Callable[[], Frame | None]:
+        def provide() -> Frame | None:
+            with lock:
+                for frame in rig.frames(world):  # type: ignore[attr-defined]
+                    dropped = None if frame.image is not None else "frame dropped"
+                    pending.setdefault(frame.camera_id, deque()).append(
+                        Frame(frame.camera_id, float(frame.stamp), frame.image, error=dropped)
+                    )
+                mine = pending.get(camera_id)
+                return mine.popleft() if mine else None
+
+        return provide
+
+    ids = [c.camera.id for c in rig.cameras]  # type: ignore[attr-defined]
+    return [SimSource(cid, provider=provider_for(cid)) for cid in ids]
+
+
 def deliver(sources: Sequence[SimSource], frames: Sequence[object]) -> int:
     """Push each frame (e.g. ``VirtualCameraRig.frames(world)``) into its camera's source.
 

@@ -22,6 +22,7 @@ from nsblab.vision.sources import (
     deliver,
     open_source,
     read_image,
+    rig_sources,
 )
 
 
@@ -266,3 +267,39 @@ def test_reader_goes_on_when_one_camera_is_silent():
     finally:
         reader.stop()
     assert not reader.alive
+
+
+def test_rig_sources_pull_paired_frames_from_the_virtual_cameras():
+    """The virtual camera rig behind sim sources, the world stepped by another thread."""
+    from nsblab.config import load_config
+    from nsblab.sim_backend.cameras import VirtualCameraRig
+    from nsblab.sim_backend.world import World
+
+    lab = load_config("paper")
+    for camera in lab.cameras:
+        camera.width, camera.height = 320, 240  # small frames: this is about plumbing
+    world = World(lab)
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def run_world() -> None:
+        while not stop.is_set():
+            with lock:
+                world.step(0.01)
+            time.sleep(0.002)
+
+    stepper = threading.Thread(target=run_world)
+    stepper.start()
+    reader = FrameSetReader(rig_sources(VirtualCameraRig(lab, seed=1), world, lock), 0.035)
+    try:
+        reader.start()
+        sets = [reader.next_set(timeout=5.0) for _ in range(3)]
+    finally:
+        reader.stop()
+        stop.set()
+        stepper.join()
+    for frames in sets:
+        assert [f.camera_id for f in frames] == ["left", "right"]
+        assert all(f.image is not None and f.image.shape == (240, 320, 3) for f in frames)
+        assert frames[0].stamp == frames[1].stamp  # the rig captures both at one world time
+    assert sets[0][0].stamp < sets[1][0].stamp < sets[2][0].stamp
