@@ -11,6 +11,9 @@ Every key lives under ``nsblab/{lab}/`` so two labs (or two test runs) on one ne
 | ``controller/mission`` (query)| operator ⇄ controller          | MissionCommand → MissionState |
 | ``control/estop``             | operator → drivers             | EStop                         |
 | ``sim/camera/{cam}``          | virtual cameras → vision       | CameraFrame                   |
+| ``sim/truth``                 | emulator → tests, recorder     | SimTruth                      |
+| ``sim/fault`` (query)         | tests ⇄ emulator               | SimFault → SimFault           |
+| ``node/{node}/stats`` (query) | anyone ⇄ every node            | (empty) → NodeStats           |
 | ``alive/{node}`` (liveliness) | every node                     | (token only)                  |
 
 ``controller/mission`` is a *queryable* declared by the controller: an operator sends
@@ -51,6 +54,8 @@ class Keys:
         self.state_all = f"{self.prefix}/robot/*/state"
         self.camera_all = f"{self.prefix}/sim/camera/*"
         self.truth = f"{self.prefix}/sim/truth"  # the emulator's true world (emulated labs)
+        self.sim_fault = f"{self.prefix}/sim/fault"  # fault injection into the emulated robots
+        self.stats_all = f"{self.prefix}/node/*/stats"
         self.alive_all = f"{self.prefix}/alive/*"
 
     def cmd(self, robot_id: int) -> str:
@@ -64,6 +69,10 @@ class Keys:
     def camera(self, camera_id: str) -> str:
         """Frames of one virtual camera."""
         return f"{self.prefix}/sim/camera/{check_chunk('camera id', camera_id)}"
+
+    def stats(self, node: str) -> str:
+        """The queryable of one node's bus counters (received, dropped, handler errors)."""
+        return f"{self.prefix}/node/{check_chunk('node name', node)}/stats"
 
     def alive(self, node: str) -> str:
         """The liveliness token of one node."""

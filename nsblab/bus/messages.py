@@ -112,6 +112,10 @@ class PoseSet(Message):
     stamp: Stamp = Field(description="capture time of the frames, Unix s")
     robots: list[RobotPose]
     target: TargetEstimate | None = None
+    frames_at: Stamp | None = Field(
+        default=None, description="when the vision node held the decoded frame set, Unix s"
+    )
+    locate_s: NonNegative | None = Field(default=None, description="localizer time of the set, s")
 
     @model_validator(mode="after")
     def _robots_once(self) -> PoseSet:
@@ -203,6 +207,13 @@ class Point2(_Part):
 # --- controller -------------------------------------------------------------------------------
 
 
+class HeldRobot(_Part):
+    """A robot the controller leaves out of the team this cycle (zero command) and why."""
+
+    id: Count
+    reason: Text
+
+
 class Telemetry(Message):
     """``controller/telemetry``: one control cycle, aligned lists per task (priority order).
 
@@ -234,6 +245,9 @@ class Telemetry(Message):
     entrapped: bool = False
     target_arrived: bool = False
     goal: Point2 | None = Field(default=None, description="where the target is being taken (m)")
+    excluded: list[HeldRobot] = Field(
+        default_factory=list, description="robots held still this cycle, and why"
+    )
 
     @model_validator(mode="after")
     def _aligned(self) -> Telemetry:
@@ -300,7 +314,35 @@ class EStop(Message):
     reason: Text = ""
 
 
+class NodeStats(Message):
+    """Reply of ``node/{name}/stats``: what a node's bus received, dropped as invalid, and the
+    messages whose handler failed, per kind — so malformed traffic is observable, not silent."""
+
+    KIND: ClassVar[str] = "node_stats"
+    kind: Literal["node_stats"] = "node_stats"
+    node: Name
+    stamp: Stamp
+    received: dict[Name, Count] = Field(default_factory=dict)
+    dropped: dict[Name, Count] = Field(default_factory=dict)
+    handler_errors: dict[Name, Count] = Field(default_factory=dict)
+
+
 # --- emulated lab ---------------------------------------------------------------------------
+
+
+class SimFault(Message):
+    """Query payload (and reply) of ``sim/fault``: inject a fault into one emulated robot now.
+
+    ``disconnect_for_s`` unplugs its radio link for that long (the robot keeps its last speed,
+    as a real one does); ``reboot`` power-cycles it. The reply echoes what was applied.
+    """
+
+    KIND: ClassVar[str] = "sim_fault"
+    kind: Literal["sim_fault"] = "sim_fault"
+    robot: Count
+    disconnect_for_s: NonNegative | None = None
+    reboot: bool = False
+    by: Name = "operator"
 
 
 class SimTruth(Message):
@@ -336,15 +378,18 @@ class SimTruth(Message):
 FRAME_MAGIC = b"NSBF"
 # magic, version, encoding code, camera-id length, pad, stamp (s), seq
 _FRAME_HEADER = struct.Struct("<4sBBBxdQ")
-_ENCODINGS = {"jpeg": 1, "png": 2}
+_ENCODINGS = {"jpeg": 1, "png": 2, "raw": 3}
 _SIGNATURES = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+RAW_HEADER = struct.Struct("<HH")  # a raw image's width, height (px), then H·W·3 BGR bytes
 
 
 class CameraFrame(Message):
     """``sim/camera/{cam}``: one encoded image and its capture stamp.
 
-    Wire form: ``<4sBBBxdQ`` header (magic ``NSBF``, version, encoding 1=jpeg/2=png,
-    camera-id length, pad, stamp, seq), the UTF-8 camera id, then the image bytes.
+    Wire form: ``<4sBBBxdQ`` header (magic ``NSBF``, version, encoding 1=jpeg/2=png/3=raw,
+    camera-id length, pad, stamp, seq), the UTF-8 camera id, then the image bytes. A raw image
+    is ``<HH`` width, height, then the H·W·3 bytes of the BGR array: no encode or decode cost,
+    for loopback labs where bandwidth is free.
     """
 
     KIND: ClassVar[str] = "camera_frame"
@@ -352,12 +397,14 @@ class CameraFrame(Message):
     camera: Name
     seq: Count
     stamp: Stamp
-    encoding: Literal["jpeg", "png"]
+    encoding: Literal["jpeg", "png", "raw"]
     data: bytes = Field(min_length=1)
 
     @model_validator(mode="after")
     def _signature(self) -> CameraFrame:
-        if not self.data.startswith(_SIGNATURES[self.encoding]):
+        if self.encoding == "raw":
+            raw_shape(self.data)
+        elif not self.data.startswith(_SIGNATURES[self.encoding]):
             raise ValueError(f"data does not start with the {self.encoding} signature")
         return self
 
@@ -372,6 +419,24 @@ class CameraFrame(Message):
             FRAME_MAGIC, SCHEMA_VERSION, code, len(camera), self.stamp, self.seq
         )
         return header + camera + self.data
+
+
+def raw_shape(data: bytes) -> tuple[int, int]:
+    """(height, width) of a raw frame's data; ValueError unless it holds exactly H·W·3 bytes."""
+    if len(data) < RAW_HEADER.size:
+        raise ValueError("raw data shorter than its width/height header")
+    width, height = RAW_HEADER.unpack_from(data)
+    if width == 0 or height == 0 or len(data) - RAW_HEADER.size != width * height * 3:
+        raise ValueError(
+            f"raw data of {len(data) - RAW_HEADER.size} bytes is not {width}x{height}x3"
+        )
+    return height, width
+
+
+def raw_frame_data(image: Any) -> bytes:
+    """The raw frame data of an HxWx3 uint8 BGR array (numpy): header, then its bytes."""
+    height, width = image.shape[:2]
+    return RAW_HEADER.pack(width, height) + image.tobytes()
 
 
 def _decode_frame(payload: bytes) -> CameraFrame:
@@ -405,6 +470,8 @@ JSON_KINDS: tuple[type[Message], ...] = (
     MissionCommand,
     MissionState,
     EStop,
+    NodeStats,
+    SimFault,
     SimTruth,
     VisionStatus,
 )
@@ -418,6 +485,8 @@ _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
         | MissionCommand
         | MissionState
         | EStop
+        | NodeStats
+        | SimFault
         | SimTruth
         | VisionStatus,
         Field(discriminator="kind"),

@@ -41,7 +41,7 @@ from typing import Any, Generic, Literal, TypeVar
 import zenoh
 
 from nsblab.bus.keys import Keys, check_chunk
-from nsblab.bus.messages import Message, MessageError, decode
+from nsblab.bus.messages import Message, MessageError, NodeStats, decode
 from nsblab.config.loader import deep_merge
 from nsblab.config.schema import Lab, Zenoh
 from nsblab.errors import UserError
@@ -230,6 +230,16 @@ class DropStats:
         self.handler_errors: Counter[str] = Counter()
         self._logged: set[tuple[str, str]] = set()
 
+    def snapshot(self, node: str) -> NodeStats:
+        with self._lock:
+            return NodeStats(
+                node=node,
+                stamp=time.time(),
+                received=dict(self.received),
+                dropped=dict(self.dropped),
+                handler_errors=dict(self.handler_errors),
+            )
+
     def count_received(self, kind: str) -> None:
         with self._lock:
             self.received[kind] += 1
@@ -357,6 +367,7 @@ class Bus:
         if announce:
             token = self.session.liveliness().declare_token(self.keys.alive(node))
             self._closers.append(token.undeclare)
+            self._serve_stats()
 
     def publisher(self, key: str, kind: type[Message]) -> Publisher:
         """A publisher of ``kind`` messages on ``key`` (QoS chosen by kind)."""
@@ -424,6 +435,31 @@ class Bus:
                 return decode(reply.ok.payload.to_bytes(), reply_kind)
             raise BusError(f"{key}: {reply.err.payload.to_string()}")
         raise BusError(f"{key}: no reply within {timeout_s} s (is its node running?)")
+
+    def node_stats(self) -> NodeStats:
+        """This node's bus counters as a message (what ``node/{name}/stats`` answers)."""
+        return self.stats.snapshot(self.node)
+
+    def stats_of(self, node: str, timeout_s: float = 2.0) -> NodeStats:
+        """Ask ``node`` for its bus counters; BusError if it does not answer in time."""
+        key = self.keys.stats(node)
+        for reply in self.session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                return decode(reply.ok.payload.to_bytes(), NodeStats)
+            raise BusError(f"{key}: {reply.err.payload.to_string()}")
+        raise BusError(f"{key}: no reply within {timeout_s} s (is node {node} running?)")
+
+    def _serve_stats(self) -> None:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                query.reply(query.key_expr, self.node_stats().encode())
+            except Exception:  # never raise into Zenoh's thread
+                log.exception("stats query failed")
+            finally:
+                query.drop()
+
+        queryable = self.session.declare_queryable(self.keys.stats(self.node), on_query)
+        self._closers.append(queryable.undeclare)
 
     def watch_alive(self, handler: Callable[[str, bool], None], history: bool = True) -> None:
         """``handler(node, alive)`` on every node's token appearing (True) or vanishing (False).

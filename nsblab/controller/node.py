@@ -15,10 +15,12 @@ import time
 import numpy as np
 
 from nsblab.bus.messages import (
+    HeldRobot,
     MissionCommand,
     MissionState,
     Point2,
     PoseSet,
+    RobotState,
     Telemetry,
     WheelCommand,
 )
@@ -44,15 +46,27 @@ class ControllerNode:
         self._commands = {i: bus.publisher(bus.keys.cmd(i), WheelCommand) for i in self._ids}
         self._telemetry = bus.publisher(bus.keys.telemetry, Telemetry)
         self._excluded: dict[int, str] = {}
+        self._link_down: set[int] = set()  # robots whose driver reports the link down
         self.cycles = 0
         if autostart:
             self.mission.start()
 
     def start(self) -> None:
+        self.bus.subscribe(self.bus.keys.state_all, RobotState, self._on_state)
         self.bus.subscribe(self.bus.keys.poses, PoseSet, self._on_poses)
         self.bus.serve(self.bus.keys.mission, MissionCommand, self._on_mission)
 
     # --- the control cycle ------------------------------------------------------------------
+
+    def _on_state(self, state: RobotState, key: str) -> None:
+        """Track which robots' links are down: a robot we cannot command leaves the team.
+
+        No lock: one set operation is atomic, and the control cycle must not wait on this.
+        """
+        if state.link == "down":
+            self._link_down.add(state.robot)
+        else:
+            self._link_down.discard(state.robot)
 
     def _on_poses(self, poses: PoseSet, key: str) -> None:
         started = time.perf_counter()
@@ -91,7 +105,9 @@ class ControllerNode:
         seen = {r.id: r for r in poses.robots if r.id in self._robots}
         for robot_id in self._ids:
             pose = seen.get(robot_id)
-            if pose is None:
+            if robot_id in self._link_down:
+                excluded[robot_id] = "link down"
+            elif pose is None:
                 excluded[robot_id] = "not seen"
             elif not (
                 -margin <= pose.x <= arena.width_m + margin
@@ -129,6 +145,7 @@ class ControllerNode:
             task_velocities=out.task_velocities.tolist(),
             p_velocity=out.p_velocity.tolist(),
             wheel_speeds=out.wheel_speeds.tolist(),
+            excluded=[HeldRobot(id=i, reason=r) for i, r in sorted(self._excluded.items())],
         )
 
     # --- the mission queryable --------------------------------------------------------------

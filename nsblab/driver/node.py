@@ -31,7 +31,7 @@ from nsblab.logs import event
 
 log = logging.getLogger("nsblab.driver")
 
-CONNECT_RETRY_S = (0.2, 5.0)  # backoff of a robot that cannot be connected: first, max
+CONNECT_RETRY_S = (0.2, 2.0)  # backoff of a robot that cannot be connected: first, max
 
 
 @dataclass
@@ -61,6 +61,7 @@ class RobotWorker:
         self._odometry: Odometry | None = None
         self._ir: list[int] | None = None
         self._poll_turn = 0
+        self._next_state = 0.0  # time.monotonic() of the next periodic state message
         self.clamped = 0
         self.latencies_s: list[float] = []
         self._thread = threading.Thread(target=self._run, name=f"robot-{robot.id}", daemon=True)
@@ -91,16 +92,30 @@ class RobotWorker:
     # --- the worker -------------------------------------------------------------------------
 
     def _run(self) -> None:
-        self._connect_until_up()
-        next_state = time.monotonic()
-        while True:
-            with self._wake:
-                if not self._stopping and self._pending is None:
-                    self._wake.wait(self._idle_wait())
-                pending, self._pending = self._pending, None
-                estop, stopping = self._estop, self._stopping
-            if stopping:
-                break
+        """Connect, then serve commands until shutdown; the robot is stopped however it ends."""
+        try:
+            self._connect_until_up()
+            while not self._cycle():
+                pass
+        finally:
+            self.client.close(stop=True)
+            self._held_reason = "driver shut down"
+            self._publish_state()
+
+    def _cycle(self) -> bool:
+        """One wake-up: e-stop, newest command or watchdog, spare-time polling, state; True to end.
+
+        An unexpected error (a bug) is logged and answered with a stop, never left to end the
+        thread with the robot still driving.
+        """
+        with self._wake:
+            if not self._stopping and self._pending is None:
+                self._wake.wait(self._idle_wait())
+            pending, self._pending = self._pending, None
+            estop, stopping = self._estop, self._stopping
+        if stopping:
+            return True
+        try:
             if estop:
                 self._hold_stopped("e-stop")
             elif pending is not None:
@@ -109,12 +124,14 @@ class RobotWorker:
                 self._hold_stopped("command timeout")
             if self._has_spare_time():
                 self._poll_sensors()
-            if time.monotonic() >= next_state or pending is not None:
+            if time.monotonic() >= self._next_state or pending is not None:
                 self._publish_state()
-                next_state = time.monotonic() + self.period_s
-        self.client.close(stop=True)
-        self._held_reason = "driver shut down"
-        self._publish_state()
+                self._next_state = time.monotonic() + self.period_s
+        except Exception:
+            log.exception("robot %s: worker error; stopping the robot", self.robot.id)
+            self._held_reason = ""
+            self._hold_stopped("driver error")
+        return False
 
     def _connect_until_up(self) -> None:
         delay = CONNECT_RETRY_S[0]
@@ -228,6 +245,13 @@ class RobotWorker:
             return None
 
     def _publish_state(self, up: bool | None = None) -> None:
+        """Publish the robot's state; a bus failure is logged, never fatal to the worker."""
+        try:
+            self._put_state(up)
+        except Exception as exc:
+            log.debug("robot %s: state not published: %s", self.robot.id, exc)
+
+    def _put_state(self, up: bool | None) -> None:
         stats = self.client.stats()
         self.publish(
             self.robot.id,
@@ -274,7 +298,14 @@ class DriverNode:
         self.bus.subscribe(self.bus.keys.estop, EStop, self._on_estop)
 
     def _on_command(self, command: WheelCommand, key: str) -> None:
-        worker = self.workers.get(self.bus.keys.robot_id(key))
+        try:
+            robot_id = self.bus.keys.robot_id(key)
+        except ValueError as exc:
+            self.bus.stats.count_dropped(
+                "wheel_command", key, MessageError("wheel_command", "key", str(exc))
+            )
+            return
+        worker = self.workers.get(robot_id)
         if worker is None:
             return  # another driver owns that robot
         if command.robot != worker.robot.id:

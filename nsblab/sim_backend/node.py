@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import threading
 import time
 
 import cv2
 import numpy as np
 
-from nsblab.bus.messages import CameraFrame, SimTruth, Telemetry
+from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_frame_data
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.logs import event
@@ -29,6 +30,7 @@ log = logging.getLogger("nsblab.emulator")
 
 TRUTH_PERIOD_S = 0.02
 JPEG_QUALITY = 95
+FRAME_ENCODINGS = ("raw", "jpeg")
 
 
 class EmulatorNode:
@@ -40,7 +42,11 @@ class EmulatorNode:
         base_port: int | None = None,
         seed: int | None = None,
         cameras: bool = True,
+        frame_encoding: str = "jpeg",
     ) -> None:
+        if frame_encoding not in FRAME_ENCODINGS:
+            raise ValueError(f"frame encoding must be one of {FRAME_ENCODINGS}: {frame_encoding!r}")
+        self.frame_encoding = frame_encoding
         self.lab = lab
         self.bus = bus
         self.emulator = Emulator(lab, transport=transport, base_port=base_port, seed=seed)
@@ -58,21 +64,49 @@ class EmulatorNode:
         self.emulator.start()
         self._unix_offset = time.time() - self.emulator.now()
         self.bus.subscribe(self.bus.keys.telemetry, Telemetry, self._on_telemetry)
+        self.bus.serve(self.bus.keys.sim_fault, SimFault, self._on_fault)
         for robot_id, url in self.emulator.urls.items():
             event(log, "robot endpoint", robot=robot_id, url=url)
         return self.emulator.urls
 
     def run(self, stop: threading.Event) -> None:
-        """Publish the truth every 20 ms and each camera's frame when it is due."""
+        """The truth every 20 ms in its own thread; here, each camera's frame when it is due.
+
+        Rendering two 1280×960 frames takes longer than the truth period, so the two never
+        share a loop (the truth would fall to the render rate).
+        """
+        truth = threading.Thread(target=self._truth_loop, args=(stop,), name="truth", daemon=True)
+        truth.start()
+        try:
+            if self.rig is not None:
+                self._camera_loop(stop)
+            else:
+                stop.wait()
+        finally:
+            truth.join(1.0)
+            self._publish_truth(self._world_view())  # the state the drivers left, for observers
+
+    def _truth_loop(self, stop: threading.Event) -> None:
         next_tick = time.monotonic()
         while not stop.is_set():
-            view = self._world_view()
-            self._publish_truth(view)
-            if self.rig is not None:
-                for frame in self.rig.frames(view):
-                    self._publish_frame(frame)
+            self._publish_truth(self._world_view())
             next_tick = max(next_tick + TRUTH_PERIOD_S, time.monotonic())
             stop.wait(max(0.0, next_tick - time.monotonic()))
+
+    def _camera_loop(self, stop: threading.Event) -> None:
+        """Render when the next frame is due (never on a coarser fixed tick)."""
+        assert self.rig is not None
+        periods = [c.camera.period_s for c in self.rig.cameras]
+        start: float | None = None
+        while not stop.is_set():
+            view = self._world_view()
+            start = view.t if start is None else start  # the rig's capture grid starts here
+            for frame in self.rig.frames(view):
+                self._publish_frame(frame)
+            now = self.emulator.now()
+            # Next capture instant of the fastest camera on its k·period grid since start.
+            due = min(start + (math.floor((now - start) / p) + 1) * p for p in periods)
+            stop.wait(max(0.0, due - now + 1e-4))
 
     def _world_view(self) -> World:
         """A consistent copy of the world at "now", so rendering never holds the serial lock."""
@@ -104,19 +138,40 @@ class EmulatorNode:
     def _publish_frame(self, frame) -> None:
         if frame.image is None:
             return  # a dropped frame is simply not sent, as a camera would not send it
-        ok, data = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if not ok:
-            log.error("camera %s: JPEG encoding failed", frame.camera_id)
-            return
+        if self.frame_encoding == "raw":
+            data = raw_frame_data(frame.image)
+        else:
+            params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+            ok, encoded = cv2.imencode(".jpg", frame.image, params)
+            if not ok:
+                log.error("camera %s: JPEG encoding failed", frame.camera_id)
+                return
+            data = encoded.tobytes()
         self._frames[frame.camera_id].put(
             CameraFrame(
                 camera=frame.camera_id,
                 seq=frame.seq,
                 stamp=self._unix_offset + frame.stamp,
-                encoding="jpeg",
-                data=data.tobytes(),
+                encoding=self.frame_encoding,
+                data=data,
             )
         )
+
+    def _on_fault(self, fault: SimFault) -> SimFault:
+        """Inject a fault into one emulated robot now (KeyError names an unknown robot)."""
+        self.emulator.inject(
+            fault.robot, disconnect_for_s=fault.disconnect_for_s, reboot=fault.reboot
+        )
+        event(
+            log,
+            "fault injected",
+            logging.WARNING,
+            robot=fault.robot,
+            disconnect_for_s=fault.disconnect_for_s,
+            reboot=fault.reboot,
+            by=fault.by,
+        )
+        return fault
 
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
         """Move the target as the mission asks: off towards its goal once the escort begins."""

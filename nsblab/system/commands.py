@@ -17,6 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument(
         "--nodes", help="node kinds, comma-separated (default vision,controller,driver)"
     )
+    run.add_argument("--record", metavar="FILE", help="record the lab's bus to FILE (MCAP)")
     add_bus_arguments(run)
     run.set_defaults(func=_run)
 
@@ -24,6 +25,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--config", default="paper", help="lab file or built-in name")
     demo.add_argument("--duration", type=float, help="stop after this many seconds")
     demo.add_argument("--out", help="run folder (default runs/demo-<time>)")
+    demo.add_argument("--record", metavar="FILE", help="also record the bus to FILE (MCAP)")
+    demo.add_argument(
+        "--frames",
+        choices=["jpeg", "raw"],
+        default="jpeg",
+        help="how the virtual cameras send frames (raw: no JPEG cost on loopback)",
+    )
     demo.set_defaults(func=_demo)
 
 

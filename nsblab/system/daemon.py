@@ -13,6 +13,7 @@ import threading
 
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
+from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.logs import event, setup_logging
 from nsblab.system.runtime import NODE_KINDS, bus_overrides, stop_on_signals
@@ -52,6 +53,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         lambda node, alive: event(log, "node joined" if alive else "node left", node_name=node)
     )
     supervisor = Supervisor(node_specs(str(path), kinds, forwarded_bus_args(args)))
+    recorder = start_recorder(lab, bus, args.record)
     event(log, "daemon starting", lab=lab.lab, nodes=",".join(kinds))
     try:
         supervisor.start()
@@ -60,5 +62,16 @@ def run_daemon(args: argparse.Namespace) -> int:
     finally:
         event(log, "daemon stopping: drivers first", logging.WARNING)
         supervisor.stop()
+        if recorder is not None:
+            event(log, "recording closed", path=args.record, **recorder.close())
         bus.close()
     return 0
+
+
+def start_recorder(lab: Lab, bus: Bus, path: str | None):
+    """A recording of everything on the lab's bus to ``path`` (None: no recording)."""
+    if not path:
+        return None
+    from nsblab.recording.record import Recorder
+
+    return Recorder(lab, bus, path).start()

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from nsblab.logs import setup_logging
+from nsblab.system.daemon import start_recorder
 from nsblab.system.lab import EmulatedLab
 
 
@@ -24,8 +25,11 @@ def run_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.out or time.strftime("runs/demo-%Y%m%d-%H%M%S"))
     overrides = {"mission": {"duration_s": args.duration}} if args.duration else None
     setup_logging("demo", logging.WARNING)
-    lab = EmulatedLab(run_dir, args.config, overrides)
+    lab = EmulatedLab(
+        run_dir, args.config, overrides, node_args={"emulator": ["--frames", args.frames]}
+    )
     config = lab.lab
+    recorder = start_recorder(config, lab.bus, args.record)
     print(
         f"nsblab demo: lab {config.lab!r}, {len(config.robots)} emulated robots, "
         f"{len(config.cameras)} virtual cameras, run folder {run_dir}"
@@ -39,6 +43,9 @@ def run_demo(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("interrupted: stopping the robots")
     finally:
+        lab.supervisor.stop()  # drivers first: their final stops go into the recording
+        if recorder is not None:
+            print(f"recording {args.record}: {recorder.close()}")
         lab.stop()
     summary = lab.recorder.write_run(run_dir)
     print_summary(summary, run_dir)

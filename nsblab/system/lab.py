@@ -9,10 +9,11 @@ supervisor and waits until the lab is up: every node alive, every link up, poses
 from __future__ import annotations
 
 import socket
+import subprocess
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import yaml
 
@@ -22,7 +23,7 @@ from nsblab.config import deep_merge, resolve_config_path, validate_config
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.system.live import LiveRecorder
-from nsblab.system.supervisor import NodeSpec, Supervisor, node_command
+from nsblab.system.supervisor import NodeSpec, Supervisor, node_command, nsblab_command
 
 LAB_NODES = ("emulator", "vision", "controller", "driver")
 READY_TIMEOUT_S = 60.0
@@ -34,13 +35,33 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def loopback_zenoh(mode: str, endpoint: str) -> dict[str, Any]:
+    """The nodes' Zenoh section on loopback: peers meshing through the hub, or clients of it.
+
+    Zenoh peers do not forward between two others: each peer listens too, and gossip through
+    the hub meshes them. Clients only connect; the router routes everything.
+    """
+    if mode == "client":
+        return {"mode": "client", "listen": [], "connect": [endpoint], "multicast_scouting": False}
+    return {
+        "mode": "peer",
+        "listen": ["tcp/127.0.0.1:0"],
+        "connect": [endpoint],
+        "multicast_scouting": False,
+    }
+
+
 def emulated_lab_file(
     config: str | Path,
     run_dir: Path,
     port: int,
     overrides: dict[str, Any] | None = None,
+    zenoh: dict[str, Any] | None = None,
 ) -> tuple[Lab, Path]:
-    """The lab file of a run: its links in the run folder, Zenoh on loopback through the hub."""
+    """The lab file of a run: its links in the run folder, Zenoh on loopback through the hub.
+
+    ``zenoh`` replaces the loopback peer section (e.g. clients of a router with auth and TLS).
+    """
     source = resolve_config_path(config)
     data = yaml.safe_load(source.read_text(encoding="utf-8"))
     data = deep_merge(data, overrides or {})
@@ -48,15 +69,9 @@ def emulated_lab_file(
     robots = [{**r, "link": str(links / f"robot-{r['id']}")} for r in data.get("robots", [])]
     local = {
         "robots": robots,
-        # Zenoh peers do not forward between two others: each node listens too, and gossip
-        # through the hub meshes them.
-        "zenoh": {
-            "mode": "peer",
-            "listen": ["tcp/127.0.0.1:0"],
-            "connect": [f"tcp/127.0.0.1:{port}"],
-            "multicast_scouting": False,
-        },
+        "zenoh": zenoh or loopback_zenoh("peer", f"tcp/127.0.0.1:{port}"),
     }
+    data.pop("zenoh", None)
     merged = deep_merge(data, local)
     lab = validate_config(merged, source=source.name)
     path = run_dir / "lab.yaml"
@@ -64,8 +79,33 @@ def emulated_lab_file(
     return lab, path
 
 
+def start_router(lab_path: Path, endpoint: str, log: IO[str]) -> subprocess.Popen:
+    """``nsblab router`` on ``endpoint`` as a child process, once it says ``ready``."""
+    argv = nsblab_command("router", "--config", str(lab_path), "--listen", endpoint)
+    router = subprocess.Popen(
+        argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log, text=True
+    )
+    assert router.stdout is not None
+    for line in router.stdout:
+        if line.strip() == "ready":
+            return router
+    router.wait(5.0)
+    raise UserError(f"nsblab router on {endpoint} did not start (exit {router.returncode})")
+
+
 class EmulatedLab:
-    """The emulated lab of one run folder; a context manager that stops every node on exit."""
+    """The emulated lab of one run folder; a context manager that stops every node on exit.
+
+    - ``mode="peer"`` (default): the hub is a router-mode session of this process, the nodes
+      are peers that connect to it and mesh.
+    - ``mode="client"``: a real ``nsblab router`` process is the hub (on ``scheme``/127.0.0.1,
+      e.g. ``tls``), the nodes and this process's session are its clients. ``zenoh`` is merged
+      into the nodes' Zenoh section (auth, access control, TLS files), ``node_env`` gives each
+      kind its environment (``NSBLAB_ZENOH_USER``/``…_PASSWORD``) and ``hub_overrides`` the
+      observer session's arguments (``user=``, ``password=``).
+    - ``via_daemon=True``: one ``nsblab run --nodes …`` process starts and supervises the nodes
+      (what a lab machine runs under systemd) instead of this process's supervisor.
+    """
 
     def __init__(
         self,
@@ -74,26 +114,54 @@ class EmulatedLab:
         overrides: dict[str, Any] | None = None,
         nodes: Sequence[str] = LAB_NODES,
         node_args: dict[str, list[str]] | None = None,
+        *,
+        mode: str = "peer",
+        scheme: str = "tcp",
+        zenoh: dict[str, Any] | None = None,
+        node_env: dict[str, dict[str, str]] | None = None,
+        hub_overrides: dict[str, Any] | None = None,
+        via_daemon: bool = False,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.lab, self.lab_path = emulated_lab_file(config, self.run_dir, self.port, overrides)
-        self.nodes = list(nodes)
-        self.bus = Bus(
-            self.lab, "hub", mode="router", listen=[self.endpoint], replace_endpoints=True
+        self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
+        self.mode = mode
+        section = deep_merge(loopback_zenoh(mode, self.endpoint), zenoh or {})
+        self.lab, self.lab_path = emulated_lab_file(
+            config, self.run_dir, self.port, overrides, section
         )
+        self.nodes = list(nodes)
+        self._log = (self.run_dir / "nodes.log").open("a", encoding="utf-8")
+        self.router: subprocess.Popen | None = None
+        if mode == "client":
+            self.router = start_router(self.lab_path, self.endpoint, self._log)
+            self.bus = Bus(self.lab, "hub", **(hub_overrides or {}))
+        else:
+            self.bus = Bus(
+                self.lab, "hub", mode="router", listen=[self.endpoint], replace_endpoints=True
+            )
         self.recorder = LiveRecorder(self.lab, self.bus)
         self.alive: set[str] = set()
         self.bus.watch_alive(self._on_alive)
-        self._log = (self.run_dir / "nodes.log").open("a", encoding="utf-8")
-        extra = node_args or {}
         self.supervisor = Supervisor(
-            [NodeSpec(k, node_command(k, str(self.lab_path), extra.get(k, []))) for k in nodes],
+            self._specs(node_args or {}, node_env or {}, via_daemon),
             stdout=self._log,
             stderr=self._log,
+            stop_timeout_s=20.0 if via_daemon else 5.0,
         )
+
+    def _specs(
+        self, node_args: dict[str, list[str]], node_env: dict[str, dict[str, str]], daemon: bool
+    ) -> list[NodeSpec]:
+        config = str(self.lab_path)
+        if daemon:
+            argv = nsblab_command("run", "--config", config, "--nodes", ",".join(self.nodes))
+            return [NodeSpec("daemon", argv, node_env.get("daemon", {}))]
+        return [
+            NodeSpec(k, node_command(k, config, node_args.get(k, [])), node_env.get(k, {}))
+            for k in self.nodes
+        ]
 
     def _on_alive(self, node: str, up: bool) -> None:
         if up:
@@ -142,6 +210,9 @@ class EmulatedLab:
     def stop(self) -> dict[str, int | None]:
         codes = self.supervisor.stop()
         self.bus.close()
+        if self.router is not None:
+            self.router.terminate()
+            codes["router"] = self.router.wait(10.0)
         self._log.close()
         return codes
 

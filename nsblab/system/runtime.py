@@ -84,7 +84,12 @@ def _build(kind: str, lab: Lab, bus: Bus, config_dir: Path, args: argparse.Names
     from nsblab.sim_backend.node import EmulatorNode
 
     return EmulatorNode(
-        lab, bus, transport="tcp" if args.tcp else "pty", base_port=args.tcp, seed=args.seed
+        lab,
+        bus,
+        transport="tcp" if args.tcp else "pty",
+        base_port=args.tcp,
+        seed=args.seed,
+        frame_encoding=args.frames,
     )
 
 
@@ -107,6 +112,12 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autostart", action="store_true", help="controller: start the mission")
     parser.add_argument("--tcp", type=int, help="emulator: TCP ports from this one, not ptys")
     parser.add_argument("--seed", type=int, help="emulator: random seed")
+    parser.add_argument(
+        "--frames",
+        choices=["jpeg", "raw"],
+        default="jpeg",
+        help="emulator: camera frames as JPEG, or raw BGR (no encode/decode; loopback labs)",
+    )
     add_bus_arguments(parser)
 
 
