@@ -233,3 +233,28 @@ def test_a_distorting_lens_is_undistorted_with_the_configured_intrinsics(lab):
     assert len(errors) == rendered * len(lens.robots)
     assert np.median(errors) <= 2.0 and errors.max() <= 5.0
     assert ignored.max() > 5.0  # the same frames with the lens ignored: far off at the edges
+
+
+def test_large_markers_are_found_coarse_to_fine(lab):
+    """Markers 7 cm wide (~56 px): detection runs at half resolution, measurement at full."""
+    big = lab.model_copy(deep=True)
+    for robot in big.robots:
+        robot.marker_size_m = 0.07
+        robot.body_radius_m = 0.05
+    calibrations = calibrate_virtual(big, seed=4)
+    cameras = [VirtualCamera(c, big, seed=30 + k) for k, c in enumerate(big.cameras)]
+    errors, headings = [], []
+    with Localizer(big, calibrations) as localizer:
+        assert all(d.coarse_scale == 0.5 for d in localizer.detectors.values())
+        for k in range(8):
+            world = _random_world(big, seed=200 + k)
+            frames = [Frame(c.camera.id, 0.07 * k, c.render(world, 0.07 * k)) for c in cameras]
+            poses = localizer.locate(frames)
+            assert len(poses.robots) == len(big.robots), poses.warnings
+            for i, robot in enumerate(big.robots):
+                pose = poses.robot(robot.id)
+                x, y, theta = world.poses[i]
+                errors.append(math.hypot(pose.x - x, pose.y - y))
+                headings.append(abs(math.remainder(pose.theta - theta, 2 * math.pi)))
+    assert 1000 * max(errors) < 2.0
+    assert math.degrees(max(headings)) < 1.0
