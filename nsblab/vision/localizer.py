@@ -180,12 +180,12 @@ class Localizer:
 
     def locate(self, frames: Sequence[object]) -> PoseSet:
         """Poses from one frame set: objects with ``camera_id``, ``stamp`` and ``image``."""
+        started = time.perf_counter()
         warnings: list[str] = []
         by_camera = self._sort_frames(frames, warnings)
-        stamps = [float(f.stamp) for f in by_camera.values() if f is not None]  # type: ignore[attr-defined]
-        stamp = float(np.mean(stamps)) if stamps else float("nan")
         results = {c: self._check_frame(c, by_camera.get(c)) for c in self.camera_ids}
         usable = [r for r in results.values() if r.image is not None]
+        stamp = self._stamp([by_camera[r.camera_id] for r in usable] or list(by_camera.values()))
 
         t0 = time.perf_counter()
         for result, found in zip(usable, self._map(self._detect, usable), strict=True):
@@ -204,9 +204,15 @@ class Localizer:
             "detection": 1000 * (t1 - t0),
             "blob": 1000 * (t2 - t1),
             "fusion": 1000 * (t3 - t2),
-            "total": 1000 * (t3 - t0),
+            "total": 1000 * (t3 - started),
         }
         return PoseSet(stamp, robots, target, missing, unseen, warnings, timings)
+
+    @staticmethod
+    def _stamp(frames: list[object]) -> float:
+        """The set's capture stamp: the mean of its (usable) frames' stamps (s), NaN if none."""
+        stamps = [float(f.stamp) for f in frames]  # type: ignore[attr-defined]
+        return float(np.mean(stamps)) if stamps else float("nan")
 
     def _sort_frames(self, frames: Sequence[object], warnings: list[str]) -> dict[str, object]:
         by_camera: dict[str, object] = {}
