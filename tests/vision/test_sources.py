@@ -303,3 +303,12 @@ def test_rig_sources_pull_paired_frames_from_the_virtual_cameras():
         assert all(f.image is not None and f.image.shape == (240, 320, 3) for f in frames)
         assert frames[0].stamp == frames[1].stamp  # the rig captures both at one world time
     assert sets[0][0].stamp < sets[1][0].stamp < sets[2][0].stamp
+
+
+def test_paced_replay_comes_out_in_real_time(tmp_path):
+    _write_frames(tmp_path, 4)
+    source = open_source(_camera(f"file://{tmp_path}?period=0.03&pace=1"))
+    t0 = time.monotonic()
+    stamps = [source.read().stamp for _ in range(4)]
+    assert time.monotonic() - t0 >= 0.09  # three periods between the first and the last
+    assert stamps == pytest.approx([0.0, 0.03, 0.06, 0.09])
