@@ -32,7 +32,7 @@ from scipy.sparse.linalg import splu
 
 from nsblab.controller.tasks.base import TaskStep
 
-DENSE_AUGMENTED_MAX = 64  # up to this many columns (2l) the augmented Gram is solved densely
+DENSE_AUGMENTED_MAX = 240  # up to this many columns (2l) the augmented Gram is solved densely
 
 
 Combine = Callable[[Sequence[TaskStep]], np.ndarray]
@@ -107,24 +107,35 @@ class StackedProjector:
     """N v = v − J_Aᵀ (J_A J_Aᵀ + λ² I)^{-1} J_A v for the stacked Jacobian of several tasks."""
 
     def __init__(self, steps: Sequence[TaskStep], damping: float) -> None:
-        self.shape = (steps[0].size, 2)
-        self.jacobian = sparse.vstack([s.sparse_jacobian() for s in steps], format="csr")
-        m, n = self.jacobian.shape
-        self.dense = n <= DENSE_AUGMENTED_MAX
-        if m == 0:
-            self._solve = None
-        elif self.dense:
-            j = self.jacobian.toarray()
-            self.jacobian = j
-            self._gram = j @ j.T + damping**2 * np.eye(m)
-            self._solve = lambda y: np.linalg.solve(self._gram, y)
+        size = steps[0].size
+        self.shape = (size, 2)
+        rows = sum(s.rows for s in steps)
+        self._solve: Callable[[np.ndarray], np.ndarray] | None = None
+        if rows == 0:
+            return
+        if 2 * size <= DENSE_AUGMENTED_MAX:
+            self.jacobian = np.vstack([s.jacobian() for s in steps])
+            gram = self.jacobian @ self.jacobian.T + damping**2 * np.eye(rows)
+            self._solve = lambda y: np.linalg.solve(gram, y)
         else:
-            gram = (self.jacobian @ self.jacobian.T + damping**2 * sparse.identity(m)).tocsc()
-            self._solve = splu(gram, permc_spec="COLAMD").solve
+            self.jacobian = _stacked_sparse(steps, rows)
+            gram = self.jacobian @ self.jacobian.T + damping**2 * sparse.identity(rows)
+            self._solve = splu(gram.tocsc(), permc_spec="COLAMD").solve
 
     def project(self, v: np.ndarray) -> np.ndarray:
+        """N v for v of shape (l, 2)."""
         if self._solve is None:
             return v
         flat = v.reshape(-1)
         correction = self.jacobian.T @ self._solve(self.jacobian @ flat)
         return (flat - correction).reshape(self.shape)
+
+
+def _stacked_sparse(steps: Sequence[TaskStep], rows: int) -> sparse.csr_matrix:
+    """[J_1; …; J_k] as one CSR matrix built from the tasks' non-zeros in a single pass."""
+    parts = [step.entries() for step in steps]
+    offsets = np.cumsum([0] + [step.rows for step in steps[:-1]])
+    r = np.concatenate([p[0] + o for p, o in zip(parts, offsets, strict=True)])
+    c = np.concatenate([p[1] for p in parts])
+    v = np.concatenate([p[2] for p in parts])
+    return sparse.csr_matrix((v, (r, c)), shape=(rows, 2 * steps[0].size))

@@ -187,26 +187,30 @@ def _shrink(lo: np.ndarray, hi: np.ndarray, used: np.ndarray, tol: float) -> Non
 def disc_interval(r: np.ndarray, q: np.ndarray, radius: np.ndarray) -> tuple[float, float]:
     """The interval [a, b] of α ≥ 0 with ‖r_i + α q_i‖ ≤ radius_i for every row i (a > b: empty).
 
-    Per row, ‖q‖² α² + 2 (r·q) α + ‖r‖² − ρ² ≤ 0; its roots are taken in the cancellation-free
-    form t = −(b + sign(b)√D), α = t/a and c/t.
+    Per row, with q scaled to q̂ = q/s (s = max|q_i|, so tiny or huge commands neither underflow
+    nor overflow) and β = s α: ‖q̂‖² β² + 2 (r·q̂) β + ‖r‖² − ρ² ≤ 0, whose roots are taken in the
+    cancellation-free form t = −(b + sign(b)√D), β = t/a and c/t.
     """
-    a = (q * q).sum(axis=1)
-    b = (r * q).sum(axis=1)
+    scale = np.abs(q).max(axis=1)
     c = (r * r).sum(axis=1) - radius * radius
     c[np.abs(c) <= RESIDUAL_TOL * radius * radius] = 0.0  # on the rim, not outside by rounding
-    still = a == 0.0
+    still = scale == 0.0
     if np.any(still & (c > 0.0)):
         return 1.0, 0.0  # a robot outside its disc that this task does not move
     moving = ~still
-    a, b, c = a[moving], b[moving], c[moving]
+    scale, c = scale[moving], c[moving]
+    unit = q[moving] / scale[:, None]
+    a = (unit * unit).sum(axis=1)  # in [1, 2]
+    b = (r[moving] * unit).sum(axis=1)
     disc = np.maximum(b * b - a * c, 0.0) if np.all(c <= 0.0) else b * b - a * c
     if np.any(disc < 0.0):
         return 1.0, 0.0
     t = -(b + np.copysign(np.sqrt(disc), b))
-    nonzero = t != 0.0
+    nonzero = t != 0.0  # t = 0 only for a double root at 0 (r on the rim, q tangent)
     safe_t = np.where(nonzero, t, 1.0)
-    r1 = np.where(nonzero, t / a, 0.0)
-    r2 = np.where(nonzero, c / safe_t, 0.0)
+    with np.errstate(over="ignore"):
+        r1 = np.where(nonzero, t / a, 0.0) / scale
+        r2 = np.where(nonzero, c / safe_t, 0.0) / scale
     start = np.minimum(r1, r2)
     stop = np.maximum(r1, r2)
     return max(0.0, float(start.max(initial=-np.inf))), float(stop.min(initial=np.inf))

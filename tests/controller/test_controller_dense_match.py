@@ -72,10 +72,16 @@ def test_structured_compositions_equal_dense_products(size: int, paper_lab) -> N
     )
 
 
-def test_sparse_augmented_path_equals_dense_on_a_large_team(make_lab, make_formation) -> None:
-    """Above 32 robots the augmented Gram goes through the sparse LU."""
-    size = 80
-    lab = make_lab(size)
+@pytest.mark.parametrize("first", ["obstacle_avoidance", "polygon"])
+def test_sparse_augmented_path_equals_dense_on_a_large_team(
+    first, make_lab, make_formation
+) -> None:
+    """Above 120 robots the augmented Gram goes through the sparse LU."""
+    size = 130
+    order = [first] + [
+        t for t in ("obstacle_avoidance", "circumference", "centroid", "polygon") if t != first
+    ]
+    lab = make_lab(size, controller={"tasks": [{"type": t} for t in order]})
     poses = make_formation(np.random.default_rng(5), size, 0.9)
     kwargs = {"projection": "augmented"}
     compare(
@@ -105,7 +111,7 @@ ORDERS = [
 def test_any_task_order_and_static_obstacles_match_the_reference(
     order, projection, make_lab, make_formation
 ) -> None:
-    size = 40  # above the small-team thresholds: cyclic solver and sparse augmented LU
+    size = 40  # above the polygon's small-team threshold: the cyclic solver
     tasks = [{"type": name} for name in order]
     lab = make_lab(size, controller={"tasks": tasks}).model_copy(deep=True)
     lab.arena.obstacles = [{"x": 0.7, "y": 0.7, "radius_m": 0.05}, {"x": 1.0, "y": 0.9}]
