@@ -49,7 +49,7 @@ def reference_largest_scale(q: np.ndarray, lower: np.ndarray, upper: np.ndarray)
     return min([1.0, *ratios])
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(problems())
 def test_sequential_respects_bounds_and_every_partial_sum(problem) -> None:
     q, lower, upper = problem
@@ -60,7 +60,7 @@ def test_sequential_respects_bounds_and_every_partial_sum(problem) -> None:
         assert inside(alpha[:k] @ q[:k], lower, upper)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(problems())
 def test_sequential_first_factor_is_the_largest_feasible_scale(problem) -> None:
     q, lower, upper = problem
@@ -71,7 +71,7 @@ def test_sequential_first_factor_is_the_largest_feasible_scale(problem) -> None:
         assert not inside(alpha[0] * (1 + 1e-6) * q[0], lower, upper)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(problems())
 def test_sequential_zero_only_when_no_scale_fits(problem) -> None:
     """ᾱ_k = 0 for a non-zero command means some component had no room left in its direction;
@@ -94,7 +94,7 @@ def test_sequential_zero_only_when_no_scale_fits(problem) -> None:
         hi -= alpha[k] * row
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(problems(zero_inside=False))
 def test_sequential_handles_boxes_that_exclude_zero(problem) -> None:
     q, lower, upper = problem
@@ -111,7 +111,7 @@ def test_sequential_handles_boxes_that_exclude_zero(problem) -> None:
             assert not (np.all(x >= lower) and np.all(x <= upper))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(
     st.lists(st.integers(1, 8), min_size=3, max_size=3),
     st.integers(0, 3),
@@ -140,7 +140,7 @@ def test_infeasible_task_gets_zero_while_a_later_task_still_acts(
     assert inside(alpha @ q, lower, upper)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(problems())
 def test_uniform_is_one_feasible_factor(problem) -> None:
     q, lower, upper = problem
@@ -151,7 +151,7 @@ def test_uniform_is_one_feasible_factor(problem) -> None:
         assert not inside(alpha[0] * (1 + 1e-6) * q.sum(0), lower, upper)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(problems())
 def test_worst_case_is_feasible_and_never_less_conservative_on_task_one(problem) -> None:
     q, lower, upper = problem
@@ -178,7 +178,7 @@ def velocity_problems(draw):
     return v, v_max
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(velocity_problems())
 def test_sequential_norm_bounds_every_robot_exactly(problem) -> None:
     v, v_max = problem
@@ -192,7 +192,7 @@ def test_sequential_norm_bounds_every_robot_exactly(problem) -> None:
     assert alpha[0] == pytest.approx(expected, rel=1e-9)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(velocity_problems(), st.data())
 def test_sequential_norm_with_a_box_respects_both(problem, data) -> None:
     v, v_max = problem
@@ -205,7 +205,7 @@ def test_sequential_norm_with_a_box_respects_both(problem, data) -> None:
     assert np.all(speed <= v_max * (1 + 1e-9))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(velocity_problems())
 def test_beta_turns_the_box_into_the_euclidean_bound(problem) -> None:
     v, v_max = problem

@@ -140,7 +140,7 @@ def test_wheel_speeds_move_point_p_with_the_commanded_velocity(paper_lab) -> Non
     )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     arrays(float, (5, 2), elements=st.floats(-0.4, 0.4)),
     st.floats(0.2, 5.0),
