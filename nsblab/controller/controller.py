@@ -4,7 +4,8 @@ One ``Controller.step`` (paper §II–IV):
 
 1. control points P_i = C_i + Δ_P (cos θ_i, sin θ_i) of the robots present;
 2. every task linearised at the formation, its velocity v_k = J_k^# (σ̇_d + Λ_k σ̃_k) (eq. (2));
-3. composition into v̄_k, ``nested`` (eq. (4)) or ``augmented`` (``nsb``);
+3. composition into v̄_k, ``nested`` (eq. (4)) or ``augmented`` (``nsb``), the set-based
+   obstacle rows settled first (``nsb.compose``);
 4. saturation: ᾱ_k from the configured method in operational space (components v_P,x, v_P,y
    bounded by ±v_max, then β of eq. (11) for the box methods) or actuator space (the per-task
    wheel speeds of eq. (12) inside the per-wheel limits); ``sequential_norm`` bounds ‖v_P‖

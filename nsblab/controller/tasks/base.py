@@ -15,8 +15,8 @@ formation and returns a ``TaskStep`` whose products cost O(l):
 An inequality task (obstacle avoidance) is ``conditional``: ``released`` drops the rows that may
 not be needed and ``refine`` keeps those the lower-priority velocity makes necessary.
 
-``jacobian()`` (dense) and ``sparse_jacobian()`` are built from the same non-zero entries, for
-tests, the dense reference and the augmented projector.
+``entries()`` lists J's non-zeros; ``jacobian()`` (dense, for tests and the dense reference) and
+the augmented projector's sparse stack are built from them.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
-from scipy import sparse
 
 
 @dataclass(frozen=True)
@@ -131,10 +130,6 @@ class TaskStep(ABC):
             else:
                 self._velocity = self.apply_pinv(self.reference())
         return self._velocity
-
-    def sparse_jacobian(self) -> sparse.csr_matrix:
-        rows, cols, vals = self.entries()
-        return sparse.csr_matrix((vals, (rows, cols)), shape=(self.rows, 2 * self.size))
 
     def jacobian(self) -> np.ndarray:
         """Dense J, shape (m, 2l) (for tests and the dense reference only)."""
