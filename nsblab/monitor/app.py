@@ -129,7 +129,7 @@ class MonitorApp(App[None]):
         table = self.query_one("#robots", DataTable)
         for robot in snapshot.robots:
             for name, cell in zip(ROBOT_COLUMNS, robot_cells(robot, snapshot.header), strict=True):
-                table.update_cell(str(robot.id), name, cell)
+                table.update_cell(str(robot.id), name, cell, update_width=True)
         self.query_one("#vision", Static).update(vision_table(snapshot))
         self.query_one("#summary", Static).update(controller_summary(snapshot))
         self.query_one("#cycle", Sparkline).data = snapshot.controller.cycle_history_ms

@@ -12,6 +12,12 @@ import signal
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
+
+from nsblab.errors import UserError
+
+if TYPE_CHECKING:
+    from nsblab.monitor.client import MonitorClient
 
 ONCE_LISTEN_S = 2.0
 JSON_PERIOD_S = 1.0
@@ -63,6 +69,8 @@ def _monitor(args: argparse.Namespace) -> int:
     from nsblab.monitor.client import MonitorClient
 
     lab = load_config(args.config)
+    if not (args.once or args.json) and not sys.stdout.isatty():
+        raise UserError("no terminal to draw on: use --once or --json")
     with MonitorClient(lab, connect=args.connect, stale_frames=args.stale_frames) as client:
         if args.once:
             return _once(client, as_json=args.json)
@@ -74,7 +82,7 @@ def _monitor(args: argparse.Namespace) -> int:
     return 0
 
 
-def _once(client, as_json: bool) -> int:
+def _once(client: MonitorClient, as_json: bool) -> int:
     time.sleep(ONCE_LISTEN_S)
     snapshot = client.model.snapshot()
     if as_json:
@@ -89,7 +97,7 @@ def _once(client, as_json: bool) -> int:
     return 0
 
 
-def _json_lines(client, duration: float | None) -> int:
+def _json_lines(client: MonitorClient, duration: float | None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     deadline = None if duration is None else time.monotonic() + duration

@@ -280,7 +280,7 @@ class LabModel:
                 track.add_pose(pose.x, pose.y, pose.theta, poses.stamp, now)
                 track.cameras, track.quality = list(pose.cameras), pose.quality
 
-    def on_command(self, command: WheelCommand, key: str = "", now: float | None = None) -> None:
+    def on_command(self, command: WheelCommand, key: str = "") -> None:
         with self._lock:
             self._count("wheel_command")
             track = self._robots.get(command.robot)
@@ -319,7 +319,7 @@ class LabModel:
             self._count("vision_status")
             self._vision, self._vision_at = status, now
 
-    def on_estop(self, estop: EStop, key: str = "", now: float | None = None) -> None:
+    def on_estop(self, estop: EStop, key: str = "") -> None:
         with self._lock:
             self._count("estop")
             if self._estop is None or estop.stamp >= self._estop.stamp:

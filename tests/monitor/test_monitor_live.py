@@ -241,3 +241,5 @@ def test_bad_arguments_are_one_line_errors(capsys):
     assert main(["monitor", "--config", str(Path("/nonexistent/lab.yaml")), "--once"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("nsblab monitor: error:") and "\n" not in err
+    assert main(["monitor", "--config", "paper"]) == 2  # captured: no terminal to draw on
+    assert "use --once or --json" in capsys.readouterr().err
