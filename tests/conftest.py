@@ -6,9 +6,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import pytest  # noqa: E402
+import pytest
 
-from nsblab.config import Lab, load_config  # noqa: E402
+from nsblab.config import Lab, load_config
 
 
 @pytest.fixture

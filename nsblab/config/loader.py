@@ -37,7 +37,7 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
 
 
 def load_config(name_or_path: str | Path = "paper", overrides: dict[str, Any] | None = None) -> Lab:
-    """Read and validate a lab file (a path or a built-in name), optionally deep-merging overrides."""
+    """Read and validate a lab file (a path or a built-in name), deep-merging any overrides."""
     path = resolve_config_path(name_or_path)
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -46,7 +46,9 @@ def load_config(name_or_path: str | Path = "paper", overrides: dict[str, Any] | 
     except yaml.YAMLError as exc:
         where = getattr(exc, "problem_mark", None)
         line = f" (line {where.line + 1})" if where is not None else ""
-        raise ConfigError(f"{path.name}: not valid YAML{line}: {getattr(exc, 'problem', exc)}") from exc
+        raise ConfigError(
+            f"{path.name}: not valid YAML{line}: {getattr(exc, 'problem', exc)}"
+        ) from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{path.name}: the top level must be a mapping of sections")
     if overrides:

@@ -287,8 +287,17 @@ class AclRule(Strict):
     id: str = Field(min_length=1)
     permission: Literal["allow", "deny"]
     messages: list[
-        Literal["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+        Literal[
+            "put",
+            "delete",
+            "declare_subscriber",
+            "query",
+            "reply",
+            "declare_queryable",
+            "liveliness_token",
+            "declare_liveliness_subscriber",
+            "liveliness_query",
+        ]
     ]
     key_exprs: list[str] = Field(min_length=1)
     users: list[str] = Field(min_length=1)
@@ -339,9 +348,7 @@ class Lab(Strict):
             if isinstance(robots, list):
                 data = {
                     **data,
-                    "robots": [
-                        {**defaults, **r} if isinstance(r, dict) else r for r in robots
-                    ],
+                    "robots": [{**defaults, **r} if isinstance(r, dict) else r for r in robots],
                 }
         return data
 
