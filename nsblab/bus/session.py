@@ -26,7 +26,6 @@ exception reach Zenoh's callback thread.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -308,6 +307,24 @@ class Subscriber(Generic[M]):
 
 # --- the node's bus ---------------------------------------------------------------------------
 
+
+def _undeclare(closer: Callable[[], None], attempts: int = 100) -> None:
+    """Undeclare one entity; retry while a callback thread is using it right now.
+
+    A publisher that a subscriber callback is putting on is borrowed on the Rust side, and
+    undeclaring it then raises RuntimeError("Already borrowed"): wait for the put to finish.
+    """
+    for _ in range(attempts):
+        try:
+            closer()
+            return
+        except zenoh.ZError:  # already gone with a closed session
+            return
+        except RuntimeError:
+            time.sleep(0.002)
+    log.warning("could not undeclare %s (still in use); the session close releases it", closer)
+
+
 # Per kind: (priority, congestion control, express). Commands and e-stop jump every queue; an
 # e-stop is never dropped for congestion, a late wheel command may be (a newer one follows).
 # Not express for streams: an express message takes a whole batch slot of the small TX queue,
@@ -482,9 +499,7 @@ class Bus:
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; safe to call twice."""
         while self._closers:
-            closer = self._closers.pop()
-            with contextlib.suppress(zenoh.ZError):  # already gone with a closed session
-                closer()
+            _undeclare(self._closers.pop())
         if not self.session.is_closed():
             self.session.close()
 

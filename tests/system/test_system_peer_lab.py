@@ -225,3 +225,22 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted(
     assert not any(seen.last_state(i).stopped == "e-stop" for i in seen.ids)
     log = Path(lab.run_dir / "nodes.log").read_text()
     assert "dropped invalid" in log and "Traceback" not in log
+
+
+def test_killed_vision_starves_the_controller_and_the_drivers_stop(
+    lab: EmulatedLab, seen: Observer
+) -> None:
+    """No poses → no commands → every driver's command timeout → every robot at 0."""
+    seen.wait_moving()
+    killed = time.time()
+    kill(_pid(lab, "vision"))
+    wait_until(
+        lambda: all(seen.last_state(i).stopped == "command timeout" for i in seen.ids),
+        10,
+        "every driver to stop its robot without poses",
+    )
+    timeout = lab.lab.controller.command_timeout_periods * lab.lab.period_s
+    settle = killed + timeout + 0.2
+    wait_until(lambda: len(seen.truth_since(settle + 0.5)) > 0, 5, "truth after the timeout")
+    assert all(t.still(seen.ids, seen.ids) for t in seen.truth_since(settle))
+    assert not seen.commands_since(settle)  # the controller only answers pose sets
