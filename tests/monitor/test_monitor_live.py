@@ -21,7 +21,7 @@ import yaml
 
 from nsblab.bus.messages import PoseSet
 from nsblab.config import resolve_config_path
-from nsblab.monitor.app import MonitorApp
+from nsblab.monitor.app import MonitorApp, RobotDetail
 from nsblab.monitor.client import MonitorClient
 from nsblab.system.lab import EmulatedLab
 
@@ -120,6 +120,24 @@ def test_every_robot_row_with_its_pose_rate(lab, client):
         assert snap.header.mission in ("entrapping", "escorting")
         assert [c.camera for c in snap.vision.cameras] == ["left", "right"]
         assert snap.controller.tasks[0] == "obstacle_avoidance" and snap.controller.cycle_s
+
+    run_app(client, scenario)
+
+
+def test_robot_detail_view(lab, client):
+    async def scenario(app: MonitorApp, pilot) -> None:
+        await pilot.press("down", "enter")  # the second row: robot 2
+        await until(pilot, lambda: isinstance(app.screen, RobotDetail), "the detail view")
+        detail = app.screen
+        assert detail.robot_id == 2
+        await until(
+            pilot, lambda: len(detail.query_one("#speed").data or []) > 5, "a speed history"
+        )
+        text = str(detail.query_one("#detail").content)
+        assert text.startswith("robot 2") and "odometry  L " in text and "link      up" in text
+        assert sum(line.startswith("IR") for line in text.splitlines()) == 8
+        await pilot.press("escape")
+        await until(pilot, lambda: not isinstance(app.screen, RobotDetail), "back to the table")
 
     run_app(client, scenario)
 
