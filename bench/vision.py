@@ -9,13 +9,16 @@ detection (ArUco, both frames concurrently), blob (the target, both frames concu
 fusion (floor mapping, two-camera fusion, tracks). Printed: median and p99 in ms, for OpenCV's
 own thread pool left on and off (``cv2.setNumThreads``), and for the two frames in threads or in
 sequence. Goals on 2 cores: ≤ 6 ms per 640×480 pair, ≤ 20 ms per 1280×960 pair (period 70 ms).
-Timings on a shared machine are pessimistic; the CPU time per pair is printed too, as it is
-less sensitive to other load.
+Timings on a shared machine are pessimistic; the CPU time per pair (process time, both threads)
+and the CPU time of each stage on one frame (thread time) are printed too, as they are less
+sensitive to other load: on two idle cores a pair takes about one frame's detection and blob
+plus the fusion.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -88,6 +91,25 @@ def run(lab, calibrations, data, repeat: int, threads: bool) -> tuple[dict, floa
     return times, float(np.median(cpu)), found / total
 
 
+def cpu_per_frame(lab, calibrations, data) -> dict[str, float]:
+    """Median thread CPU time (ms) of each stage on one frame: insensitive to other load."""
+    out = {"detection": [], "blob": []}
+    with Localizer(lab, calibrations, threads=False) as localizer:
+        for _, frames in data:
+            for frame in frames:
+                for stage, run_stage in (
+                    ("detection", localizer.detectors[frame.camera_id].detect),
+                    ("blob", localizer.blobs.detect),
+                ):
+                    best = math.inf
+                    for _ in range(3):
+                        c0 = time.thread_time()
+                        run_stage(frame.image)
+                        best = min(best, time.thread_time() - c0)
+                    out[stage].append(1000 * best)
+    return {stage: float(np.median(v)) for stage, v in out.items()}
+
+
 def report(name: str, times: dict, cpu_ms: float, found: float, goal: float) -> None:
     cells = "  ".join(
         f"{s} {np.median(v):5.2f} / {np.percentile(v, 99):5.2f}" for s, v in times.items()
@@ -113,7 +135,11 @@ def main() -> None:
         lab = lab_at(width, height)
         calibrations = calibrate_virtual(lab)
         data = scenes(lab, args.scenes)
-        print(f"{width}×{height}, {args.scenes} scenes × {args.repeat}:")
+        cpu = cpu_per_frame(lab, calibrations, data)
+        print(
+            f"{width}×{height}, {args.scenes} scenes × {args.repeat}; CPU per frame (thread "
+            f"time, best of 3): detection {cpu['detection']:.2f} ms, blob {cpu['blob']:.2f} ms"
+        )
         for cv_threads in (1, default_threads):
             cv2.setNumThreads(cv_threads)
             for threads in (True, False):
