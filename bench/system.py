@@ -36,7 +36,7 @@ import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from nsblab.bus.messages import PoseSet, RobotState, WheelCommand
+from nsblab.bus.messages import PoseSet, RobotState, SimTruth, WheelCommand
 from nsblab.config import load_config
 from nsblab.system.lab import EmulatedLab
 from nsblab.system.probe import SHORT_MISSION, child_pids, cmdline
@@ -68,7 +68,14 @@ class LoopProbe:
         bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
         bus.subscribe(bus.keys.cmd_all, WheelCommand, self._on_command)
         bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
+        bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
+        self.truths = 0
+        self.wall_s = 0.0
         self.measuring = False
+
+    def _on_truth(self, truth: SimTruth, key: str) -> None:
+        if self.measuring:
+            self.truths += 1
 
     def _on_poses(self, poses: PoseSet, key: str) -> None:
         with self._lock:
@@ -120,7 +127,9 @@ class LoopProbe:
             }
             out["jitter |Δt−T| of serial writes"] = _quantiles(jitter)
             out["pose sets"] = float(len(seqs))
+            out["pose sets expected (wall / T)"] = self.wall_s / period_s
             out["pose sets lost"] = float(lost)
+            out["truth messages per second"] = self.truths / max(self.wall_s, 1e-9)
             out["commands retried"] = float(sum(s.retries for s in self.states.values()))
             out["commands failed"] = float(sum(s.failures for s in self.states.values()))
             return out
@@ -176,6 +185,7 @@ def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float) -> None:
                 time.sleep(0.2)
             probe.measuring = False
             wall = time.monotonic() - started
+            probe.wall_s = wall
             cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
         _print(mode, frames, duration_s, lab.lab.period_s, probe, cpu0, cpu1, wall)
 
@@ -189,7 +199,7 @@ def _print(mode, frames, duration_s, period_s, probe, cpu0, cpu1, wall) -> None:
                 f"   (n={value['n']:.0f})"
             )
         else:
-            print(f"  {name:<36} {value:.0f}")
+            print(f"  {name:<36} {value:.1f}")
     for kind in sorted(cpu0):
         a, b = cpu0[kind], cpu1.get(kind)
         if a is not None and b is not None:

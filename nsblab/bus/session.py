@@ -329,13 +329,15 @@ def _undeclare(closer: Callable[[], None], attempts: int = 100) -> None:
 # e-stop is never dropped for congestion, a late wheel command may be (a newer one follows).
 # Not express for streams: an express message takes a whole batch slot of the small TX queue,
 # and a burst (one command per robot) then loses ~20 % under CPU load; batched, none, and the
-# latency is the same (the batch leaves as soon as the TX task runs).
+# latency is the same (the batch leaves as soon as the TX task runs). Camera frames block rather
+# than drop: a raw frame is ~58 batches, and dropping any one loses the whole frame under load;
+# the emulator's truth runs in its own thread, so a blocked camera loop only delays frames.
 _P, _C = zenoh.Priority, zenoh.CongestionControl
 _QOS: dict[str, tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
     "estop": (_P.REAL_TIME, _C.BLOCK, True),
     "wheel_command": (_P.REAL_TIME, _C.DROP, False),
     "pose_set": (_P.INTERACTIVE_HIGH, _C.DROP, False),
-    "camera_frame": (_P.DATA_HIGH, _C.DROP, False),
+    "camera_frame": (_P.DATA_HIGH, _C.BLOCK, False),
 }
 _DEFAULT_QOS = (_P.DATA, _C.DROP, False)
 

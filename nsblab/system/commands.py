@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument(
         "--frames",
         choices=["jpeg", "raw"],
-        default="jpeg",
+        default="raw",
         help="how the virtual cameras send frames (raw: no JPEG cost on loopback)",
     )
     demo.set_defaults(func=_demo)
