@@ -250,6 +250,11 @@ class _Card:
         canvas[y0:y1, x0:x1] = patch
 
 
+def _nonempty(box: tuple[int, int, int, int]) -> bool:
+    x0, y0, x1, y1 = box
+    return x1 > x0 and y1 > y0
+
+
 def _fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) -> None:
     """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
     shift = 4
@@ -556,13 +561,15 @@ class VirtualCamera(CameraGeometry):
         obstacles = _obstacles(self.lab)
         redrawn = []
         for (x0, y0, x1, y1), inner, items in self._clusters(groups):
+            if not _nonempty(inner):
+                continue  # the items' blur margin reaches into the image, the items do not
             items += [o for o in obstacles if self._overlaps(o, (x0, y0, x1, y1))]
             region = self._draw_region(items, x0, y0, x1, y1)
             ix0, iy0, ix1, iy1 = inner
             canvas[iy0:iy1, ix0:ix1] = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             redrawn.append(inner)
         if self._maps is not None:  # through the lens, once the canvas is complete
-            for bx0, by0, bx1, by1 in map(self._image_box, redrawn):
+            for bx0, by0, bx1, by1 in filter(_nonempty, map(self._image_box, redrawn)):
                 frame[by0:by1, bx0:bx1] = self._to_image(canvas, (bx0, by0, bx1, by1))
         self._add_noise(frame, t)
         return frame

@@ -322,3 +322,18 @@ def test_nsblab_render_reports_an_unwritable_folder(tmp_path, capsys):
 def test_nsblab_render_reports_a_missing_config(tmp_path, capsys):
     assert main(["render", "--config", str(tmp_path / "nope.yaml"), "--out", str(tmp_path)]) == 2
     assert "nope.yaml" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("size", [(1280, 960), (640, 480)])
+def test_items_whose_blur_margin_alone_reaches_the_image_are_skipped(lab, size):
+    """Seeds where a robot sits just outside a view once made an empty region and crashed."""
+    width, height = size
+    cameras = [
+        VirtualCamera(c.model_copy(update={"width": width, "height": height}), lab, seed=0)
+        for c in lab.cameras
+    ]
+    for seed in (2, 13, *range(20, 30)):
+        world = World(lab, random_start_poses(lab, seed))
+        for camera in cameras:
+            frame = camera.render(world)
+            assert frame.shape == (height, width, 3)
