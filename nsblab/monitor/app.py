@@ -54,6 +54,9 @@ class RobotDetail(ModalScreen[None]):
             yield Sparkline([], id="speed")
 
     def on_mount(self) -> None:
+        # Held, not queried per tick: a tick may come while the screen is being taken down.
+        self._detail = self.query_one("#detail", Static)
+        self._speed = self.query_one("#speed", Sparkline)
         self.redraw(self._monitor.snapshot)
         self.set_interval(REFRESH_S, lambda: self.redraw(self._monitor.snapshot))
 
@@ -61,8 +64,8 @@ class RobotDetail(ModalScreen[None]):
         if snapshot is None:
             return
         robot = snapshot.robot(self.robot_id)
-        self.query_one("#detail", Static).update(robot_detail(robot, snapshot.header))
-        self.query_one("#speed", Sparkline).data = robot.speed_history
+        self._detail.update(robot_detail(robot, snapshot.header))
+        self._speed.data = robot.speed_history
 
 
 class MonitorApp(App[None]):
@@ -112,11 +115,18 @@ class MonitorApp(App[None]):
         yield Footer()
 
     def on_mount(self) -> None:
-        table = self.query_one("#robots", DataTable)
+        # Held, not queried per tick: a tick may come while the app is being taken down.
+        self._table = self.query_one("#robots", DataTable)
+        self._statics = {
+            name: self.query_one(f"#{name}", Static)
+            for name in ("header", "vision", "summary", "tasks", "alert-lines")
+        }
+        self._cycle = self.query_one("#cycle", Sparkline)
+        self._beta = self.query_one("#beta", Sparkline)
         for name in ROBOT_COLUMNS:
-            table.add_column(name, key=name)
+            self._table.add_column(name, key=name)
         for robot in self.client.lab.robots:
-            table.add_row(*[""] * len(ROBOT_COLUMNS), key=str(robot.id))
+            self._table.add_row(*[""] * len(ROBOT_COLUMNS), key=str(robot.id))
         self.query_one("#alerts").border_title = "alerts"
         self.redraw()
         self.set_interval(REFRESH_S, self.redraw)
@@ -125,17 +135,20 @@ class MonitorApp(App[None]):
         """Take a snapshot and update every widget from it."""
         snapshot = self.client.model.snapshot()
         self.snapshot = snapshot
-        self.query_one("#header", Static).update(header_text(snapshot.header))
-        table = self.query_one("#robots", DataTable)
         for robot in snapshot.robots:
             for name, cell in zip(ROBOT_COLUMNS, robot_cells(robot, snapshot.header), strict=True):
-                table.update_cell(str(robot.id), name, cell, update_width=True)
-        self.query_one("#vision", Static).update(vision_table(snapshot))
-        self.query_one("#summary", Static).update(controller_summary(snapshot))
-        self.query_one("#cycle", Sparkline).data = snapshot.controller.cycle_history_ms
-        self.query_one("#beta", Sparkline).data = snapshot.controller.beta_history
-        self.query_one("#tasks", Static).update(tasks_table(snapshot))
-        self.query_one("#alert-lines", Static).update(alerts_text(snapshot.alerts))
+                self._table.update_cell(str(robot.id), name, cell, update_width=True)
+        views = {
+            "header": header_text(snapshot.header),
+            "vision": vision_table(snapshot),
+            "summary": controller_summary(snapshot),
+            "tasks": tasks_table(snapshot),
+            "alert-lines": alerts_text(snapshot.alerts),
+        }
+        for name, view in views.items():
+            self._statics[name].update(view)
+        self._cycle.data = snapshot.controller.cycle_history_ms
+        self._beta.data = snapshot.controller.beta_history
 
     # --- operator acts ----------------------------------------------------------------------
 

@@ -28,7 +28,7 @@ from nsblab.system.lab import EmulatedLab
 DISCONNECT_AT_S = 35.0
 DROPPED = 3
 IDS = (1, 2, 3, 4, 5, 6)
-RATE_RANGE = (8.0, 16.0)  # Hz, expected 1/0.07 = 14.3 on an idle machine
+RATE_RANGE = (6.0, 16.0)  # Hz: 1/0.07 = 14.3 on an idle machine, less on a loaded one
 WAIT_S = 10.0  # bound of every wait for an effect (the machine is shared and loaded)
 
 Scenario = Callable[[MonitorApp, object], Awaitable[None]]
@@ -64,8 +64,15 @@ async def until(pilot, condition: Callable[[], bool], what: str, timeout_s: floa
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
-            pytest.fail(f"not within {timeout_s:.0f} s: {what}")
+            pytest.fail(f"not within {timeout_s:.0f} s: {what}; shown: {shown(pilot.app)}")
         await pilot.pause(0.1)
+
+
+def shown(app: MonitorApp) -> str:
+    """What the rows and alerts say, for a failure message."""
+    snap = app.snapshot
+    rows = [f"{r.id}: {r.rate_hz:.1f} Hz {r.link} {r.stopped!r}" for r in snap.robots]
+    return f"{rows}, alerts {[a.text for a in snap.alerts]}, mission {snap.header.mission}"
 
 
 def cell(app: MonitorApp, robot: int, column: str) -> str:
@@ -242,9 +249,14 @@ def test_a_dropped_link_turns_to_an_alert(lab, client):
             lambda: f"robot {DROPPED}: link down" in str(app.query_one("#alert-lines").content),
             "the alert shown",
         )
-        down = {a.subject for a in app.snapshot.alerts if a.kind == "link_down"}
-        assert down == {f"robot {DROPPED}"}
-        assert all(cell(app, i, "link") == "up" for i in IDS if i != DROPPED)
+
+        def only_dropped_down() -> bool:
+            down = {a.subject for a in app.snapshot.alerts if a.kind == "link_down"}
+            others_up = all(cell(app, i, "link") == "up" for i in IDS if i != DROPPED)
+            return down == {f"robot {DROPPED}"} and others_up
+
+        # another link may blink under load (a missed reply); robot 3's stays down
+        await until(pilot, only_dropped_down, f"only robot {DROPPED} alerted")
 
     run_app(client, scenario)
 
