@@ -20,6 +20,7 @@ A recording is a standard MCAP file (zstd chunks, summary and indexes) that Foxg
 from __future__ import annotations
 
 import base64
+import io
 import json
 import struct
 from collections.abc import Iterator
@@ -36,6 +37,7 @@ from nsblab.config import Lab, validate_config
 from nsblab.errors import UserError
 
 CAMERA_SCHEMA_NAME = "foxglove.CompressedImage"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every MCAP file
 LAB_ATTACHMENT = "lab.json"
 META_RUN = "nsblab"
 META_COUNTS = "nsblab.counts"
@@ -159,7 +161,7 @@ class Recording:
             reader = SeekingReader(self._stream, validate_crcs=True)
             for _schema, channel, message in reader.iter_messages(topics=topics):
                 yield _recorded(channel, message)
-        except (McapError, struct.error, ValueError, EOFError) as exc:
+        except Exception as exc:  # only the reader's: CRC, decompression, record framing…
             raise RecordingError(f"{self.path}: damaged recording: {_reason(exc)}") from None
 
     def close(self) -> None:
@@ -192,6 +194,7 @@ def open_recording(path: str | Path) -> Recording:
     except OSError as exc:
         raise RecordingError(f"{path}: cannot open: {exc.strerror or exc}") from None
     try:
+        _check_magic(path, stream)
         return _read_summary(path, stream)
     except RecordingError:
         stream.close()
@@ -199,6 +202,19 @@ def open_recording(path: str | Path) -> Recording:
     except (McapError, struct.error, ValueError, EOFError, KeyError) as exc:
         stream.close()
         raise RecordingError(f"{path}: not a readable MCAP recording: {_reason(exc)}") from None
+
+
+def _check_magic(path: Path, stream: IO[bytes]) -> None:
+    """An MCAP file starts and ends with the magic; a missing end is a truncated file."""
+    head = stream.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
+    stream.seek(-len(MCAP_MAGIC), io.SEEK_END)
+    if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        raise RecordingError(
+            f"{path}: truncated MCAP file (no footer: the recorder did not finish it)"
+        )
+    stream.seek(0)
 
 
 def _read_summary(path: Path, stream: IO[bytes]) -> Recording:
