@@ -6,13 +6,19 @@ the format of ``controller.simulation`` (keys in ``controller.figures``), so ``s
 ``write_figures`` serve live runs too. Beside what the controller computed, a row holds what
 the robots did, from one of two sources:
 
-- ``"truth"`` (emulated labs): the emulator's latest ``sim/truth`` — true poses, target, applied
-  rim speeds and ‖v_P‖;
-- ``"vision"`` (a real lab has no truth): the latest pose set (a robot missing from it keeps its
-  last seen pose; rows wait until every robot and the target have been seen), the drivers'
-  last written wheel speeds (``RobotState.last_command``, zero before the first), and
+- ``"truth"`` (emulated labs): the emulator's ``sim/truth`` at the cycle — of the truths
+  received so far, the newest stamped no later than the telemetry — true poses, target,
+  applied rim speeds and ‖v_P‖;
+- ``"vision"`` (a real lab has no truth): the poses the cycle answered — the pose set whose
+  ``seq`` is the telemetry's (else the newest); a robot missing from it keeps its last seen
+  pose, and rows wait until every robot and the target have been seen — the drivers' last
+  written wheel speeds (``RobotState.last_command``, zero before the first), and
   ‖v_P‖ = √(f² + s²) from them with f = (v_l + v_r)/2, s = (Δ_P/b)(v_r − v_l)/2 (eq. (12)
   inverted).
+
+Pairing by stamp and seq rather than by arrival makes the trace independent of how Zenoh's
+threads interleave two streams (truth ~50 Hz beside telemetry ~14 Hz): a live run and its
+recording give the same rows.
 
 ``t`` is the telemetry stamp less the first row's (s). A paused cycle (no trace state) and a
 telemetry without per-robot vectors are skipped and counted in ``skipped``.
@@ -21,7 +27,7 @@ telemetry without per-robot vectors are skipped and counted in ``skipped``.
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, OrderedDict, deque
 from typing import Any, Literal
 
 import numpy as np
@@ -33,6 +39,7 @@ from nsblab.controller.simulation import trace_constants
 from nsblab.controller.unicycle import control_points, point_speed, to_wheels
 
 Source = Literal["truth", "vision"]
+HISTORY = 64  # truths / pose sets kept for pairing (≈ 1.3 s of truth, 4.5 s of poses)
 
 
 class TraceBuilder:
@@ -47,9 +54,13 @@ class TraceBuilder:
         self.rows: list[dict[str, Any]] = []
         self.task_names: list[str] = []
         self.skipped: Counter[str] = Counter()
-        self.truth: SimTruth | None = None
+        self._truths: deque[SimTruth] = deque(maxlen=HISTORY)
         self._poses: dict[int, tuple[float, float, float]] = {}
         self._target: tuple[float, float] | None = None
+        # Per pose-set seq: every robot's last seen pose and the target as of that set.
+        self._seen: OrderedDict[int, tuple[dict[int, tuple[float, float, float]], Any]] = (
+            OrderedDict()
+        )
         self._wheels: dict[int, tuple[float, float]] = {}
         self._t0: float | None = None
 
@@ -58,7 +69,7 @@ class TraceBuilder:
         if isinstance(message, Telemetry):
             return self.on_telemetry(message)
         if isinstance(message, SimTruth):
-            self.truth = message
+            self._truths.append(message)
         elif isinstance(message, PoseSet):
             self._on_poses(message)
         elif isinstance(message, RobotState) and message.last_command is not None:
@@ -70,6 +81,9 @@ class TraceBuilder:
             self._poses[robot.id] = (robot.x, robot.y, robot.theta)
         if poses.target is not None:
             self._target = (poses.target.x, poses.target.y)
+        self._seen[poses.seq] = (dict(self._poses), self._target)
+        while len(self._seen) > HISTORY:
+            self._seen.popitem(last=False)
 
     def on_telemetry(self, telemetry: Telemetry) -> dict[str, Any] | None:
         """One row for a running cycle of the whole team, when its world is known."""
@@ -82,7 +96,7 @@ class TraceBuilder:
         if not (telemetry.p_velocity and telemetry.wheel_speeds and telemetry.task_velocities):
             self.skipped["telemetry without per-robot vectors"] += 1
             return None
-        world = self._world()
+        world = self._world(telemetry)
         if world is None:
             self.skipped[f"no {self.source} yet"] += 1
             return None
@@ -92,10 +106,12 @@ class TraceBuilder:
         self.rows.append(row)
         return row
 
-    def _world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    def _world(
+        self, telemetry: Telemetry
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """(poses (l, 3), target (2,), applied wheels (l, 2), ‖v_P‖ (l,)) or None if unknown."""
         if self.source == "truth":
-            truth = self.truth
+            truth = self.truth_at(telemetry.stamp)
             if truth is None or truth.robots != self.ids:
                 return None
             return (
@@ -104,14 +120,21 @@ class TraceBuilder:
                 np.array(truth.wheel_speeds),
                 np.array(truth.p_speeds),
             )
-        if self._target is None or any(i not in self._poses for i in self.ids):
+        poses, target = self._seen.get(telemetry.seq, (self._poses, self._target))
+        if target is None or any(i not in poses for i in self.ids):
             return None
         wheels = np.array([self._wheels.get(i, (0.0, 0.0)) for i in self.ids])
         return (
-            np.array([self._poses[i] for i in self.ids]),
-            np.array(self._target),
+            np.array([poses[i] for i in self.ids]),
+            np.array(target),
             wheels,
             point_speed(wheels, self._ratio),
+        )
+
+    def truth_at(self, stamp: float) -> SimTruth | None:
+        """Of the truths kept, the newest stamped no later than ``stamp`` (None if none)."""
+        return max(
+            (t for t in self._truths if t.stamp <= stamp), key=lambda t: t.stamp, default=None
         )
 
     def _row(

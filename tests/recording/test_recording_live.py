@@ -123,6 +123,7 @@ def run(tmp_path_factory):
             process.send_signal(signal.SIGTERM)
             out, err = process.communicate(timeout=20)
             watcher.undeclare()
+            live_rows = list(lab.recorder.rows)  # the demo's LiveRecorder on the same session
         finally:
             if process.poll() is None:  # a failed step above: never leave it running
                 process.kill()
@@ -138,6 +139,7 @@ def run(tmp_path_factory):
         "counter": counter,
         "cli_result": (process.returncode, out, err),
         "folder": folder,
+        "live_rows": live_rows,
     }
 
 
@@ -358,34 +360,44 @@ def test_replay_command_feeds_a_monitor(run):
 
 
 def expected_rows(lab, messages, source: str = "truth"):
-    """The rows the trace should have, from the recorded JSON: per running cycle of the whole
-    team, what the controller said beside the latest world (truth, or poses and link writes)."""
+    """The rows the trace should have, from the recorded JSON (in receive order): per running
+    cycle of the whole team, what the controller said beside its world — the truth received so
+    far stamped last before the telemetry, or the poses of the pose set it answered (seq) and
+    the drivers' last writes."""
     ids = [r.id for r in lab.robots]
-    truth = None
+    truths = []
     poses: dict[int, list[float]] = {}
+    seen: dict[int, tuple[dict, list[float] | None]] = {}
     wheels: dict[int, list[float]] = {}
     target = None
     rows = []
     for _topic, kind, _schema, message in messages:
         record = json.loads(message.data)
         if kind == "sim_truth":
-            truth = record
+            truths.append(record)
         elif kind == "pose_set":
             poses.update({r["id"]: [r["x"], r["y"], r["theta"]] for r in record["robots"]})
-            target = record["target"] and [record["target"]["x"], record["target"]["y"]]
+            if record["target"] is not None:
+                target = [record["target"]["x"], record["target"]["y"]]
+            seen[record["seq"]] = (dict(poses), target)
         elif kind == "robot_state" and record["last_command"]:
             wheels[record["robot"]] = [record["last_command"][s] for s in ("left", "right")]
         elif kind == "telemetry" and record["mission"] != "waiting" and record["robots"] == ids:
-            if source == "truth" and truth is not None:
-                world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"])
-            elif source == "vision" and target is not None and set(ids) <= set(poses):
-                world = ([poses[i] for i in ids], [wheels.get(i, [0.0, 0.0]) for i in ids], None)
+            if source == "truth":
+                before = [t for t in truths if t["stamp"] <= record["stamp"]]
+                if not before:
+                    continue
+                truth = max(before, key=lambda t: t["stamp"])
+                world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"], truth["target"])
             else:
-                continue
-            where = truth["target"] if source == "truth" else target
+                cycle_poses, cycle_target = seen.get(record["seq"], (poses, target))
+                if cycle_target is None or not set(ids) <= set(cycle_poses):
+                    continue
+                written = [wheels.get(i, [0.0, 0.0]) for i in ids]
+                world = ([cycle_poses[i] for i in ids], written, None, cycle_target)
             rows.append(
                 {"telemetry": record, "poses": world[0], "wheels": world[1], "p_speeds": world[2]}
-                | {"target": where}
+                | {"target": world[3]}
             )
     return rows
 
@@ -438,6 +450,21 @@ def test_plots_draw_the_recorded_series(run):
         max(np.hypot(*v) for r in rows for v in r["telemetry"]["p_velocity"])
     )
     assert summary["recording"]["written"] == run["counts"]
+
+
+def test_the_recorded_trace_is_the_live_recorders(run):
+    with open_recording(run["main"]) as recording:
+        trace, _builder = recorded_trace(recording, run["lab"])
+    live = run["live_rows"][: len(trace["t"])]
+    assert len(live) == len(trace["t"])
+    for key in ("t", "p_velocity", "task_velocities", "alpha", "errors", "wheel_cmd", "state"):
+        np.testing.assert_allclose(trace[key], [row[key] for row in live], err_msg=key)
+    # The LiveRecorder pairs a cycle with the truth that arrived last, the trace with the truth
+    # stamped last before it: under load those may be a truth step (~20 ms) apart.
+    gaps = [
+        np.abs(trace["poses"][j, :, :2] - row["poses"][:, :2]).max() for j, row in enumerate(live)
+    ]
+    assert max(gaps) < 0.02  # m: 0.15 m/s for well over a truth step
 
 
 def without_truth(source: Path, target: Path) -> None:
