@@ -36,7 +36,7 @@ import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from nsblab.bus.messages import PoseSet, RobotState, SimTruth, WheelCommand
+from nsblab.bus.messages import FRAME_HEADER, PoseSet, RobotState, SimTruth, WheelCommand
 from nsblab.config import load_config
 from nsblab.system.lab import EmulatedLab
 from nsblab.system.probe import SHORT_MISSION, child_pids, cmdline
@@ -69,9 +69,22 @@ class LoopProbe:
         bus.subscribe(bus.keys.cmd_all, WheelCommand, self._on_command)
         bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
         bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
+        # Frames undecoded: only the arrival time per capture stamp (header fields).
+        self.frames_seen: dict[float, float] = {}
+        self._frames_sub = bus.session.declare_subscriber(bus.keys.camera_all, self._on_frame)
         self.truths = 0
         self.wall_s = 0.0
         self.measuring = False
+
+    def _on_frame(self, sample) -> None:
+        arrived = time.time()
+        if not self.measuring:
+            return
+        header = sample.payload.to_bytes()[: FRAME_HEADER.size]
+        if len(header) == FRAME_HEADER.size:
+            stamp = round(FRAME_HEADER.unpack(header)[5], 6)
+            with self._lock:  # the later of the set's frames is the one the set waits for
+                self.frames_seen[stamp] = max(self.frames_seen.get(stamp, 0.0), arrived)
 
     def _on_truth(self, truth: SimTruth, key: str) -> None:
         if self.measuring:
@@ -107,6 +120,14 @@ class LoopProbe:
                     if poses is None or sent is None or poses.frames_at is None:
                         continue
                     located = poses.frames_at + (poses.locate_s or 0.0)
+                    arrived = self.frames_seen.get(round(poses.stamp, 6))
+                    if arrived is not None:
+                        stages["capture→frames on the bus (render+encode)"].append(
+                            arrived - poses.stamp
+                        )
+                        stages["frames on the bus→set decoded (vision)"].append(
+                            poses.frames_at - arrived
+                        )
                     stages["capture→frames decoded"].append(poses.frames_at - poses.stamp)
                     stages["localizer"].append(poses.locate_s or 0.0)
                     stages["vision→controller sent"].append(sent - located)

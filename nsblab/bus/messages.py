@@ -380,6 +380,7 @@ FRAME_MAGIC = b"NSBF"
 _FRAME_HEADER = struct.Struct("<4sBBBxdQ")
 _ENCODINGS = {"jpeg": 1, "png": 2, "raw": 3}
 _SIGNATURES = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+FRAME_HEADER = _FRAME_HEADER  # public: observers read a frame's stamp without decoding it
 RAW_HEADER = struct.Struct("<HH")  # a raw image's width, height (px), then H·W·3 BGR bytes
 
 

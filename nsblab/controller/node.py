@@ -2,8 +2,9 @@
 
 It holds the escort mission (waiting, entrapping, escorting, done, stopped) and serves it on the
 ``controller/mission`` queryable, so an operator can start, pause, resume or move the target.
-Robots the cameras lost, or that left the arena, get a zero command at once and the team carries
-on without them; with no target in view every robot is held still.
+Robots the cameras lost, that left the arena or whose link is down get a zero command at once
+and the team carries on without them; with no target in view every robot is held still. While
+an e-stop is engaged, or for a pose set that arrives stale, every robot gets zeros.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 import numpy as np
 
 from nsblab.bus.messages import (
+    EStop,
     HeldRobot,
     MissionCommand,
     MissionState,
@@ -32,6 +34,11 @@ from nsblab.logs import event
 
 log = logging.getLogger("nsblab.controller")
 
+# A pose set this old on arrival (capture stamp to now, s) is answered with zeros: ~7 periods,
+# far beyond the loop's latency, so only a stalled vision node or a broken clock trips it
+# (the machines of a lab keep their clocks in step with NTP/chrony).
+STALE_POSES_S = 0.5
+
 
 class ControllerNode:
     def __init__(self, lab: Lab, bus: Bus, autostart: bool = False) -> None:
@@ -47,12 +54,15 @@ class ControllerNode:
         self._telemetry = bus.publisher(bus.keys.telemetry, Telemetry)
         self._excluded: dict[int, str] = {}
         self._link_down: set[int] = set()  # robots whose driver reports the link down
+        self.estop = False
+        self.stale = 0  # pose sets answered with zeros because they arrived too old
         self.cycles = 0
         if autostart:
             self.mission.start()
 
     def start(self) -> None:
         self.bus.subscribe(self.bus.keys.state_all, RobotState, self._on_state)
+        self.bus.subscribe(self.bus.keys.estop, EStop, self._on_estop)
         self.bus.subscribe(self.bus.keys.poses, PoseSet, self._on_poses)
         self.bus.serve(self.bus.keys.mission, MissionCommand, self._on_mission)
 
@@ -68,8 +78,30 @@ class ControllerNode:
         else:
             self._link_down.discard(state.robot)
 
+    def _on_estop(self, estop: EStop, key: str) -> None:
+        """Remember the e-stop too: a driver restarted during one would not know it is latched,
+        so the controller holds every robot at zero until the reset."""
+        if estop.engaged != self.estop:
+            event(log, "e-stop engaged: holding every robot" if estop.engaged else "e-stop reset")
+        self.estop = estop.engaged
+
+    def _stale(self, poses: PoseSet) -> bool:
+        """A pose set older than STALE_POSES_S at arrival no longer says where the robots are."""
+        age = time.time() - poses.stamp
+        if age > STALE_POSES_S:
+            self.stale += 1
+            if self.stale == 1 or self.stale % 100 == 0:
+                event(
+                    log, "stale pose set: robots held", logging.WARNING, age_s=age, count=self.stale
+                )
+            return True
+        return False
+
     def _on_poses(self, poses: PoseSet, key: str) -> None:
         started = time.perf_counter()
+        if self.estop or self._stale(poses):
+            self._send_zeros(poses)
+            return
         with self._lock:
             present, matrix = self._usable(poses)
             t = time.monotonic() - self._t0
@@ -96,6 +128,20 @@ class ControllerNode:
             self.cycles += 1
             if out is not None:
                 self._telemetry.put(self._telemetry_of(poses, out, time.perf_counter() - started))
+
+    def _send_zeros(self, poses: PoseSet) -> None:
+        with self._lock:
+            for robot_id in self._ids:
+                self._commands[robot_id].put(
+                    WheelCommand(
+                        robot=robot_id,
+                        seq=poses.seq,
+                        stamp=time.time(),
+                        capture_stamp=poses.stamp,
+                        left=0.0,
+                        right=0.0,
+                    )
+                )
 
     def _usable(self, poses: PoseSet) -> tuple[list[int], np.ndarray]:
         """The robots to control this cycle (seen, known, inside the arena) and their poses."""

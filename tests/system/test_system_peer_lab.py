@@ -86,6 +86,14 @@ def test_estop_stops_every_robot_at_once_and_latches(lab: EmulatedLab, seen: Obs
     held = seen.truth_since(first_still.stamp)
     assert len(held) > 10 and all(t.still(seen.ids, seen.ids) for t in held)
     assert all(seen.last_state(i).stopped == "e-stop" for i in seen.ids)
+    # A driver restarted during the e-stop never heard it: the controller holds the robots.
+    restarted = time.time()
+    kill(_pid(lab, "driver"))
+    wait_until(lambda: (lab.supervisor.poll(), lab.recorder.links_up() == set(seen.ids))[1]
+               and all(s.stamp > restarted + 1 for s in map(seen.last_state, seen.ids)),
+               30, "the restarted driver with every link up")  # fmt: skip
+    wait_until(lambda: len(seen.truth_since(time.time() - 0.5)) > 10, 5, "truth")
+    assert all(t.still(seen.ids, seen.ids) for t in seen.truth_since(restarted))
     reset = time.time()
     lab.bus.put(lab.bus.keys.estop, EStop(engaged=False, by="test", stamp=reset))
     wait_until(lambda: seen.any_moving(reset), 10, "the robots to drive again after the reset")
