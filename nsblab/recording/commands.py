@@ -27,9 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "replay",
         help="republish a recording on Zenoh at its original timing",
         description="Republish a recording's messages on their keys at the recorded timing "
-        "(or --speed times faster). Robot commands (robot/*/cmd) and e-stops (control/estop) "
-        "are NOT republished unless --include-commands: old commands would move a live lab's "
-        "robots, an old e-stop reset would release its e-stop.",
+        "(or --speed times faster), their stamps shifted to now unless --keep-stamps. Robot "
+        "commands (robot/*/cmd) and e-stops (control/estop) are NOT republished unless "
+        "--include-commands: old commands would move a live lab's robots, an old e-stop reset "
+        "would release its e-stop.",
     )
     replay.add_argument("recording", type=Path, help="the MCAP file")
     replay.add_argument(
@@ -49,6 +50,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--include-commands",
         action="store_true",
         help="also republish robot/*/cmd and control/estop (moves live robots!)",
+    )
+    replay.add_argument(
+        "--keep-stamps",
+        action="store_true",
+        help="send the recorded bytes as they were (default: stamps shifted to now, scaled by "
+        "--speed, so the replay looks live)",
     )
     replay.add_argument(
         "--wait",

@@ -30,9 +30,10 @@ from typing import IO, Any
 
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Schema
+from mcap.records import Message as McapMessage
 
-from nsblab.bus.messages import MESSAGE_TYPES, CameraFrame, json_schema
+from nsblab.bus.messages import MESSAGE_TYPES, CameraFrame, Message, decode, json_schema
 from nsblab.config import Lab, validate_config
 from nsblab.errors import UserError
 
@@ -123,6 +124,12 @@ class RecordedMessage:
     publish_time: int
     data: bytes
 
+    def message(self) -> Message:
+        """The decoded message (MessageError if it does not validate)."""
+        if self.kind == CameraFrame.KIND:
+            return frame_from_record(self.data)
+        return decode(self.data)
+
     def wire_payload(self) -> bytes:
         """The payload as it was on Zenoh (a camera record becomes its binary frame again)."""
         if self.kind == CameraFrame.KIND:
@@ -176,7 +183,7 @@ class Recording:
         self.close()
 
 
-def _recorded(channel: Channel, message: Message) -> RecordedMessage:
+def _recorded(channel: Channel, message: McapMessage) -> RecordedMessage:
     return RecordedMessage(
         key=channel.topic,
         kind=channel.metadata.get("kind", ""),

@@ -1,9 +1,14 @@
 """``nsblab replay``: republish a recording on Zenoh at its recorded timing (or faster).
 
 Message j (log time τ_j, first τ_0) is published at wall time w_0 + (τ_j − τ_0) / speed, on the
-key it was recorded on, with the bytes it had on the wire (camera records become binary frames
-again). A message that falls behind schedule (a slow subscriber, a loaded machine) goes at once
-and later ones keep their own slots: the replay never drifts, it only catches up.
+key it was recorded on. A message that falls behind schedule (a slow subscriber, a loaded
+machine) goes at once and later ones keep their own slots: the replay never drifts, it only
+catches up.
+
+By default every Unix stamp in a message is mapped the same way, t ↦ u_0 + (t − τ_0) / speed
+(u_0 the lap's start on the Unix clock): the replay looks live, so a monitor shows fresh poses
+and a controller does not refuse them as stale. ``restamp=False`` (``--keep-stamps``) sends the
+bytes exactly as they were on the wire (camera records become binary frames again).
 
 Safety: robot commands (``robot/*/cmd``) and e-stops (``control/estop``) are **not** republished
 unless ``include_commands``: replayed into a live lab, old commands would move its robots and an
@@ -24,22 +29,31 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
 
 from nsblab.bus.keys import ROOT
-from nsblab.bus.messages import EStop, WheelCommand
+from nsblab.bus.messages import EStop, Message, WheelCommand
 from nsblab.bus.session import Bus
 from nsblab.config import load_config
 from nsblab.errors import UserError
-from nsblab.recording.fileformat import NS, Recording, RecordingError, open_recording
+from nsblab.recording.fileformat import (
+    NS,
+    RecordedMessage,
+    Recording,
+    RecordingError,
+    open_recording,
+)
 
 log = logging.getLogger("nsblab.recording")
 
 COMMAND_KINDS = frozenset({WheelCommand.KIND, EStop.KIND})
 COMMAND_KEYS = ("robot/*/cmd", "control/estop")
 PREFETCH = 256  # messages read and rebuilt ahead of the schedule
+LEAD_S = 0.2  # head start of the reader before the first slot
+_Item = tuple[str, float, bytes]  # key, monotonic slot, payload
 
 
 @dataclass
@@ -68,11 +82,13 @@ class Replayer:
         topics: list[str] | None = None,
         include_commands: bool = False,
         lab_name: str | None = None,
+        restamp: bool = True,
     ) -> None:
         if not speed > 0:
             raise UserError(f"--speed must be > 0, got {speed}")
         self.recording = recording
         self.speed = speed
+        self.restamp = restamp
         self._session = session
         self._recorded_prefix = f"{ROOT}/{recording.lab_name}/" if recording.lab_name else None
         self._prefix = f"{ROOT}/{lab_name}/" if lab_name and self._recorded_prefix else None
@@ -151,13 +167,14 @@ class Replayer:
         return stats
 
     def _lap(self, stop: threading.Event, stats: ReplayStats) -> None:
-        """One pass over the recording; a reader thread reads and rebuilds messages ahead, so
-        decompression and frame rebuilding never delay a message's slot."""
+        """One pass over the recording; a reader thread reads, re-stamps and rebuilds messages
+        ahead, so decompression and encoding never delay a message's slot."""
         if not self.topics:
             return
-        ahead: queue.Queue[tuple[str, int, bytes] | BaseException | None] = queue.Queue(PREFETCH)
+        ahead: queue.Queue[_Item | BaseException | None] = queue.Queue(PREFETCH)
         done = threading.Event()
-        reader = threading.Thread(target=self._read, args=(ahead, done, stats), daemon=True)
+        clock = _LapClock(time.monotonic() + LEAD_S, time.time() + LEAD_S, self.speed)
+        reader = threading.Thread(target=self._read, args=(ahead, done, clock, stats), daemon=True)
         reader.start()
         try:
             self._publish(ahead, stop, stats)
@@ -166,22 +183,20 @@ class Replayer:
             reader.join()
 
     def _publish(self, ahead: queue.Queue, stop: threading.Event, stats: ReplayStats) -> None:
-        start_wall = first = None
         while (item := ahead.get()) is not None:
             if isinstance(item, BaseException):
                 raise item
-            key, log_time, payload = item
-            if start_wall is None or first is None:
-                start_wall, first = time.monotonic(), log_time
-            due = start_wall + (log_time - first) / NS / self.speed
+            key, due, payload = item
             if stop.wait(max(due - time.monotonic(), 0.0)):
                 return
             self._publishers[key].put(payload)
             stats.published[key] += 1
             stats.max_late_s = max(stats.max_late_s, time.monotonic() - due)
 
-    def _read(self, ahead: queue.Queue, done: threading.Event, stats: ReplayStats) -> None:
-        def offer(item: tuple[str, int, bytes] | BaseException | None) -> bool:
+    def _read(
+        self, ahead: queue.Queue, done: threading.Event, clock: _LapClock, stats: ReplayStats
+    ) -> None:
+        def offer(item: _Item | BaseException | None) -> bool:
             while not done.is_set():
                 with contextlib.suppress(queue.Full):
                     ahead.put(item, timeout=0.1)
@@ -190,23 +205,67 @@ class Replayer:
 
         try:
             for message in self.recording.messages(self.topics):
+                due = clock.due(message.log_time)
                 try:
-                    payload = message.wire_payload()
-                except (ValueError, KeyError, TypeError) as exc:
+                    payload = self._payload(message, clock)
+                except (ValueError, KeyError, TypeError) as exc:  # MessageError is a ValueError
                     stats.skipped_invalid += 1
                     log.warning("replay: cannot rebuild a message on %s: %s", message.key, exc)
                     continue
-                if not offer((message.key, message.log_time, payload)):
+                if not offer((message.key, due, payload)):
                     return
         except RecordingError as exc:
             offer(exc)
             return
         offer(None)
 
+    def _payload(self, message: RecordedMessage, clock: _LapClock) -> bytes:
+        if not self.restamp:
+            return message.wire_payload()
+        return restamp(message.message(), clock.stamp).encode()
+
     def close(self) -> None:
         for publisher in self._publishers.values():
             publisher.undeclare()
         self._publishers.clear()
+
+
+class _LapClock:
+    """One lap's time map: recorded Unix time τ (first message τ_0) → slot and new stamp.
+
+    slot(τ) = m_0 + (τ − τ_0)/speed on the monotonic clock; stamp(τ) = u_0 + (τ − τ_0)/speed on
+    the Unix clock, so re-stamped messages look live and their spacing matches their slots.
+    """
+
+    def __init__(self, monotonic_start: float, unix_start: float, speed: float) -> None:
+        self.monotonic_start = monotonic_start
+        self.unix_start = unix_start
+        self.speed = speed
+        self.first_s: float | None = None
+
+    def due(self, log_time_ns: int) -> float:
+        """The monotonic time of a message's slot (the first message read fixes τ_0)."""
+        if self.first_s is None:
+            self.first_s = log_time_ns / NS
+        return self.monotonic_start + (log_time_ns / NS - self.first_s) / self.speed
+
+    def stamp(self, recorded: float) -> float:
+        assert self.first_s is not None
+        return self.unix_start + (recorded - self.first_s) / self.speed
+
+
+def restamp(message: Message, shift: Callable[[float], float]) -> Message:
+    """The message with every Unix stamp (``stamp``, ``capture_stamp``, the last command's)
+    mapped through ``shift``; an unset stamp (0) stays 0. Durations (cycle, rtt) are kept."""
+    update: dict[str, object] = {}
+    for name in ("stamp", "capture_stamp"):
+        value = getattr(message, name, 0.0)
+        if value:
+            update[name] = shift(value)
+    last = getattr(message, "last_command", None)
+    if last is not None and last.stamp:
+        update["last_command"] = last.model_copy(update={"stamp": shift(last.stamp)})
+    return message.model_copy(update=update)
 
 
 def _matches(exprs: list[zenoh.KeyExpr], topic: str) -> bool:
@@ -232,6 +291,7 @@ def replay_command(args: argparse.Namespace) -> int:
                 topics=args.topics,
                 include_commands=args.include_commands,
                 lab_name=lab.lab,
+                restamp=not args.keep_stamps,
             )
             print(_plan(replayer, bus.keys.everything, args.include_commands), file=sys.stderr)
             if not replayer.wait_subscribers(args.wait):

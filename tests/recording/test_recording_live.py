@@ -258,12 +258,12 @@ def test_record_command_stops_on_sigterm_with_a_finished_file(run):
 
 
 def sink(lab, port: int):
-    """A router on a fresh port collecting (arrival time, key, digest) of everything."""
+    """A router on a fresh port collecting (arrival time, key, payload) of everything."""
     bus = Bus(lab, "sink", mode="router", listen=[f"tcp/127.0.0.1:{port}"], replace_endpoints=True)
-    got: list[tuple[float, str, str]] = []
+    got: list[tuple[float, str, bytes]] = []
 
     def on_sample(sample) -> None:
-        got.append((time.monotonic(), str(sample.key_expr), digest(sample.payload.to_bytes())))
+        got.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
 
     bus.session.declare_subscriber(bus.keys.everything, on_sample)
     return bus, got
@@ -275,31 +275,63 @@ def wait_for(condition, timeout_s: float = 10.0) -> None:
         time.sleep(0.05)
 
 
-def test_replay_republishes_the_sequence_at_the_scaled_timing(run):
-    lab = run["lab"]
-    _summary, _metadata, messages = read_mcap(run["main"])
-    expected = [(t, m) for t, kind, _s, m in messages if kind not in COMMAND_KINDS]
+def replay_into_sink(lab, path: Path, **options):
+    """Replay ``path`` in-process into a fresh sink; (stats, what the sink received)."""
     port = free_port()
     bus, got = sink(lab, port)
     try:
         with (
-            open_recording(run["main"]) as recording,
+            open_recording(path) as recording,
             Bus(lab, "replayer", connect=[f"tcp/127.0.0.1:{port}"], replace_endpoints=True) as src,
         ):
-            replayer = Replayer(recording, src.session, speed=SPEED)
-            assert not any(t.endswith("/cmd") for t in replayer.topics)
+            replayer = Replayer(recording, src.session, **options)
             assert replayer.wait_subscribers(10.0)
             stats = replayer.run()
             replayer.close()
-            wait_for(lambda: len(got) >= len(expected))
+            wait_for(lambda: len(got) >= stats.total)
     finally:
         bus.close()
+    return stats, got
+
+
+def split_stamps(record: dict) -> tuple[dict, list[float]]:
+    """A JSON message without its Unix stamps, and those stamps (0 = unset, left in)."""
+    record = json.loads(json.dumps(record))
+    stamps = [record.pop(name) for name in ("stamp", "capture_stamp") if record.get(name)]
+    last = record.get("last_command")
+    if last and last["stamp"]:
+        stamps.append(last.pop("stamp"))
+    return record, stamps
+
+
+def test_replay_republishes_the_sequence_at_the_scaled_timing(run):
+    _summary, _metadata, messages = read_mcap(run["main"])
+    expected = [(t, m) for t, kind, _s, m in messages if kind not in COMMAND_KINDS]
+    before = time.time()
+    stats, got = replay_into_sink(run["lab"], run["main"], speed=SPEED)
     assert stats.total == len(expected)
-    assert [(k, d) for _t, k, d in got] == [(t, digest(m.data)) for t, m in expected]
-    offsets = np.array([(m.log_time - expected[0][1].log_time) / 1e9 for _t, m in expected])
-    arrivals = np.array([a - got[0][0] for a, _k, _d in got])
+    assert [k for _t, k, _p in got] == [t for t, _m in expected]  # same order, no commands
+    # Same messages, every stamp moved by one affine map: t' = u_0 + (t - tau_0) / speed.
+    first = expected[0][1].log_time / 1e9
+    u_0 = None
+    for (_a, _k, payload), (_t, message) in zip(got, expected, strict=True):
+        replayed, new = split_stamps(json.loads(payload))
+        recorded, old = split_stamps(json.loads(message.data))
+        assert replayed == recorded
+        u_0 = new[0] - (old[0] - first) / SPEED if u_0 is None else u_0
+        assert new == pytest.approx([u_0 + (t - first) / SPEED for t in old], abs=1e-5)
+    assert u_0 > before  # the replay looks live: stamped from its own start
+    offsets = np.array([(m.log_time / 1e9 - first) for _t, m in expected])
+    arrivals = np.array([a - got[0][0] for a, _k, _p in got])
     slope = np.polyfit(offsets, arrivals, 1)[0]
     assert slope * SPEED == pytest.approx(1.0, abs=0.15)  # gaps shrink by the speed factor
+
+
+def test_replay_keeping_stamps_sends_the_recorded_bytes(run):
+    _summary, _metadata, messages = read_mcap(run["main"])
+    expected = [(t, digest(m.data)) for t, kind, _s, m in messages if kind not in COMMAND_KINDS]
+    _stats, got = replay_into_sink(run["lab"], run["main"], speed=8.0, restamp=False)
+    assert [(k, digest(p)) for _t, k, p in got] == expected
 
 
 def test_replay_selection_commands_topics_and_lab_name(run):
@@ -323,7 +355,7 @@ def test_replay_command_feeds_a_monitor(run):
     keys = ["nsblab/paper/vision/poses", "nsblab/paper/controller/telemetry"]
     options = ["--topics", "vision/poses", "controller/telemetry"]
     _summary, _metadata, messages = read_mcap(run["main"])
-    expected = [(t, digest(m.data)) for t, _k, _s, m in messages if t in keys]
+    expected = [t for t, _k, _s, m in messages if t in keys]
     per_kind = {
         kind: sum(1 for t, k, _s, _m in messages if t in keys and k == kind)
         for kind in ("pose_set", "telemetry")
@@ -333,6 +365,7 @@ def test_replay_command_feeds_a_monitor(run):
     bus, got = sink(lab, port)
     try:
         with MonitorClient(lab, connect=[f"tcp/127.0.0.1:{port}"], poll_mission=False) as monitor:
+            launched = time.time()
             result = subprocess.run(
                 [*NSBLAB, "replay", str(run["main"]), "--speed", "8", "--wait", "10", *options],
                 capture_output=True,
@@ -345,7 +378,7 @@ def test_replay_command_feeds_a_monitor(run):
             snapshot = monitor.model.snapshot()
     finally:
         bus.close()
-    assert [(k, d) for _t, k, d in got] == expected
+    assert [k for _t, k, _p in got] == expected
     assert f"replayed {len(expected)} messages on 2 keys" in result.stdout
     last_poses = json.loads(next(m.data for t, _k, _s, m in reversed(messages) if t == keys[0]))
     last_pose = next(r for r in last_poses["robots"] if r["id"] == ROBOT)
@@ -354,6 +387,8 @@ def test_replay_command_feeds_a_monitor(run):
     )
     last_telemetry = json.loads(next(m.data for t, _k, _s, m in reversed(messages) if t == keys[1]))
     assert snapshot.controller.task_errors == pytest.approx(last_telemetry["task_errors"])
+    # Re-stamped: the monitor saw poses stamped after the replay began, not the recorded ones.
+    assert snapshot.header.stamp - snapshot.robot(ROBOT).age_s > launched
 
 
 # --- plots ------------------------------------------------------------------------------------
