@@ -14,6 +14,9 @@ Safety: robot commands (``robot/*/cmd``) and e-stops (``control/estop``) are **n
 unless ``include_commands``: replayed into a live lab, old commands would move its robots and an
 old e-stop reset would release its e-stop.
 
+To run a controller against a past mission, replay only its inputs (``--topics vision/poses``):
+the controller publishes its own telemetry and commands, which the recorded ones would mix with.
+
 With another lab name (``lab_name``), keys ``nsblab/{recorded}/…`` become ``nsblab/{lab_name}/…``
 so a monitor or controller configured for that lab sees the replay.
 """
@@ -31,13 +34,14 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
 from nsblab.bus.keys import ROOT
 from nsblab.bus.messages import EStop, Message, WheelCommand
 from nsblab.bus.session import Bus
-from nsblab.config import load_config
+from nsblab.config import Lab, load_config
 from nsblab.errors import UserError
 from nsblab.recording.fileformat import (
     NS,
@@ -147,12 +151,7 @@ class Replayer:
             time.sleep(0.01)
         return True
 
-    def run(
-        self,
-        stop: threading.Event | None = None,
-        loop: bool = False,
-        stats: ReplayStats | None = None,
-    ) -> ReplayStats:
+    def run(self, stop: threading.Event | None = None, loop: bool = False) -> ReplayStats:
         """Replay once (or until ``stop`` with ``loop``); returns what was published."""
         stop = stop or threading.Event()
         stats = ReplayStats()
@@ -308,7 +307,7 @@ def replay_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bus_setup(args: argparse.Namespace, recording: Recording) -> tuple:
+def _bus_setup(args: argparse.Namespace, recording: Recording) -> tuple[Lab, dict[str, Any]]:
     """The lab to publish as and the session's endpoints.
 
     With ``--config``: that lab file, ``--connect``/``--listen`` added to its endpoints. Without:

@@ -31,7 +31,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from nsblab import cli
-from nsblab.bus.messages import MessageError, decode
+from nsblab.bus.messages import MessageError, Telemetry, decode
 from nsblab.bus.session import Bus
 from nsblab.controller.figures import fig_alpha, fig_errors, fig_speed
 from nsblab.errors import UserError
@@ -589,3 +589,37 @@ def test_a_bad_file_is_a_one_line_error(run, tmp_path, capsys, damage):
         lines = err.strip().splitlines()
         assert [line for line in lines if "error" in line] == lines[-1:], err
         assert lines[-1].startswith(f"nsblab {argv[0]}: error: {path}"), err
+
+
+def test_plot_errors_name_the_problem(run, tmp_path, capsys):
+    assert cli.main(["plot", str(run["main"]), "--out", str(tmp_path), "--robot", "99"]) == 2
+    assert "--robot: robot 99 is not in this run" in capsys.readouterr().err
+    # A recording of a lab whose mission never ran has no trace to plot.
+    lab = run["lab"].model_copy(
+        update={
+            "lab": "idle",
+            "zenoh": run["lab"].zenoh.model_copy(update={"listen": [], "connect": []}),
+        }
+    )
+    path = tmp_path / "idle.mcap"
+    with Bus(lab, "idle") as bus:
+        recorder = Recorder(lab, bus, path).start()
+        idle = Telemetry(
+            seq=1,
+            stamp=time.time(),
+            cycle_s=0.0,
+            tasks=["centroid"],
+            task_errors=[0.1],
+            alpha=[1.0],
+            robots=[1],
+            velocity_norms=[[0.0]],
+            mission="waiting",
+        )
+        for _ in range(3):
+            bus.put(bus.keys.telemetry, idle)
+        wait_for(lambda: recorder.counts().get("telemetry") == 3)
+        assert recorder.close() == {"telemetry": 3}
+    assert cli.main(["plot", str(path), "--out", str(tmp_path / "idle")]) == 2
+    err = capsys.readouterr().err
+    assert "no control cycle of the whole team with the mission running" in err
+    assert "telemetry 3" in err
