@@ -57,9 +57,29 @@ def schema_name(kind: str) -> str:
 
 
 def schema_data(kind: str) -> bytes:
-    """The JSON Schema stored for a kind (UTF-8 JSON)."""
-    schema = camera_record_schema() if kind == CameraFrame.KIND else json_schema(kind)
+    """The JSON Schema stored for a kind (UTF-8 JSON), self-contained: no ``$ref``."""
+    schema = camera_record_schema() if kind == CameraFrame.KIND else inline_refs(json_schema(kind))
     return json.dumps(schema, separators=(",", ":")).encode()
+
+
+def inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema with each ``{"$ref": "#/$defs/X"}`` replaced by X itself and ``$defs`` gone:
+    viewers that do not follow references still see every nested field (our models are not
+    recursive, so this ends)."""
+    defs = schema.get("$defs", {})
+
+    def resolve(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                rest = {k: v for k, v in node.items() if k != "$ref"}
+                return {**resolve(defs[ref.removeprefix("#/$defs/")]), **resolve(rest)}
+            return {k: resolve(v) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [resolve(v) for v in node]
+        return node
+
+    return resolve(schema)
 
 
 def camera_record_schema() -> dict[str, Any]:

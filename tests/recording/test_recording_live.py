@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from jsonschema import Draft202012Validator
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -181,23 +182,28 @@ def test_invalid_payloads_are_counted_not_written(run):
     assert first_error.startswith("message:")  # the bus's MessageError text
 
 
+def validators(summary) -> dict[int, Draft202012Validator]:
+    """Per channel, a JSON Schema validator of its stored schema (checked as a schema first)."""
+    out = {}
+    for channel in summary.channels.values():
+        schema = summary.schemas[channel.schema_id]
+        assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+        assert b"$ref" not in schema.data  # self-contained, for viewers that do not follow refs
+        document = json.loads(schema.data)
+        Draft202012Validator.check_schema(document)
+        out[channel.id] = Draft202012Validator(document)
+    return out
+
+
 def test_times_schemas_and_lab_in_the_file(run):
     summary, _metadata, messages = read_mcap(run["main"])
-    for schema in summary.schemas.values():
-        assert schema.encoding == "jsonschema"
-        document = json.loads(schema.data)
-        assert document["type"] == "object" and "properties" in document
-    for channel in summary.channels.values():
-        assert channel.message_encoding == "json"
-        assert summary.schemas[channel.schema_id].name.startswith("nsblab.")
+    check = validators(summary)
+    assert {s.name for s in summary.schemas.values()} >= {"nsblab.PoseSet", "nsblab.Telemetry"}
     log_times = [m.log_time for *_, m in messages]
     assert log_times == sorted(log_times)
-    for _topic, _kind, schema_name, message in messages:
+    for _topic, _kind, _schema_name, message in messages:
         record = json.loads(message.data)
-        channel = summary.channels[message.channel_id]
-        schema = json.loads(summary.schemas[channel.schema_id].data)
-        assert set(record) <= set(schema["properties"]), schema_name
-        assert set(schema.get("required", [])) <= set(record), schema_name
+        check[message.channel_id].validate(record)
         assert message.publish_time == round(record["stamp"] * 1e9)
         assert message.log_time >= message.publish_time - int(0.5e9)  # received after stamped
         assert message.sequence == record.get("seq", 0)
@@ -207,15 +213,17 @@ def test_times_schemas_and_lab_in_the_file(run):
 
 
 def test_frames_are_foxglove_images_that_rebuild_the_wire_frames(run):
-    _summary, _metadata, messages = read_mcap(run["frames"])
+    summary, _metadata, messages = read_mcap(run["frames"])
     cameras = [(topic, m) for topic, kind, name, m in messages if kind == "camera_frame"]
     assert len(cameras) == run["frame_counts"]["camera_frame"] > 0
     assert {name for _t, kind, name, _m in messages if kind == "camera_frame"} == {
         "foxglove.CompressedImage"
     }
+    check = validators(summary)
     by_topic: dict[str, list[str]] = defaultdict(list)
     for topic, message in cameras:
         record = json.loads(message.data)
+        check[message.channel_id].validate(record)
         assert record["frame_id"] == topic.rsplit("/", 1)[1]
         ns = record["timestamp"]["sec"] * 10**9 + record["timestamp"]["nsec"]
         assert abs(ns - record["stamp"] * 1e9) < 1e3
