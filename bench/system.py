@@ -6,9 +6,12 @@ For each mode (``peer``: nodes meshed through a hub session; ``router``: clients
 the bench prints, from what it hears on the bus:
 
 - latency from the frames' capture stamp to the serial write of each wheel command, split in
-  stages: capture → frame set decoded in the vision node (render, encode, transport, decode,
-  pairing), the localizer (marker and target detection at 1280×960), vision → controller sent
-  (pose transport and the control step), controller → serial write (command transport, driver);
+  stages: capture → frames on the bus (the emulator renders and encodes them: a real camera's
+  exposure and read-out, which it stamps *after*), frames → set decoded in the vision node
+  (transport, decode, pairing), the localizer (marker and target detection at 1280×960),
+  vision → controller sent (pose transport and the control step), controller → serial write
+  (command transport, driver); "frames on the bus → serial write" is what a real lab's loop
+  costs, and less the localizer, the loop's own overhead;
 - period jitter: |Δt − T| between consecutive serial writes of each robot;
 - pose sets lost (gaps in ``seq``), commands retried/failed;
 - CPU use of each node process (``/proc/<pid>/stat``, % of one core).
@@ -82,7 +85,7 @@ class LoopProbe:
             return
         header = sample.payload.to_bytes()[: FRAME_HEADER.size]
         if len(header) == FRAME_HEADER.size:
-            stamp = round(FRAME_HEADER.unpack(header)[5], 6)
+            stamp = round(FRAME_HEADER.unpack(header)[4], 6)
             with self._lock:  # the later of the set's frames is the one the set waits for
                 self.frames_seen[stamp] = max(self.frames_seen.get(stamp, 0.0), arrived)
 
@@ -127,6 +130,11 @@ class LoopProbe:
                         )
                         stages["frames on the bus→set decoded (vision)"].append(
                             poses.frames_at - arrived
+                        )
+                        # What a real lab measures: its camera stamps a frame after the grab.
+                        stages["frames on the bus→serial write"].append(written - arrived)
+                        stages["  … less the localizer (loop overhead)"].append(
+                            written - arrived - (poses.locate_s or 0.0)
                         )
                     stages["capture→frames decoded"].append(poses.frames_at - poses.stamp)
                     stages["localizer"].append(poses.locate_s or 0.0)
@@ -216,15 +224,15 @@ def _print(mode, frames, duration_s, period_s, probe, cpu0, cpu1, wall) -> None:
     for name, value in probe.figures(period_s).items():
         if isinstance(value, dict):
             print(
-                f"  {name:<36} median {value['median']:7.2f} ms   p99 {value['p99']:7.2f} ms"
+                f"  {name:<44} median {value['median']:7.2f} ms   p99 {value['p99']:7.2f} ms"
                 f"   (n={value['n']:.0f})"
             )
         else:
-            print(f"  {name:<36} {value:.1f}")
+            print(f"  {name:<44} {value:.1f}")
     for kind in sorted(cpu0):
         a, b = cpu0[kind], cpu1.get(kind)
         if a is not None and b is not None:
-            print(f"  CPU {kind:<32} {100 * (b - a) / wall:6.1f} % of one core")
+            print(f"  CPU {kind:<40} {100 * (b - a) / wall:6.1f} % of one core")
 
 
 def image_costs(iterations: int = 20) -> None:

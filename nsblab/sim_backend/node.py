@@ -14,6 +14,7 @@ import logging
 import math
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -50,11 +51,21 @@ class EmulatorNode:
         self.lab = lab
         self.bus = bus
         self.emulator = Emulator(lab, transport=transport, base_port=base_port, seed=seed)
-        self.rig = VirtualCameraRig(lab, seed=seed) if cameras and lab.cameras else None
+        mounted = [c for c in lab.cameras if c.mount is not None] if cameras else []
+        # One rig per camera, so the cameras render in parallel threads (OpenCV releases the
+        # GIL) and each frame leaves as soon as it is rendered, not after the other camera's.
+        self.rigs = [
+            VirtualCameraRig(
+                lab.model_copy(update={"cameras": [c]}), seed=None if seed is None else seed + k
+            )
+            for k, c in enumerate(mounted)
+        ]
+        self._pool = ThreadPoolExecutor(len(self.rigs), "camera") if self.rigs else None
         self._truth = bus.publisher(bus.keys.truth, SimTruth)
         self._frames = {
             c.camera.id: bus.publisher(bus.keys.camera(c.camera.id), CameraFrame)
-            for c in (self.rig.cameras if self.rig else [])
+            for rig in self.rigs
+            for c in rig.cameras
         }
         self._unix_offset = 0.0
         last = lab.mission.waypoints[-1] if lab.mission.waypoints else None
@@ -78,7 +89,7 @@ class EmulatorNode:
         truth = threading.Thread(target=self._truth_loop, args=(stop,), name="truth", daemon=True)
         truth.start()
         try:
-            if self.rig is not None:
+            if self.rigs:
                 self._camera_loop(stop)
             else:
                 stop.wait()
@@ -95,14 +106,15 @@ class EmulatorNode:
 
     def _camera_loop(self, stop: threading.Event) -> None:
         """Render when the next frame is due (never on a coarser fixed tick)."""
-        assert self.rig is not None
-        periods = [c.camera.period_s for c in self.rig.cameras]
+        assert self._pool is not None
+        periods = [c.camera.period_s for rig in self.rigs for c in rig.cameras]
         start: float | None = None
         while not stop.is_set():
             view = self._world_view()
-            start = view.t if start is None else start  # the rig's capture grid starts here
-            for frame in self.rig.frames(view):
-                self._publish_frame(frame)
+            start = view.t if start is None else start  # the rigs' capture grid starts here
+            shots = [self._pool.submit(self._shoot, rig, view) for rig in self.rigs]
+            for shot in shots:
+                shot.result()
             now = self.emulator.now()
             # Next capture instant of the fastest camera on its k·period grid since start.
             due = min(start + (math.floor((now - start) / p) + 1) * p for p in periods)
@@ -134,6 +146,14 @@ class EmulatorNode:
                 target_moving=world.target.moving,
             )
         )
+
+    def _shoot(self, rig: VirtualCameraRig, view: World) -> None:
+        """One camera's due frames of ``view``: rendered, encoded and published (pool thread)."""
+        try:
+            for frame in rig.frames(view):
+                self._publish_frame(frame)
+        except Exception:  # a rendering bug must not end the camera loop
+            log.exception("camera rendering failed")
 
     def _publish_frame(self, frame) -> None:
         if frame.image is None:
@@ -191,4 +211,6 @@ class EmulatorNode:
         self.emulator.with_world(steer)
 
     def stop(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         self.emulator.stop()
