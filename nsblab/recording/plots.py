@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 
 from nsblab.bus.messages import MessageError, PoseSet, RobotState, SimTruth, Telemetry, decode
 from nsblab.config import Lab, load_config
-from nsblab.controller.figures import robot_index, write_figures
+from nsblab.controller.figures import event_times, robot_index, write_figures
 from nsblab.controller.simulation import save_trace, summarize
 from nsblab.errors import UserError
 from nsblab.recording.fileformat import Recording, RecordingError, open_recording
@@ -145,7 +145,7 @@ def fig_summary(
     trace: dict[str, np.ndarray], summary: dict[str, Any], robot_id: int | None = None
 ) -> Figure:
     """One page: the metrics, the control points' paths, task errors, ᾱ_k and one robot's
-    ‖v_d‖ against v_max (the same series as Figs. 1, 9, 7 and 3)."""
+    ‖v_d‖ against v_max (the same series as Figs. 1, 9, 7 and 3), events dashed."""
     i = robot_index(trace, robot_id)
     t = trace["t"]
     names = [str(n) for n in trace["task_names"]]
@@ -177,7 +177,10 @@ def fig_summary(
     speed.axhline(float(trace["v_max"][i]), color="tab:red", ls="--", label="v_max")
     speed.set_title(f"speed of robot {int(trace['robot_ids'][i])} (m/s)", fontsize=9)
     speed.set_xlabel("t (s)")
+    events = event_times(trace)  # entrapped, target sets off, target arrived
     for ax in (errors, alpha, speed):
+        for when in events.values():
+            ax.axvline(when, color="grey", ls="--", lw=0.8)
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(f"Recorded run: {summary['config']['recording']}", fontsize=10)
