@@ -78,8 +78,8 @@ class Recorder:
 
     def start(self) -> Recorder:
         """Open the file, write the header, the lab and start listening."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream = self.path.open("wb")
         except OSError as exc:
             raise UserError(f"{self.path}: cannot write the recording: {exc.strerror}") from None
@@ -229,9 +229,9 @@ def record_command(
     from nsblab.system.runtime import stop_on_signals
 
     stop = threading.Event()
-    stop_on_signals(stop)
     with Bus(lab, f"recorder-{os.getpid()}", **overrides) as bus:
         recorder = Recorder(lab, bus, out, frames=frames).start()
+        stop_on_signals(stop)  # from here on a signal finishes the file
         print(f"recording {bus.keys.everything} to {out} (Ctrl-C stops)", file=sys.stderr)
         try:
             stop.wait(duration_s)

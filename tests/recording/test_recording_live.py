@@ -569,8 +569,17 @@ def test_without_truth_the_trace_comes_from_vision_and_the_links(run, tmp_path):
 # --- bad files ------------------------------------------------------------------------------
 
 
+@pytest.fixture
+def own_signals():
+    """The commands run in-process install SIGINT/SIGTERM handlers: give pytest its own back."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
+
+
 @pytest.mark.parametrize("damage", ["truncated", "garbage", "flipped", "missing", "empty"])
-def test_a_bad_file_is_a_one_line_error(run, tmp_path, capsys, damage):
+def test_a_bad_file_is_a_one_line_error(run, tmp_path, capsys, damage, own_signals):
     data = run["main"].read_bytes()
     path = tmp_path / "bad.mcap"
     if damage == "truncated":
@@ -599,7 +608,16 @@ def test_a_bad_file_is_a_one_line_error(run, tmp_path, capsys, damage):
         assert lines[-1].startswith(f"nsblab {argv[0]}: error: {path}"), err
 
 
-def test_plot_errors_name_the_problem(run, tmp_path, capsys):
+def test_record_into_an_unwritable_place_is_a_one_line_error(capsys, own_signals):
+    argv = ["record", "--out", "/proc/no-such-dir/run.mcap", "--duration", "1"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nsblab record: error: /proc/no-such-dir/run.mcap: cannot write")
+    assert cli.main(["record", "--out", "x.mcap", "--duration", "0"]) == 2
+    assert "--duration must be > 0" in capsys.readouterr().err
+
+
+def test_plot_errors_name_the_problem(run, tmp_path, capsys, own_signals):
     assert cli.main(["plot", str(run["main"]), "--out", str(tmp_path), "--robot", "99"]) == 2
     assert "--robot: robot 99 is not in this run" in capsys.readouterr().err
     # A recording of a lab whose mission never ran has no trace to plot.
