@@ -52,6 +52,14 @@ NSBLAB = [sys.executable, "-m", "nsblab"]
 STREAM_KINDS = {"pose_set", "wheel_command", "robot_state", "telemetry", "sim_truth"}
 
 
+def isolated(lab, name: str | None = None):
+    """The lab without the stopped run's hub (its port may be another test's lab's by now),
+    listening on a loopback port of its own (peers mesh through gossip; a router does not relay
+    between peers), optionally renamed."""
+    zenoh = lab.zenoh.model_copy(update={"listen": ["tcp/127.0.0.1:0"], "connect": []})
+    return lab.model_copy(update={"zenoh": zenoh, "lab": name or lab.lab})
+
+
 def digest(payload: bytes) -> str:
     return hashlib.sha1(payload).hexdigest()
 
@@ -343,7 +351,7 @@ def test_replay_keeping_stamps_sends_the_recorded_bytes(run):
 
 
 def test_replay_selection_commands_topics_and_lab_name(run):
-    with open_recording(run["main"]) as recording, Bus(run["lab"], "selector") as bus:
+    with open_recording(run["main"]) as recording, Bus(isolated(run["lab"]), "selector") as bus:
         everything = Replayer(recording, bus.session, include_commands=True).topics
         assert any(t.endswith("/cmd") for t in everything)
         vision = Replayer(recording, bus.session, topics=["vision/**"]).topics
@@ -372,7 +380,9 @@ def test_replay_command_feeds_a_monitor(run):
     options += ["--connect", f"tcp/127.0.0.1:{port}"]
     bus, got = sink(lab, port)
     try:
-        with MonitorClient(lab, connect=[f"tcp/127.0.0.1:{port}"], poll_mission=False) as monitor:
+        with MonitorClient(
+            isolated(lab), connect=[f"tcp/127.0.0.1:{port}"], poll_mission=False
+        ) as monitor:
             launched = time.time()
             result = subprocess.run(
                 [*NSBLAB, "replay", str(run["main"]), "--speed", "8", "--wait", "10", *options],
@@ -621,12 +631,7 @@ def test_plot_errors_name_the_problem(run, tmp_path, capsys, own_signals):
     assert cli.main(["plot", str(run["main"]), "--out", str(tmp_path), "--robot", "99"]) == 2
     assert "--robot: robot 99 is not in this run" in capsys.readouterr().err
     # A recording of a lab whose mission never ran has no trace to plot.
-    lab = run["lab"].model_copy(
-        update={
-            "lab": "idle",
-            "zenoh": run["lab"].zenoh.model_copy(update={"listen": [], "connect": []}),
-        }
-    )
+    lab = isolated(run["lab"], "idle")
     path = tmp_path / "idle.mcap"
     with Bus(lab, "idle") as bus:
         recorder = Recorder(lab, bus, path).start()
