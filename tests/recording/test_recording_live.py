@@ -223,7 +223,8 @@ def test_times_schemas_and_lab_in_the_file(run):
     assert log_times == sorted(log_times)
     for _topic, _kind, _schema_name, message in messages:
         record = json.loads(message.data)
-        assert message.publish_time == round(record["stamp"] * 1e9)
+        stamp = record.get("stamp", 0)  # publish time: the message's stamp, else its log time
+        assert message.publish_time == (round(stamp * 1e9) if stamp > 0 else message.log_time)
         assert message.log_time >= message.publish_time - int(0.5e9)  # received after stamped
         assert message.sequence == record.get("seq", 0)
     with open_recording(run["main"]) as recording:
