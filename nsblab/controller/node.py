@@ -184,7 +184,7 @@ class ControllerNode:
             beta=float(out.beta),
             robots=out.robot_ids,
             velocity_norms=scaled.tolist(),
-            mission=self.mission.state.value,
+            mission=self.phase(),
             goal=Point2(x=float(goal[0]), y=float(goal[1])) if goal is not None else None,
             entrapped=self.mission.entrapped,
             target_arrived=self.mission.target_arrived_at is not None,
@@ -229,6 +229,10 @@ class ControllerNode:
                 "" if changed else f"{command.action} has no effect in {before[0].value}",
             )
 
+    def phase(self) -> str:
+        """The mission state as the bus reports it: ``paused`` while paused."""
+        return "paused" if self.mission.paused else self.mission.state.value
+
     def _state(self, accepted: bool, detail: str) -> MissionState:
         mission = self.mission
         goal = mission.waypoints[-1] if mission.waypoints else None
@@ -238,7 +242,7 @@ class ControllerNode:
             else (mission.t - mission.started_at)
         )
         return MissionState(
-            state=mission.state.value,
+            state=self.phase(),
             stamp=time.time(),
             elapsed_s=max(elapsed, 0.0),
             goal=Point2(x=float(goal[0]), y=float(goal[1])) if goal is not None else None,

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -24,9 +23,8 @@ from nsblab.bus.messages import PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.controller.figures import write_figures
-from nsblab.controller.mission import STATE_NAMES
-from nsblab.controller.simulation import save_trace, summarize, trace_constants
-from nsblab.controller.unicycle import control_points, to_wheels
+from nsblab.controller.simulation import save_trace, summarize
+from nsblab.recording.trace import TraceBuilder
 
 
 def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None]:
@@ -41,9 +39,8 @@ class LiveRecorder:
         self.lab = lab
         self._lock = threading.Lock()
         self._ids = [r.id for r in lab.robots]
-        self._delta_p = np.array([r.delta_p_m for r in lab.robots])
-        self._ratio = np.array([r.half_axle_m / r.delta_p_m for r in lab.robots])
-        self.rows: list[dict[str, Any]] = []
+        # The same rows a recording of this run gives to ``nsblab plot``.
+        self.builder = TraceBuilder(lab, source="truth")
         self.truth: SimTruth | None = None
         self.truth_speeds_max = 0.0
         self.truth_wheels_max = 0.0
@@ -55,7 +52,6 @@ class LiveRecorder:
         self.mission = "waiting"
         self.task_names: list[str] = []
         self.last_errors: list[float] = []
-        self._t0: float | None = None
         bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
         bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
         bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
@@ -66,6 +62,7 @@ class LiveRecorder:
     def _on_truth(self, truth: SimTruth, key: str) -> None:
         with self._lock:
             self.truth = truth
+            self.builder.add(truth)
             if self.mission != "waiting":
                 self.truth_speeds_max = max(self.truth_speeds_max, max(truth.p_speeds))
                 self.truth_wheels_max = max(
@@ -74,6 +71,7 @@ class LiveRecorder:
 
     def _on_poses(self, poses: PoseSet, key: str) -> None:
         with self._lock:
+            self.builder.add(poses)
             self.poses_received += 1
             self.pose_stamps[poses.seq] = poses.stamp
 
@@ -100,39 +98,7 @@ class LiveRecorder:
             self.mission = telemetry.mission
             self.task_names = list(telemetry.tasks)
             self.last_errors = list(telemetry.task_errors)
-            truth = self.truth
-            if truth is None or telemetry.mission == "waiting" or telemetry.robots != self._ids:
-                return  # rows need the whole team and the truth beside them
-            if self._t0 is None:
-                self._t0 = telemetry.stamp
-            self.rows.append(self._row(telemetry, truth))
-
-    def _row(self, telemetry: Telemetry, truth: SimTruth) -> dict[str, Any]:
-        poses = np.array(truth.poses)
-        p_velocity = np.array(telemetry.p_velocity)
-        return {
-            "t": telemetry.stamp - self._t0,
-            "poses": poses,
-            "p": control_points(poses, self._delta_p),
-            "target": np.array(truth.target),
-            "target_velocity": np.zeros(2),
-            "task_velocities": np.array(telemetry.task_velocities),
-            "alpha": np.array(telemetry.alpha),
-            "beta": telemetry.beta,
-            "p_velocity": p_velocity,
-            "wheel_demand": to_wheels(
-                p_velocity, np.cos(poses[:, 2]), np.sin(poses[:, 2]), self._ratio
-            ),
-            "wheel_cmd": np.array(telemetry.wheel_speeds),
-            "wheel_applied": np.array(truth.wheel_speeds),
-            "p_speed": np.array(truth.p_speeds),
-            "errors": np.array(telemetry.task_errors),
-            "state": STATE_NAMES.index(telemetry.mission),
-            "entrapped": telemetry.entrapped,
-            "entrapment_error": math.nan,
-            "target_arrived": telemetry.target_arrived,
-            "step_us": telemetry.cycle_s * 1e6,
-        }
+            self.builder.add(telemetry)
 
     # --- reading it -------------------------------------------------------------------------
 
@@ -172,12 +138,14 @@ class LiveRecorder:
                 "commands_failed": sum(s.failures for s in self.states.values()),
             }
 
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.builder.rows)
+
     def trace(self) -> dict[str, np.ndarray]:
         with self._lock:
-            rows = list(self.rows)
-        trace = {key: np.asarray([row[key] for row in rows]) for key in rows[0]}
-        trace.update(trace_constants(self.lab, self.task_names))
-        return trace
+            return self.builder.trace()
 
     def write_run(self, run_dir: Path) -> dict[str, Any]:
         """summary.json, trace.npz and the figures of the run; returns the summary."""

@@ -62,7 +62,7 @@ def load_calibrations(lab: Lab, config_dir: Path | None) -> dict[str, CameraCali
                 log,
                 "virtual camera calibrated",
                 camera=camera_id,
-                reprojection_px=getattr(calibration, "reprojection_error_px", None),
+                reprojection_px=round(calibration.rms_px, 3),
             )
     return calibrations
 

@@ -67,6 +67,25 @@ def test_six_robots_entrap_and_escort_within_v_max(lab: EmulatedLab, seen: Obser
     assert max(speeds) <= v_max + 1e-9, f"a robot went {max(speeds):.4f} m/s > v_max"
 
 
+def test_a_paused_mission_is_reported_paused_and_resumes(lab: EmulatedLab, seen: Observer) -> None:
+    before = lab.mission("state").state
+    assert before != "paused"
+    paused_at = time.time()
+    assert lab.mission("pause").state == "paused"
+    wait_until(
+        lambda: any(t.mission == "paused" for t in seen.telemetry_since(paused_at)),
+        10,
+        "telemetry saying paused",
+    )
+    assert lab.mission("resume").state == before
+    resumed_at = time.time()
+    wait_until(
+        lambda: any(t.mission == before for t in seen.telemetry_since(resumed_at)),
+        10,
+        f"telemetry saying {before} again",
+    )
+
+
 def test_estop_stops_every_robot_at_once_and_latches(lab: EmulatedLab, seen: Observer) -> None:
     lab.mission("move_target", target={"x": 0.80, "y": 1.10})  # the team drives again
     seen.wait_moving()
