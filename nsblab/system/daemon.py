@@ -10,12 +10,14 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
+from typing import Any
 
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.logs import event, setup_logging
+from nsblab.system.lab import free_port
 from nsblab.system.runtime import NODE_KINDS, bus_overrides, stop_on_signals
 from nsblab.system.supervisor import NodeSpec, Supervisor, node_command
 
@@ -41,6 +43,23 @@ def forwarded_bus_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def bus_wiring(lab: Lab, args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
+    """The daemon's own session overrides and the bus arguments of its nodes.
+
+    A lab file that names no endpoint (and no multicast) would leave every node alone on the
+    bus; then the daemon is the lab's hub: a router session on a loopback port that every node
+    connects to (each also listening, so the peers mesh).
+    """
+    zenoh = lab.zenoh
+    if zenoh.mode == "peer" and not (
+        zenoh.connect or zenoh.listen or zenoh.multicast_scouting or args.connect or args.listen
+    ):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        hub = {"mode": "router", "listen": [endpoint], "replace_endpoints": True}
+        return hub, ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
+    return bus_overrides(args), forwarded_bus_args(args)
+
+
 def run_daemon(args: argparse.Namespace) -> int:
     path = resolve_config_path(args.config)
     lab = load_config(path)
@@ -48,11 +67,14 @@ def run_daemon(args: argparse.Namespace) -> int:
     log = setup_logging("daemon", args.log_level.upper())
     stop = threading.Event()
     stop_on_signals(stop)
-    bus = Bus(lab, "daemon", **bus_overrides(args))
+    overrides, node_bus_args = bus_wiring(lab, args)
+    bus = Bus(lab, "daemon", **overrides)
+    if overrides.get("mode") == "router":
+        event(log, "daemon is the lab's hub", endpoint=overrides["listen"][0])
     bus.watch_alive(
         lambda node, alive: event(log, "node joined" if alive else "node left", node_name=node)
     )
-    supervisor = Supervisor(node_specs(str(path), kinds, forwarded_bus_args(args)))
+    supervisor = Supervisor(node_specs(str(path), kinds, node_bus_args))
     recorder = start_recorder(lab, bus, args.record)
     event(log, "daemon starting", lab=lab.lab, nodes=",".join(kinds))
     try:
