@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 
 import pytest
+import zenoh
 
 from nsblab.bus import (
     Bus,
@@ -121,13 +122,16 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted(
     ]
     for key, message in traffic(a):  # every subscription has reached a before it puts
         assert a.publisher(key, type(message)).wait_matching(5.0), key
+    # Blocking puts: the test is about the subscriber, so the transport must not drop a burst.
+    block = zenoh.CongestionControl.BLOCK
     for key, message in traffic(a):
         for payload in garbage:
-            a.session.put(key, payload)
+            a.session.put(key, payload, congestion_control=block)
         if not isinstance(message, EStop):
-            a.session.put(key, estop_json)  # valid, but not the kind of this key
+            a.session.put(key, estop_json, congestion_control=block)  # valid, but the wrong kind
     for key, message in traffic(a):
-        a.put(key, message)  # after all that, a valid one still gets through
+        # After all that, a valid one still gets through.
+        a.session.put(key, message.encode(), congestion_control=block)
     assert wait_for(lambda: len(got) == len(traffic(a)))
     assert {k: ms for k, ms in got.items()} == {k: [m] for k, m in traffic(a)}
     for _key, message in traffic(a):
