@@ -113,35 +113,29 @@ class ControllerNode:
                 out = self.controller.step(matrix, target, velocity, present)
             drive = out is not None and self.mission.drive
             speeds = dict(zip(present, out.wheel_speeds, strict=True)) if drive else {}
-            for robot_id in self._ids:
-                left, right = speeds.get(robot_id, (0.0, 0.0))
-                self._commands[robot_id].put(
-                    WheelCommand(
-                        robot=robot_id,
-                        seq=poses.seq,
-                        stamp=time.time(),
-                        capture_stamp=poses.stamp,
-                        left=float(left),
-                        right=float(right),
-                    )
-                )
+            self._command_every_robot(poses, speeds)
             self.cycles += 1
             if out is not None:
                 self._telemetry.put(self._telemetry_of(poses, out, time.perf_counter() - started))
 
     def _send_zeros(self, poses: PoseSet) -> None:
         with self._lock:
-            for robot_id in self._ids:
-                self._commands[robot_id].put(
-                    WheelCommand(
-                        robot=robot_id,
-                        seq=poses.seq,
-                        stamp=time.time(),
-                        capture_stamp=poses.stamp,
-                        left=0.0,
-                        right=0.0,
-                    )
+            self._command_every_robot(poses, {})
+
+    def _command_every_robot(self, poses: PoseSet, speeds: dict) -> None:
+        """One command per robot answering ``poses``: its speeds, or zero if it has none."""
+        for robot_id in self._ids:
+            left, right = speeds.get(robot_id, (0.0, 0.0))
+            self._commands[robot_id].put(
+                WheelCommand(
+                    robot=robot_id,
+                    seq=poses.seq,
+                    stamp=time.time(),
+                    capture_stamp=poses.stamp,
+                    left=float(left),
+                    right=float(right),
                 )
+            )
 
     def _usable(self, poses: PoseSet) -> tuple[list[int], np.ndarray]:
         """The robots to control this cycle (seen, known, inside the arena) and their poses."""
