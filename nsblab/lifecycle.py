@@ -1,0 +1,74 @@
+"""How every nsblab process ends: the signals people stop things with, and a supervisor's death.
+
+``stop_on_signals(stop)`` makes SIGHUP (the terminal closed), SIGINT (Ctrl-C), SIGTERM (``kill``,
+a service manager) and SIGQUIT (Ctrl-\\) all set one event, so each process leaves its loop and
+shuts down in order — a driver stops its robots first. After SIGHUP the terminal is gone, so
+standard output and error are pointed at /dev/null: a late ``print`` must not kill the shutdown.
+
+``watch_supervisor(stop)`` ends a supervised process whose supervisor died, even by SIGKILL: the
+supervisor passes its pid in ``NSBLAB_SUPERVISOR_PID`` and the child sets ``stop`` as soon as
+it is re-parented.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+from collections.abc import Callable
+from typing import Any
+
+ENV_SUPERVISOR_PID = "NSBLAB_SUPERVISOR_PID"
+STOP_SIGNALS = (signal.SIGHUP, signal.SIGINT, signal.SIGTERM, signal.SIGQUIT)
+SUPERVISOR_CHECK_S = 0.05
+
+
+def _detach_from_terminal() -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for fd in (1, 2):
+        os.dup2(devnull, fd)
+    os.close(devnull)
+
+
+def stop_on_signals(stop: threading.Event, on_signal: Callable[[int], None] | None = None) -> None:
+    """Every stop signal sets ``stop`` (``on_signal(signum)`` is told which, e.g. to log it)."""
+
+    def handler(signum: int, _frame: Any) -> None:
+        if signum == signal.SIGHUP:
+            _detach_from_terminal()
+        stop.set()
+        if on_signal is not None:
+            on_signal(signum)
+
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, handler)
+
+
+def supervisor_env() -> dict[str, str]:
+    """The environment a supervisor gives its children so they notice its death."""
+    return {ENV_SUPERVISOR_PID: str(os.getpid())}
+
+
+def watch_supervisor(
+    stop: threading.Event, on_orphaned: Callable[[], None] | None = None
+) -> threading.Thread | None:
+    """Set ``stop`` when the supervisor named in the environment is no longer our parent.
+
+    Returns the watching thread, or None for a process nobody supervises.
+    """
+    text = os.environ.get(ENV_SUPERVISOR_PID)
+    if not text or not text.isdigit():
+        return None
+    supervisor = int(text)
+
+    def watch() -> None:
+        while not stop.wait(SUPERVISOR_CHECK_S):
+            if os.getppid() != supervisor:
+                if on_orphaned is not None:
+                    on_orphaned()
+                stop.set()
+                return
+
+    thread = threading.Thread(target=watch, name="supervisor-watch", daemon=True)
+    thread.start()
+    return thread
