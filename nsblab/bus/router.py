@@ -21,6 +21,7 @@ import zenoh
 
 from nsblab.bus.session import BusError, open_session
 from nsblab.config.schema import Lab
+from nsblab.lifecycle import STOP_SIGNALS, stop_on_signals, watch_supervisor
 
 DEFAULT_LISTEN = "tcp/[::]:7447"
 # Read-only admin space: the router reads its own resolved listen locators from it.
@@ -57,9 +58,11 @@ def run_router(
     out: TextIO = sys.stdout,
     stop: threading.Event | None = None,
 ) -> int:
-    """Run until SIGINT/SIGTERM (or ``stop`` is set); print each endpoint, then ``ready``."""
+    """Run until a stop signal (or ``stop`` is set, or its supervisor dies); print each
+    endpoint, then ``ready``."""
     stop = stop or threading.Event()
     previous = _on_signals(stop)
+    watch_supervisor(stop)
     session = open_router(lab, listen, connect)
     try:
         print(f"router {session.zid()} of lab {lab.lab}", file=out)
@@ -78,9 +81,8 @@ def run_router(
 def _on_signals(stop: threading.Event) -> dict[int, object]:
     if threading.current_thread() is not threading.main_thread():
         return {}
-    previous = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous[signum] = signal.signal(signum, lambda *_: stop.set())
+    previous = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}
+    stop_on_signals(stop)
     return previous
 
 

@@ -5,6 +5,11 @@ driver nodes as separate processes over Zenoh on loopback — the same processes
 lab runs (``EmulatedLab``). The demo starts the mission, prints progress, and writes a run
 folder: ``summary.json`` (the offline simulation's metrics, measured from the emulator's true
 world, plus the ``loop`` figures), ``trace.npz``, the paper's figures and the nodes' log.
+
+Once the lab is up it prints the commands that watch, steer and e-stop it from another terminal
+(the demo claims its lab's address, so ``--config`` alone reaches it). Ctrl-C, closing the
+terminal, ``kill`` or a service manager's stop all end it the same way: the drivers stop every
+robot, the other nodes follow, and the summary is still written.
 """
 
 from __future__ import annotations
@@ -12,10 +17,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import shlex
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from nsblab.config import load_config
+from nsblab.errors import UserError
+from nsblab.lifecycle import stop_on_signals
 from nsblab.logs import setup_logging
 from nsblab.system.daemon import start_recorder
 from nsblab.system.lab import EmulatedLab
@@ -23,25 +34,39 @@ from nsblab.system.lab import EmulatedLab
 
 def run_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.out or time.strftime("runs/demo-%Y%m%d-%H%M%S"))
+    load_config(args.config)  # a bad lab file fails before anything is made
+    prepare_outputs(run_dir, args.record)
     overrides = {"mission": {"duration_s": args.duration}} if args.duration else None
     setup_logging("demo", logging.WARNING)
+    stop = threading.Event()
+    stop_on_signals(stop)
     lab = EmulatedLab(
-        run_dir, args.config, overrides, node_args={"emulator": ["--frames", args.frames]}
+        run_dir,
+        args.config,
+        overrides,
+        node_args={"emulator": ["--frames", args.frames]},
+        owner="nsblab demo",
     )
     config = lab.lab
-    recorder = start_recorder(config, lab.bus, args.record)
+    try:
+        recorder = start_recorder(config, lab.bus, args.record)
+    except BaseException:
+        lab.stop()
+        raise
     print(
         f"nsblab demo: lab {config.lab!r}, {len(config.robots)} emulated robots, "
         f"{len(config.cameras)} virtual cameras, run folder {run_dir}"
     )
     try:
-        lab.start()
-        print(f"lab ready: nodes {', '.join(sorted(lab.alive))}; all links up; poses arriving")
-        started = lab.mission("start")
-        print(f"mission started ({started.state}); Ctrl-C stops every robot")
-        follow(lab)
-    except KeyboardInterrupt:
-        print("interrupted: stopping the robots")
+        lab.supervisor.start()
+        if lab.wait_ready(abort=stop):
+            print(f"lab ready: nodes {', '.join(sorted(lab.alive))}; all links up; poses arriving")
+            print_commands(args.config)
+            started = lab.mission("start")
+            print(f"mission started ({started.state}); Ctrl-C stops every robot")
+            follow(lab, stop)
+        if stop.is_set():
+            print("interrupted: stopping the robots")
     finally:
         lab.supervisor.stop()  # drivers first: their final stops go into the recording
         if recorder is not None:
@@ -52,14 +77,42 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0 if summary.get("done_time_s") is not None else 1
 
 
-def follow(lab: EmulatedLab) -> None:
-    """Print progress once a second until the mission is done or its duration has passed."""
+def prepare_outputs(run_dir: Path, record: str | None) -> None:
+    """The run folder made and the recording's place checked before any node starts."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {run_dir}: cannot create the run folder: {exc.strerror}") from None
+    if not os.access(run_dir, os.W_OK):
+        raise UserError(f"--out {run_dir}: the run folder is not writable")
+    if record:
+        path = Path(record)
+        folder = path.parent if str(path.parent) else Path(".")
+        if path.is_dir():
+            raise UserError(f"--record {record}: is a folder, not a file")
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise UserError(f"--record {record}: {folder} is not a writable folder")
+
+
+def print_commands(config: str) -> None:
+    """What to type in another terminal to watch, steer and e-stop this lab."""
+    lab = shlex.quote(str(config))
+    print(f"  watch it:    nsblab monitor --config {lab}")
+    print(f"  e-stop it:   nsblab estop --config {lab}   (release: add --reset)")
+    print(f"  mission:     nsblab mission --config {lab} state|pause|resume|stop")
+
+
+def follow(lab: EmulatedLab, stop: threading.Event) -> None:
+    """Print progress once a second until the mission is done, its duration has passed or a
+    stop signal came."""
     duration = lab.lab.mission.duration_s
     started = time.monotonic()
     next_print = started
     done_at: float | None = None
-    while True:
+    while not stop.is_set():
         lab.supervisor.poll()
+        if lab.supervisor.failure is not None:
+            raise UserError(lab.supervisor.failure.describe())
         now = time.monotonic()
         if now >= next_print:
             print(lab.recorder.progress_line(now - started), flush=True)
@@ -72,7 +125,7 @@ def follow(lab: EmulatedLab) -> None:
         if now - started > duration:
             print(f"duration of {duration:.0f} s reached before the mission ended")
             return
-        time.sleep(0.05)
+        stop.wait(0.02)
 
 
 def print_summary(summary: dict[str, Any], run_dir: Path) -> None:

@@ -8,8 +8,11 @@ supervisor and waits until the lab is up: every node alive, every link up, poses
 
 from __future__ import annotations
 
+import contextlib
+import os
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,11 +20,14 @@ from typing import IO, Any
 
 import yaml
 
+from nsblab.bus import address
 from nsblab.bus.messages import MissionCommand, MissionState
 from nsblab.bus.session import Bus, BusError
 from nsblab.config import deep_merge, resolve_config_path, validate_config
 from nsblab.config.schema import Lab
+from nsblab.driver.stopper import stop_robots
 from nsblab.errors import UserError
+from nsblab.lifecycle import supervisor_env
 from nsblab.system.live import LiveRecorder
 from nsblab.system.supervisor import NodeSpec, Supervisor, node_command, nsblab_command
 
@@ -83,7 +89,13 @@ def start_router(lab_path: Path, endpoint: str, log: IO[str]) -> subprocess.Pope
     """``nsblab router`` on ``endpoint`` as a child process, once it says ``ready``."""
     argv = nsblab_command("router", "--config", str(lab_path), "--listen", endpoint)
     router = subprocess.Popen(
-        argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log, text=True
+        argv,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=log,
+        text=True,
+        env={**os.environ, **supervisor_env()},
+        start_new_session=True,
     )
     assert router.stdout is not None
     for line in router.stdout:
@@ -104,7 +116,9 @@ class EmulatedLab:
       kind its environment (``NSBLAB_ZENOH_USER``/``…_PASSWORD``) and ``hub_overrides`` the
       observer session's arguments (``user=``, ``password=``).
     - ``via_daemon=True``: one ``nsblab run --nodes …`` process starts and supervises the nodes
-      (what a lab machine runs under systemd) instead of this process's supervisor.
+      (what a lab machine runs under systemd) instead of this process's supervisor; the daemon
+      then claims the lab's address, otherwise this process does (as ``owner``), so the lab's
+      commands on this machine reach it by its name alone.
     """
 
     def __init__(
@@ -121,6 +135,7 @@ class EmulatedLab:
         node_env: dict[str, dict[str, str]] | None = None,
         hub_overrides: dict[str, Any] | None = None,
         via_daemon: bool = False,
+        owner: str = "emulated lab",
     ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -132,6 +147,11 @@ class EmulatedLab:
             config, self.run_dir, self.port, overrides, section
         )
         self.nodes = list(nodes)
+        self.claim = (
+            None
+            if via_daemon
+            else address.claim(self.lab.lab, self.endpoint, owner, str(self.lab_path))
+        )
         self._log = (self.run_dir / "nodes.log").open("a", encoding="utf-8")
         self.router: subprocess.Popen | None = None
         if mode == "client":
@@ -146,9 +166,9 @@ class EmulatedLab:
         self.bus.watch_alive(self._on_alive)
         self.supervisor = Supervisor(
             self._specs(node_args or {}, node_env or {}, via_daemon),
-            stdout=self._log,
-            stderr=self._log,
+            output=self._log,
             stop_timeout_s=20.0 if via_daemon else 5.0,
+            stop_robots=lambda ids: stop_robots(self.lab, ids),
         )
 
     def _specs(
@@ -158,8 +178,14 @@ class EmulatedLab:
         if daemon:
             argv = nsblab_command("run", "--config", config, "--nodes", ",".join(self.nodes))
             return [NodeSpec("daemon", argv, node_env.get("daemon", {}))]
+        robots = tuple(r.id for r in self.lab.robots)
         return [
-            NodeSpec(k, node_command(k, config, node_args.get(k, [])), node_env.get(k, {}))
+            NodeSpec(
+                k,
+                node_command(k, config, node_args.get(k, [])),
+                node_env.get(k, {}),
+                robots=robots if k == "driver" else (),
+            )
             for k in self.nodes
         ]
 
@@ -169,25 +195,34 @@ class EmulatedLab:
         else:
             self.alive.discard(node)
 
-    def start(self, timeout_s: float = READY_TIMEOUT_S) -> EmulatedLab:
+    def start(
+        self, timeout_s: float = READY_TIMEOUT_S, abort: threading.Event | None = None
+    ) -> EmulatedLab:
         self.supervisor.start()
-        self.wait_ready(timeout_s)
+        self.wait_ready(timeout_s, abort)
         return self
 
-    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
-        """Every node alive, every robot's link up and poses arriving — or a UserError."""
+    def wait_ready(
+        self, timeout_s: float = READY_TIMEOUT_S, abort: threading.Event | None = None
+    ) -> bool:
+        """Every node alive, every robot's link up and poses arriving — or a UserError at once
+        when a node fails with a configuration error. False if ``abort`` was set first."""
         deadline = time.monotonic() + timeout_s
         robots = {r.id for r in self.lab.robots}
         need_links = "driver" in self.nodes
         need_poses = "vision" in self.nodes
         while time.monotonic() < deadline:
+            if abort is not None and abort.is_set():
+                return False
             self.supervisor.poll()
+            if self.supervisor.failure is not None:
+                raise UserError(self.supervisor.failure.describe())
             if (
                 set(self.nodes) <= self.alive
                 and (not need_links or self.recorder.links_up() >= robots)
                 and (not need_poses or self.recorder.poses_received > 0)
             ):
-                return
+                return True
             time.sleep(0.05)
         raise UserError(
             f"the emulated lab did not come up in {timeout_s:.0f} s "
@@ -213,7 +248,10 @@ class EmulatedLab:
         if self.router is not None:
             self.router.terminate()
             codes["router"] = self.router.wait(10.0)
-        self._log.close()
+        if self.claim is not None:
+            address.release(self.claim)
+        with contextlib.suppress(ValueError):
+            self._log.close()
         return codes
 
     def __enter__(self) -> EmulatedLab:

@@ -129,3 +129,78 @@ def cmdline(pid: int) -> list[str]:
 
 def kill(pid: int) -> None:
     os.kill(pid, signal.SIGKILL)
+
+
+def lab_processes(marker: str) -> list[int]:
+    """Pids of the ``nsblab`` processes whose command line mentions ``marker`` (a run folder)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            argv = cmdline(int(entry.name))
+            if any("nsblab" in a for a in argv) and any(marker in a for a in argv):
+                pids.append(int(entry.name))
+    return pids
+
+
+def first_still(seen: Observer, since: float) -> TruthSample | None:
+    """The first true-world sample after ``since`` with every wheel of the team at 0."""
+    return next((t for t in seen.truth_since(since) if t.still(seen.ids, seen.ids)), None)
+
+
+class Terminal:
+    """A process run as a person runs it: in a pseudo-terminal that is its controlling terminal,
+    so closing the terminal (``close``) hangs it up exactly as closing a terminal window does."""
+
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None) -> None:
+        import fcntl
+        import pty
+        import subprocess
+        import termios
+
+        self.master, slave = pty.openpty()
+
+        def own_terminal() -> None:
+            fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+        self.process = subprocess.Popen(
+            argv,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env=env,
+            start_new_session=True,
+            preexec_fn=own_terminal,
+        )
+        os.close(slave)
+        self._text: list[str] = []
+        self._lock = threading.Lock()
+        self._closing = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        import select
+
+        while not self._closing.is_set():
+            ready, _, _ = select.select([self.master], [], [], 0.05)
+            if not ready:
+                continue
+            try:
+                chunk = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not chunk:
+                return
+            with self._lock:
+                self._text.append(chunk.decode("utf-8", "replace"))
+
+    @property
+    def text(self) -> str:
+        with self._lock:
+            return "".join(self._text)
+
+    def close(self) -> None:
+        """Close the terminal: the kernel hangs up its session (SIGHUP)."""
+        self._closing.set()
+        self._reader.join()
+        os.close(self.master)

@@ -4,39 +4,48 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
+from nsblab.bus.address import names_endpoints, reach_overrides
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
+from nsblab.errors import UserError
+from nsblab.lifecycle import stop_on_signals, watch_supervisor
 from nsblab.logs import event, setup_logging
 
 NODE_KINDS = ("vision", "controller", "driver", "emulator")
-
-
-def stop_on_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop``: the node then leaves its loop and shuts down in order."""
-
-    def handler(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, handler)
+DRIVERS_GONE_WAIT_S = 0.5  # an orphaned node outlives the drivers this long at most
 
 
 def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {"connect": list(args.connect or []), "listen": list(args.listen or [])}
 
 
+def node_bus_overrides(lab: Lab, args: argparse.Namespace) -> dict[str, Any]:
+    """A supervised node is told its endpoints; a node started by hand uses the lab file's, or
+    finds the running lab's hub as every other command does when the file names none."""
+    if args.connect or args.listen:
+        return bus_overrides(args)
+    return {} if names_endpoints(lab) else reach_overrides(lab)
+
+
 def parse_robot_ids(text: str | None, lab: Lab) -> list[int] | None:
+    """``--robots 1,3`` → [1, 3]; UserError naming an id that is not a number or not the lab's."""
     if not text:
         return None
-    ids = [int(part) for part in text.split(",") if part.strip()]
-    for robot_id in ids:
-        lab.robot(robot_id)  # KeyError names the unknown id
+    ids = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit():
+            raise UserError(f"--robots: {part!r} is not a robot id (comma-separated integers)")
+        ids.append(int(part))
+    known = [r.id for r in lab.robots]
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        raise UserError(f"--robots: no robot {unknown} in lab {lab.lab!r} (robots: {known})")
     return ids
 
 
@@ -47,8 +56,16 @@ def run_node(args: argparse.Namespace) -> int:
     name = args.name or args.kind
     log = setup_logging(name, args.log_level.upper())
     stop = threading.Event()
-    stop_on_signals(stop)
-    bus = Bus(lab, name, **bus_overrides(args))
+    stop_on_signals(stop, lambda signum: event(log, "stop signal", signal=signum))
+    parse_robot_ids(args.robots, lab)  # a bad --robots fails before the bus opens
+    bus = Bus(lab, name, **node_bus_overrides(lab, args))
+
+    def orphaned() -> None:
+        event(log, "supervisor gone: stopping", logging.WARNING, kind=args.kind)
+        if args.kind != "driver":
+            _wait_for_drivers_to_leave(bus)
+
+    watch_supervisor(stop, orphaned)
     node = None
     try:
         node = _build(args.kind, lab, bus, path.parent, args)
@@ -66,6 +83,20 @@ def run_node(args: argparse.Namespace) -> int:
         bus.close()
         event(log, "node stopped", kind=args.kind)
     return 0
+
+
+def _wait_for_drivers_to_leave(bus: Bus) -> None:
+    """With no supervisor to order the stop, the drivers go first: the others wait for them (the
+    emulator keeps its world and its truth going) for a short while."""
+    deadline = time.monotonic() + DRIVERS_GONE_WAIT_S
+    while time.monotonic() < deadline and _a_driver_is_alive(bus):
+        time.sleep(0.02)
+
+
+def _a_driver_is_alive(bus: Bus) -> bool:
+    replies = bus.session.liveliness().get(bus.keys.alive_all, timeout=0.1)
+    nodes = [bus.keys.node(str(r.ok.key_expr)) for r in replies if r.ok is not None]
+    return any(node.startswith("driver") for node in nodes)
 
 
 def _build(kind: str, lab: Lab, bus: Bus, config_dir: Path, args: argparse.Namespace):

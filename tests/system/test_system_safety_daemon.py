@@ -1,0 +1,216 @@
+"""``nsblab run`` operated as people do, on a lab file that names no Zenoh endpoint (the
+documented one-machine set-up), in a terminal of its own: the lab's other commands reach it by
+``--config`` alone, a second daemon is refused, a killed driver's robots are stopped by the
+daemon at once, a killed controller resumes its mission, the e-stop reads as such, and closing
+the terminal stops every robot and every process.
+
+One daemon serves the module (starting it costs seconds); the tests run in file order and each
+leaves the lab running for the next, the last one closes its terminal. Everything is judged on
+the emulator's true world and the process table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+
+from nsblab.bus.address import address_file, lookup
+from nsblab.bus.session import Bus
+from nsblab.config import Lab, load_config, resolve_config_path
+from nsblab.config.loader import deep_merge
+from nsblab.system.probe import (
+    SHORT_MISSION,
+    Observer,
+    Terminal,
+    child_pids,
+    cmdline,
+    first_still,
+    lab_processes,
+    wait_until,
+)
+from nsblab.system.supervisor import nsblab_command
+
+NODES = "emulator,vision,controller,driver"
+
+
+@dataclass
+class DaemonLab:
+    terminal: Terminal
+    lab: Lab
+    config: Path
+    run_dir: Path
+    bus: Bus
+    seen: Observer
+
+    def nsblab(self, *args: str, timeout: float = 20.0) -> subprocess.CompletedProcess:
+        """A command of this lab, as typed in another terminal: ``--config`` and nothing else."""
+        argv = nsblab_command(*args[:1], "--config", str(self.config), *args[1:])
+        return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+
+    def node_pid(self, kind: str) -> int | None:
+        for pid in child_pids(self.terminal.process.pid):
+            argv = cmdline(pid)
+            if "node" in argv and kind in argv:
+                return pid
+        return None
+
+    def mission_state(self) -> dict:
+        result = self.nsblab("mission", "state")
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout)
+
+
+def lab_file_without_endpoints(folder: Path) -> Path:
+    data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
+    data = deep_merge(data, SHORT_MISSION)
+    for robot in data["robots"]:
+        robot["link"] = str(folder / "links" / f"robot-{robot['id']}")
+    data.pop("zenoh", None)
+    path = folder / "lab.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonLab]:
+    run_dir = tmp_path_factory.mktemp("safety-daemon")
+    config = lab_file_without_endpoints(run_dir)
+    terminal = Terminal(nsblab_command("run", "--config", str(config), "--nodes", NODES))
+    config_lab = load_config(config)
+    bus = None
+    try:
+        claim = wait_until(lambda: lookup(config_lab.lab), 30, "the daemon's claim of its lab")
+        # A listening peer of the hub: gossip meshes it with every node, so it keeps hearing
+        # the emulator's truth while the daemon and its hub go down.
+        bus = Bus(
+            config_lab,
+            "observer",
+            announce=False,
+            connect=[claim.endpoint],
+            listen=["tcp/127.0.0.1:0"],
+        )
+        seen = Observer(bus)
+        wait_until(
+            lambda: (
+                all(seen.last_state(i) and seen.last_state(i).link == "up" for i in seen.ids)
+                and seen.truth
+            ),
+            60,
+            "every link up and the emulator's truth",
+        )
+        yield DaemonLab(terminal, config_lab, config, run_dir, bus, seen)
+    finally:
+        if terminal.process.poll() is None:
+            terminal.process.send_signal(signal.SIGTERM)
+            terminal.process.wait(30)
+        if bus is not None:
+            bus.close()
+
+
+def _start_moving(lab: DaemonLab) -> None:
+    state = lab.mission_state()["state"]
+    if state in ("waiting", "stopped", "done"):
+        assert lab.nsblab("mission", "start").returncode == 0
+    elif state == "paused":
+        assert lab.nsblab("mission", "resume").returncode == 0
+    lab.seen.wait_moving()
+
+
+def test_mission_commands_reach_the_daemon_by_its_lab_file_alone(lab: DaemonLab) -> None:
+    assert lab.mission_state()["state"] == "waiting"
+    started = lab.nsblab("mission", "start")
+    assert started.returncode == 0, started.stderr
+    lab.seen.wait_moving()
+    again = lab.nsblab("mission", "start")
+    assert again.returncode == 1  # not accepted: the mission runs already
+
+
+def test_estop_reaches_the_daemon_reads_as_such_and_resets_to_the_phase(lab: DaemonLab) -> None:
+    seen = lab.seen
+    phase = lab.mission_state()["state"]
+    engaged_at = time.time()
+    result = lab.nsblab("estop")
+    assert result.returncode == 0, result.stderr
+    still = wait_until(lambda: first_still(seen, engaged_at), 5, "every wheel at 0")
+    assert still.stamp - engaged_at < 1.0
+    wait_until(
+        lambda: [t for t in seen.telemetry_since(time.time() - 0.3)], 5, "telemetry in e-stop"
+    )
+    latched = seen.telemetry_since(time.time() - 0.5)
+    assert latched and all(t.mission == "stopped (e-stop)" for t in latched[-3:])
+    assert all(v == 0.0 for t in latched[-3:] for wheels in t.wheel_speeds for v in wheels)
+    assert lab.mission_state()["state"] == "stopped (e-stop)"
+    assert not seen.any_moving(time.time() - 0.5)
+    reset = lab.nsblab("estop", "--reset")
+    assert reset.returncode == 0, reset.stderr
+    wait_until(lambda: lab.mission_state()["state"] == phase, 5, f"the mission back in {phase}")
+    seen.wait_moving()
+
+
+def test_a_second_daemon_of_the_lab_is_refused_and_the_first_carries_on(lab: DaemonLab) -> None:
+    second = subprocess.run(
+        nsblab_command("run", "--config", str(lab.config), "--nodes", NODES),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert second.returncode == 2
+    assert "already running" in second.stderr and str(lab.terminal.process.pid) in second.stderr
+    lab.seen.wait_moving()  # the robots still driven by the first
+    assert lookup(lab.lab.lab).pid == lab.terminal.process.pid
+
+
+def test_a_killed_driver_s_robots_are_stopped_by_the_daemon(lab: DaemonLab) -> None:
+    seen = lab.seen
+    _start_moving(lab)
+    driver = lab.node_pid("driver")
+    assert driver is not None
+    killed_at = time.time()
+    os.kill(driver, signal.SIGKILL)
+    still = wait_until(lambda: first_still(seen, killed_at), 5, "every wheel at 0")
+    # The goal (0.3 s, bench/safety.py) is well inside this; before, nothing stopped them
+    # until the restarted driver came back, 1.3 s later.
+    assert still.stamp - killed_at < 1.0, f"wheels at 0 only {still.stamp - killed_at:.2f} s on"
+    wait_until(lambda: lab.node_pid("driver") not in (None, driver), 30, "a restarted driver")
+    since = time.time()
+    wait_until(lambda: seen.any_moving(since), 30, "the team driven again")
+
+
+def test_a_killed_controller_resumes_the_mission_where_it_was(lab: DaemonLab) -> None:
+    _start_moving(lab)
+    before = lab.mission_state()
+    assert before["state"] in ("entrapping", "escorting")
+    controller = lab.node_pid("controller")
+    assert controller is not None
+    os.kill(controller, signal.SIGKILL)
+    wait_until(lambda: lab.node_pid("controller") not in (None, controller), 30, "a restart")
+    after = wait_until(
+        lambda: (s := lab.nsblab("mission", "state")).returncode == 0 and json.loads(s.stdout),
+        30,
+        "the restarted controller's answer",
+    )
+    assert after["state"] in ("entrapping", "escorting", "done")
+    assert after["state"] != "waiting"
+    assert after["goal"] == before["goal"]
+    assert after["elapsed_s"] >= before["elapsed_s"]
+
+
+def test_closing_the_terminal_stops_every_robot_and_every_process(lab: DaemonLab) -> None:
+    seen = lab.seen
+    _start_moving(lab)
+    closed_at = time.time()
+    lab.terminal.close()
+    assert lab.terminal.process.wait(30) == 0
+    last = seen.truth_since(closed_at)[-1]  # the emulator's final truth, after the drivers
+    assert last.still(seen.ids, seen.ids), f"wheels at exit: {last.wheel_speeds}"
+    wait_until(lambda: not lab_processes(str(lab.run_dir)), 5, "no process of the lab left")
+    assert not address_file(lab.lab.lab).exists()
