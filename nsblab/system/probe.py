@@ -7,8 +7,10 @@ and keeps them in arrival order with helpers to ask "was every robot at 0 after 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -16,12 +18,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from nsblab.bus.address import lookup
 from nsblab.bus.messages import RobotState, SimTruth, Telemetry, WheelCommand
 from nsblab.bus.session import Bus
+from nsblab.config import Lab, load_config, resolve_config_path
+from nsblab.config.loader import deep_merge
+from nsblab.system.supervisor import nsblab_command
 
 # A short escort: the paper's start, the target taken 15 cm instead of 40 cm.
 SHORT_MISSION = {"mission": {"waypoints": [{"x": 0.80, "y": 0.95}], "duration_s": 60}}
 MOVING_M_S = 0.01  # a robot whose rim speed exceeds this is moving
+LISTEN_ANY = "tcp/127.0.0.1:0"
 
 
 def wait_until(condition: Callable[[], Any], timeout_s: float, what: str) -> Any:
@@ -154,7 +163,6 @@ class Terminal:
     def __init__(self, argv: list[str], env: dict[str, str] | None = None) -> None:
         import fcntl
         import pty
-        import subprocess
         import termios
 
         self.master, slave = pty.openpty()
@@ -204,3 +212,72 @@ class Terminal:
         self._closing.set()
         self._reader.join()
         os.close(self.master)
+
+
+@dataclass
+class DaemonLab:
+    terminal: Terminal
+    lab: Lab
+    config: Path
+    run_dir: Path
+    bus: Bus
+    seen: Observer
+
+    @classmethod
+    def start(cls, run_dir: Path, nodes: str) -> DaemonLab:
+        """``nsblab run --nodes NODES`` in a terminal of its own on a lab file without endpoints,
+        observed by a listening peer of its hub (gossip meshes it with every node, so it keeps
+        hearing the emulator's truth while the daemon and its hub go down); returns once every
+        link is up and the truth arrives."""
+        config = lab_file_without_endpoints(run_dir)
+        terminal = Terminal(nsblab_command("run", "--config", str(config), "--nodes", nodes))
+        lab = load_config(config)
+        try:
+            claim = wait_until(lambda: lookup(lab.lab), 30, "the daemon's claim of its lab")
+            bus = Bus(
+                lab, "observer", announce=False, connect=[claim.endpoint], listen=[LISTEN_ANY]
+            )
+        except BaseException:
+            terminal.process.kill()
+            raise
+        daemon = cls(terminal, lab, config, run_dir, bus, Observer(bus))
+        wait_until(daemon.links_up, 60, "every link up and the emulator's truth")
+        return daemon
+
+    def links_up(self) -> bool:
+        states = [self.seen.last_state(i) for i in self.seen.ids]
+        return bool(self.seen.truth) and all(s is not None and s.link == "up" for s in states)
+
+    def close(self) -> None:
+        if self.terminal.process.poll() is None:
+            self.terminal.process.send_signal(signal.SIGTERM)
+            self.terminal.process.wait(30)
+        self.bus.close()
+
+    def nsblab(self, *args: str, timeout: float = 20.0) -> subprocess.CompletedProcess:
+        """A command of this lab, as typed in another terminal: ``--config`` and nothing else."""
+        argv = nsblab_command(*args[:1], "--config", str(self.config), *args[1:])
+        return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+
+    def node_pid(self, kind: str) -> int | None:
+        for pid in child_pids(self.terminal.process.pid):
+            argv = cmdline(pid)
+            if "node" in argv and kind in argv:
+                return pid
+        return None
+
+    def mission_state(self) -> dict:
+        result = self.nsblab("mission", "state")
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout)
+
+
+def lab_file_without_endpoints(folder: Path) -> Path:
+    data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
+    data = deep_merge(data, SHORT_MISSION)
+    for robot in data["robots"]:
+        robot["link"] = str(folder / "links" / f"robot-{robot['id']}")
+    data.pop("zenoh", None)
+    path = folder / "lab.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return path

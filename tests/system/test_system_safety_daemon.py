@@ -17,103 +17,23 @@ import signal
 import subprocess
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
-import yaml
 
 from nsblab.bus.address import address_file, lookup
-from nsblab.bus.session import Bus
-from nsblab.config import Lab, load_config, resolve_config_path
-from nsblab.config.loader import deep_merge
-from nsblab.system.probe import (
-    SHORT_MISSION,
-    Observer,
-    Terminal,
-    child_pids,
-    cmdline,
-    first_still,
-    lab_processes,
-    wait_until,
-)
+from nsblab.system.probe import DaemonLab, first_still, lab_processes, wait_until
 from nsblab.system.supervisor import nsblab_command
 
 NODES = "emulator,vision,controller,driver"
 
 
-@dataclass
-class DaemonLab:
-    terminal: Terminal
-    lab: Lab
-    config: Path
-    run_dir: Path
-    bus: Bus
-    seen: Observer
-
-    def nsblab(self, *args: str, timeout: float = 20.0) -> subprocess.CompletedProcess:
-        """A command of this lab, as typed in another terminal: ``--config`` and nothing else."""
-        argv = nsblab_command(*args[:1], "--config", str(self.config), *args[1:])
-        return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
-
-    def node_pid(self, kind: str) -> int | None:
-        for pid in child_pids(self.terminal.process.pid):
-            argv = cmdline(pid)
-            if "node" in argv and kind in argv:
-                return pid
-        return None
-
-    def mission_state(self) -> dict:
-        result = self.nsblab("mission", "state")
-        assert result.returncode == 0, result.stderr
-        return json.loads(result.stdout)
-
-
-def lab_file_without_endpoints(folder: Path) -> Path:
-    data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
-    data = deep_merge(data, SHORT_MISSION)
-    for robot in data["robots"]:
-        robot["link"] = str(folder / "links" / f"robot-{robot['id']}")
-    data.pop("zenoh", None)
-    path = folder / "lab.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
-    return path
-
-
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonLab]:
-    run_dir = tmp_path_factory.mktemp("safety-daemon")
-    config = lab_file_without_endpoints(run_dir)
-    terminal = Terminal(nsblab_command("run", "--config", str(config), "--nodes", NODES))
-    config_lab = load_config(config)
-    bus = None
+    daemon = DaemonLab.start(tmp_path_factory.mktemp("safety-daemon"), NODES)
     try:
-        claim = wait_until(lambda: lookup(config_lab.lab), 30, "the daemon's claim of its lab")
-        # A listening peer of the hub: gossip meshes it with every node, so it keeps hearing
-        # the emulator's truth while the daemon and its hub go down.
-        bus = Bus(
-            config_lab,
-            "observer",
-            announce=False,
-            connect=[claim.endpoint],
-            listen=["tcp/127.0.0.1:0"],
-        )
-        seen = Observer(bus)
-        wait_until(
-            lambda: (
-                all(seen.last_state(i) and seen.last_state(i).link == "up" for i in seen.ids)
-                and seen.truth
-            ),
-            60,
-            "every link up and the emulator's truth",
-        )
-        yield DaemonLab(terminal, config_lab, config, run_dir, bus, seen)
+        yield daemon
     finally:
-        if terminal.process.poll() is None:
-            terminal.process.send_signal(signal.SIGTERM)
-            terminal.process.wait(30)
-        if bus is not None:
-            bus.close()
+        daemon.close()
 
 
 def _start_moving(lab: DaemonLab) -> None:
