@@ -37,7 +37,10 @@ TOKENS = [bytes([c]) for c in b"ABCDEFGHIJKLNOPTbhnz0123456789,-\r\n"] + [
     b"2147483647", b"-2147483648", b"127", b"-255", b"1023", b"1" * 70,
 ]  # fmt: skip
 LETTERS = sorted(kp.COMMANDS)
-LIMITS = np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in LAB.robots])
+# The world's clamp: the robots' physical limit (the controller's limits are the driver's).
+LIMITS = np.array(
+    [[-r.wheel_speed_physical_max_m_s, r.wheel_speed_physical_max_m_s] for r in LAB.robots]
+)
 
 
 def check_replies(line: bytes) -> None:

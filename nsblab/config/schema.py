@@ -67,11 +67,21 @@ class Emulation(Strict):
     seed: int | None = None
 
 
+#: The firmware clamps D arguments to −127..127 speed units: a real robot drives that fast.
+PHYSICAL_MAX_UNITS = 127
+
+
 class Robot(Strict):
     """One Khepera II: identity, link, geometry, units and limits.
 
-    The wheel limits are rim speeds (m/s) and may be asymmetric; they are the physical limit the
-    world clamps to and the box the actuator-space saturation keeps every wheel inside.
+    Two kinds of wheel limit, both rim speeds (m/s):
+
+    * ``wheel_speed_min_m_s``/``wheel_speed_max_m_s`` — the controller's limits (may be
+      asymmetric): the box the actuator-space saturation keeps every wheel inside and the clamp
+      the driver applies to every command, for safety;
+    * ``wheel_speed_physical_max_m_s`` — what the robot itself can do, symmetric: ±127 speed
+      units (127 × ``speed_unit_m_s`` = 1.016 m/s by default). The simulated world and the
+      emulator clamp to it, so an unmanaged command shows what a real robot would do with it.
     """
 
     id: Annotated[int, Field(ge=0)]
@@ -84,6 +94,8 @@ class Robot(Strict):
     encoder_m_per_pulse: PositiveFloat = 0.00008
     wheel_speed_min_m_s: float = -0.15
     wheel_speed_max_m_s: float = 0.15
+    # Default: PHYSICAL_MAX_UNITS × speed_unit_m_s, filled in by _physical_limit_from_units.
+    wheel_speed_physical_max_m_s: PositiveFloat = PHYSICAL_MAX_UNITS * 0.008
     v_max_m_s: PositiveFloat = 0.15
     body_radius_m: PositiveFloat = 0.035
     marker_size_m: PositiveFloat = 0.04
@@ -92,11 +104,45 @@ class Robot(Strict):
     start: Pose | None = None
     emulation: Emulation = Emulation()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _physical_limit_from_units(cls, data: object) -> object:
+        if isinstance(data, dict) and data.get("wheel_speed_physical_max_m_s") is None:
+            unit = data.get("speed_unit_m_s", cls.model_fields["speed_unit_m_s"].default)
+            if isinstance(unit, int | float) and not isinstance(unit, bool):
+                data = {**data, "wheel_speed_physical_max_m_s": PHYSICAL_MAX_UNITS * unit}
+        return data
+
     @model_validator(mode="after")
     def _wheel_limits_bracket_zero(self) -> Robot:
         if not self.wheel_speed_min_m_s < 0 < self.wheel_speed_max_m_s:
             raise ValueError("wheel_speed_min_m_s < 0 < wheel_speed_max_m_s must hold")
         return self
+
+    @model_validator(mode="after")
+    def _physical_limit_covers_the_controller(self) -> Robot:
+        """The controller may not ask for more than the robot can do, nor the robot be said to
+        do more than the firmware's ±127 units."""
+        physical = self.wheel_speed_physical_max_m_s
+        widest = max(-self.wheel_speed_min_m_s, self.wheel_speed_max_m_s)
+        if physical < widest - 1e-12:
+            raise ValueError(
+                f"wheel_speed_physical_max_m_s ({physical:g} m/s) must be >= the controller's"
+                f" wheel limits (wheel_speed_min_m_s/wheel_speed_max_m_s reach {widest:g} m/s)"
+            )
+        ceiling = PHYSICAL_MAX_UNITS * self.speed_unit_m_s
+        if physical > ceiling + 1e-12:
+            raise ValueError(
+                f"wheel_speed_physical_max_m_s ({physical:g} m/s) exceeds what the firmware"
+                f" drives: {PHYSICAL_MAX_UNITS} units × speed_unit_m_s = {ceiling:g} m/s"
+            )
+        return self
+
+    @property
+    def physical_max_units(self) -> int:
+        """The physical limit in speed units (pulses / 10 ms), at most 127."""
+        units = math.floor(self.wheel_speed_physical_max_m_s / self.speed_unit_m_s + 1e-9)
+        return min(units, PHYSICAL_MAX_UNITS)
 
 
 class Obstacle(Strict):

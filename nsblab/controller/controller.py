@@ -12,8 +12,9 @@ One ``Controller.step`` (paper §II–IV):
    exactly, in actuator space together with the wheel box;
 5. wheel rim speeds of the final v_P by eq. (12), quantised to the firmware's speed unit without
    leaving the wheel limits or, when saturation is managed in operational space (or with
-   ``sequential_norm``), the v_max disc. Method ``none`` is rounded and clipped per wheel, as
-   the firmware and motors do with an unmanaged command.
+   ``sequential_norm``), the v_max disc. Method ``none`` is rounded and clipped per wheel at
+   the robot's physical limit (±127 units), as the firmware and motors do with an unmanaged
+   command; on a live robot the driver then clamps it to the controller's wheel limits.
 
 Everything per robot comes from arrays precomputed in ``__init__``, so the hot path touches no
 configuration objects; its cost is linear in the team size (the obstacle search and the
@@ -38,7 +39,7 @@ from nsblab.controller.saturation import (
 )
 from nsblab.controller.tasks import Formation, TaskStep, build_tasks
 from nsblab.controller.unicycle import quantise_wheels, to_wheels
-from nsblab.driver.units import speed_limits_units
+from nsblab.driver.units import physical_limits_units, speed_limits_units
 from nsblab.errors import UserError
 
 PROJECTIONS = ("nested", "augmented")
@@ -142,7 +143,9 @@ class Controller:
         if len(set(ids)) != len(ids):
             raise ValueError(f"robot ids repeated in {list(ids)}")
         robots = [self._robots[i] for i in ids]
-        units = np.array([speed_limits_units(r) for r in robots], dtype=float).reshape(-1, 2)
+        # Unmanaged, the command goes out as the sum asks, up to what the robot itself can do.
+        limits = physical_limits_units if self.method == "none" else speed_limits_units
+        units = np.array([limits(r) for r in robots], dtype=float).reshape(-1, 2)
         v_max = np.array([r.v_max_m_s for r in robots])
         return _Team(
             ids=list(ids),

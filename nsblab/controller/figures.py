@@ -24,6 +24,8 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
+from nsblab.controller.simulation import clamp_note
+
 Trace = Mapping[str, np.ndarray]
 DEFAULT_ROBOT = 4  # the paper follows robot n. 4 in Figs. 2-4
 ERROR_UNITS = {"obstacle_avoidance": "m", "circumference": "m²", "centroid": "m", "polygon": "m"}
@@ -387,7 +389,10 @@ def fig_compare(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Figure:
     for ax in (a, b, c, d):
         ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
         ax.grid(alpha=0.3, axis="y")
-    fig.suptitle("Saturation methods compared on the same scenario")
+    title = "Saturation methods compared on the same scenario"
+    if summaries and "wheel_speed_physical_max_m_s" in summaries[0]["config"]:
+        title += "\n" + clamp_note(summaries[0]["config"])
+    fig.suptitle(title, fontsize=10)
     return fig
 
 

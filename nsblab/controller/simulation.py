@@ -8,7 +8,9 @@ One step of period T = ``lab.period_s`` (70 ms) at time t_k = k T:
    whether the target should be moving;
 3. the controller answers the poses with wheel rim speeds (quantised to 8 mm/s, inside limits);
 4. the world applies them through ``World.set_wheel_speeds`` (quantised and clamped to the
-   physical limits again, as the firmware does) and integrates exact arcs over [t_k, t_{k+1}].
+   robot's physical limit, ±127 units ≈ ±1 m/s, as the firmware does — not to the controller's
+   wheel limits) and integrates exact arcs over [t_k, t_{k+1}]. So ``none``, whose raw sum the
+   controller clips only at that physical limit, drives as fast as a real robot would.
 
 With ``delay_periods=1`` the speeds computed from the poses of t_k are applied only over
 [t_{k+1}, t_{k+2}] (zero before), like the live loop where capture, fusion, the controller and
@@ -89,6 +91,13 @@ class SimSetup:
             "robots": len(self.lab.robots),
             "robot_ids": [r.id for r in self.lab.robots],
             "v_max_m_s": max(r.v_max_m_s for r in self.lab.robots),
+            "wheel_speed_max_m_s": max(
+                max(-r.wheel_speed_min_m_s, r.wheel_speed_max_m_s) for r in self.lab.robots
+            ),
+            "wheel_speed_physical_max_m_s": max(
+                r.wheel_speed_physical_max_m_s for r in self.lab.robots
+            ),
+            "physical_max_units": max(r.physical_max_units for r in self.lab.robots),
             "seed": self.seed,
             "duration_s": self.duration_s,
             "period_s": self.lab.period_s,
@@ -448,6 +457,15 @@ def _cell(value: float | None, digits: int = 3, missing: str = "never") -> str:
     return missing if value is None else f"{value:.{digits}f}"
 
 
+def clamp_note(config: dict[str, Any]) -> str:
+    """The line saying which limit the world clamps wheels to, and which the controller keeps."""
+    return (
+        "world clamps wheels to the robot's physical limit"
+        f" ±{config['wheel_speed_physical_max_m_s']:.3f} m/s ({config['physical_max_units']}"
+        f" units); controller limit ±{config['wheel_speed_max_m_s']:g} m/s"
+    )
+
+
 def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
     """A markdown table: one row per run; times (s), speeds (m/s), RMS errors, scaled fractions."""
     tasks = list(runs[0][1]["rms_errors"])
@@ -480,6 +498,12 @@ def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
         cells += [f"{s['scaled_fraction'][k]:.0%}" for k in tasks]
         lines.append("| " + " | ".join(cells) + " |")
     c = runs[0][1]["config"]
+    lines.append("")
+    lines.append(
+        f"The {clamp_note(c)}, v_max {c['v_max_m_s']:g} m/s. 'none' is unmanaged: only the"
+        " physical limit holds its wheels (on a live robot the driver also clamps it to the"
+        " controller limit)."
+    )
     lines.append("")
     lines.append(
         f"Scenario {c['scenario']}, {c['robots']} robots, {c['projection']} projection, "

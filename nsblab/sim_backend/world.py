@@ -8,7 +8,9 @@ exact circular arc:
     x⁺ = x + v/ω (sin(θ + ω dt) − sin θ),   y⁺ = y − v/ω (cos(θ + ω dt) − cos θ),   θ⁺ = θ + ω dt.
 
 Commanded speeds are quantised to the firmware's speed unit and clamped to the robot's physical
-wheel limits, as the hardware does; so an unmanaged command really saturates here.
+limit ±``wheel_speed_physical_max_m_s`` (±127 units, ≈ 1 m/s), as the hardware does — not to the
+controller's wheel limits, which are the driver's business: an unmanaged command drives here as
+fast as a real robot would drive it.
 The world is plain state with no clock of its own: callers advance it (``step``/``advance_to``),
 which lets the offline simulation run faster than real time and the emulator run in real time.
 """
@@ -21,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nsblab.config.schema import Lab, Pose, Robot
-from nsblab.driver.units import speed_to_units, wrap_int32
+from nsblab.driver.units import MAX_SPEED_UNITS, speed_to_units, wrap_int32
 
 # IR sensor directions (rad, robot frame), in the firmware's order: left 90°, left 45°,
 # front-left 10°, front-right 10°, right 45°, right 90°, rear-right, rear-left.
@@ -91,9 +93,7 @@ class World:
         self._encoder_offset = np.zeros((n, 2), dtype=np.int64)
         self._half_axle = np.array([r.half_axle_m for r in self.robots])
         self._delta_p = np.array([r.delta_p_m for r in self.robots])
-        self._limits = np.array(
-            [[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in self.robots]
-        )
+        self._physical_max = np.array([r.wheel_speed_physical_max_m_s for r in self.robots])
         self._rng = np.random.default_rng(seed)
         mission = lab.mission
         self.target = Target(
@@ -116,10 +116,10 @@ class World:
     def set_wheel_units(self, i: int, left: int, right: int) -> None:
         """Apply a firmware speed command (pulses / 10 ms), clamped to the physical limit."""
         robot = self.robots[i]
-        units = np.clip([left, right], -127, 127)
+        units = np.clip([left, right], -MAX_SPEED_UNITS, MAX_SPEED_UNITS)
         self.wheel_units[i] = units
-        lo, hi = self._limits[i]
-        self.wheel_speeds[i] = np.clip(units * robot.speed_unit_m_s, lo, hi)
+        limit = self._physical_max[i]
+        self.wheel_speeds[i] = np.clip(units * robot.speed_unit_m_s, -limit, limit)
 
     def set_wheel_rates(self, i: int, left_units: float, right_units: float) -> None:
         """Apply fractional speeds (pulses / 10 ms), as the firmware's position controller does.
@@ -127,15 +127,20 @@ class World:
         Clamped like ``set_wheel_units``; ``wheel_units`` records the nearest integers.
         """
         robot = self.robots[i]
-        rates = np.clip([left_units, right_units], -127.0, 127.0)
+        rates = np.clip([left_units, right_units], -MAX_SPEED_UNITS, MAX_SPEED_UNITS)
         self.wheel_units[i] = np.rint(rates).astype(int)
-        lo, hi = self._limits[i]
-        self.wheel_speeds[i] = np.clip(rates * robot.speed_unit_m_s, lo, hi)
+        limit = self._physical_max[i]
+        self.wheel_speeds[i] = np.clip(rates * robot.speed_unit_m_s, -limit, limit)
 
     def set_wheel_speeds(self, i: int, left_m_s: float, right_m_s: float) -> None:
-        """Apply rim speeds (m/s) as the driver would send them: quantised, then clamped."""
+        """Apply rim speeds (m/s): quantised, then clamped to the physical limit (not the
+        controller's: a speed beyond those is driven as a real robot would drive it)."""
         robot = self.robots[i]
-        self.set_wheel_units(i, speed_to_units(left_m_s, robot), speed_to_units(right_m_s, robot))
+        self.set_wheel_units(
+            i,
+            speed_to_units(left_m_s, robot, physical=True),
+            speed_to_units(right_m_s, robot, physical=True),
+        )
 
     def stop(self, i: int | None = None) -> None:
         targets = range(len(self.robots)) if i is None else [i]

@@ -80,6 +80,16 @@ def test_the_paper_config_has_the_paper_parameters():
             "wheel_speed_min_m_s < 0 < wheel_speed_max_m_s must hold",
         ),
         (
+            lambda d: d["robots"][2].update(wheel_speed_physical_max_m_s=0.1),
+            "lab.yaml: robots[2]: wheel_speed_physical_max_m_s (0.1 m/s) must be >= the"
+            " controller's wheel limits",
+        ),
+        (
+            lambda d: d["robot_defaults"].update(wheel_speed_physical_max_m_s=2.0),
+            "lab.yaml: robots[0]: wheel_speed_physical_max_m_s (2 m/s) exceeds what the firmware"
+            " drives: 127 units × speed_unit_m_s = 1.016 m/s",
+        ),
+        (
             lambda d: d["mission"].update(entrapment_tolerance_m=-0.01),
             "lab.yaml: mission.entrapment_tolerance_m: must be > 0",
         ),
@@ -137,3 +147,19 @@ def test_an_error_inside_robot_defaults_is_reported_on_the_robot(tmp_path):
     data = paper_with(lambda d: d["robot_defaults"].update(wheel_radius_m=0))
     with pytest.raises(ConfigError, match=r"lab\.yaml: robots\[0\]\.wheel_radius_m: must be > 0"):
         load_config(write_lab(tmp_path, data))
+
+
+def test_the_physical_wheel_limit_defaults_to_127_speed_units(tmp_path):
+    """The robot's own limit (what the world clamps to) follows its speed unit unless given."""
+    assert load_config("paper").robots[0].wheel_speed_physical_max_m_s == pytest.approx(1.016)
+
+    def coarser_units(d: dict) -> None:
+        del d["robot_defaults"]["wheel_speed_physical_max_m_s"]
+        d["robot_defaults"]["speed_unit_m_s"] = 0.01
+        d["robots"][1]["wheel_speed_physical_max_m_s"] = 0.5
+
+    lab = load_config(write_lab(tmp_path, paper_with(coarser_units)))
+    physical = [r.wheel_speed_physical_max_m_s for r in lab.robots]
+    assert physical == pytest.approx([1.27, 0.5, 1.27, 1.27, 1.27, 1.27])
+    assert [r.physical_max_units for r in lab.robots[:2]] == [127, 50]
+    assert all(r.wheel_speed_max_m_s == 0.15 for r in lab.robots)  # the controller's: unchanged

@@ -101,7 +101,10 @@ def test_none_sends_the_raw_sum_and_lets_the_wheels_clip(paper_lab) -> None:
     np.testing.assert_array_equal(out.alpha, np.ones(4))
     np.testing.assert_allclose(out.p_velocity, out.task_velocities.sum(0))
     assert np.max(np.linalg.norm(out.p_velocity, axis=1)) > 0.15  # unmanaged: too fast
-    assert np.all(np.abs(out.wheel_speeds) <= 0.15)  # what the motors can do
+    # Clipped only where the motors stop: the robot's physical ±127 units, not the controller's
+    # ±0.15 m/s (the driver's clamp to those comes later, on a live robot).
+    assert np.all(np.abs(out.wheel_speeds) <= 127 * 0.008 + 1e-12)
+    assert np.max(np.abs(out.wheel_speeds)) > 0.15
 
 
 # --- unicycle ------------------------------------------------------------------------------

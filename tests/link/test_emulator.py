@@ -72,7 +72,8 @@ def test_every_command_round_trips(emulator, serial_link, exchange, transport):
     assert all(300 < v < 500 for v in ask(port, "O"))
     assert ask(port, "P", 255, -255) == ()
     snap = emu.snapshot().robots[1]
-    assert snap.mode == kp.MODE_PWM and snap.wheel_speeds == pytest.approx((0.15, -0.15))
+    # Full PWM drives as fast as the robot can: ±127 units, not the controller's ±0.15 m/s.
+    assert snap.mode == kp.MODE_PWM and snap.wheel_speeds == pytest.approx((1.016, -1.016))
     assert ask(port, "D", 0, 0) == ()
     h = ask(port, "H")
     assert ask(port, "C", h[0] + 10, h[1] - 10) == () and emu.snapshot().robots[1].mode == 1
@@ -204,16 +205,30 @@ def test_bad_lines_get_error_replies_and_change_nothing(emulator, serial_link, t
     assert ask(port, "H") == (100, 200)  # and the link still works
 
 
-def test_speeds_are_clamped_by_the_firmware_and_then_by_the_wheels(emulator, serial_link):
+def test_speeds_are_clamped_by_the_firmware_to_127_units_as_on_a_real_robot(emulator, serial_link):
+    """The controller's ±0.15 m/s is no limit of the robot: D,127 drives at 127 units ≈ 1 m/s."""
     emu = emulator(QUIET, robots=1)
     port = serial_link(emu.urls[1])
     port.write(b"D,500,-500\r")
     assert port.read_until(b"\n") == b"d\r\n"
     snap = emu.snapshot().robots[1]
     assert snap.wheel_units == (127, -127)
-    assert snap.wheel_speeds == pytest.approx((0.15, -0.15))  # the robot's physical limit
-    assert ask(port, "E") == (19, -19)  # measured: 0.15 m/s is 18.75 units
-    assert ask(port, "K")[2] == 127 - 19  # the speed controller's error
+    assert snap.wheel_speeds == pytest.approx((1.016, -1.016))  # the physical limit
+    assert ask(port, "E") == (127, -127)
+    assert ask(port, "K")[2] == 0  # nothing held the wheel back
+    ask(port, "D", 60, 20)
+    assert ask(port, "E") == (60, 20)  # far above the controller's 18 units
+
+
+def test_a_slower_robot_is_clamped_by_its_wheels_below_the_firmware_limit(emulator, serial_link):
+    emu = emulator({"robot_defaults": {"wheel_speed_physical_max_m_s": 0.4}}, robots=1)
+    port = serial_link(emu.urls[1])
+    ask(port, "D", 127, -127)
+    snap = emu.snapshot().robots[1]
+    assert snap.wheel_units == (127, -127)
+    assert snap.wheel_speeds == pytest.approx((0.4, -0.4))
+    assert ask(port, "E") == (50, -50)  # measured: 0.4 m/s is 50 units
+    assert ask(port, "K")[2] == 127 - 50  # the speed controller's error
 
 
 def test_position_mode_follows_the_j_trapezoid_and_stops_on_target(emulator):

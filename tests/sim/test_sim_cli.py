@@ -17,6 +17,7 @@ from nsblab.controller.simulation import COMPARE_RUNS, load_trace, run_label, te
 from nsblab.sim_backend.world import overlapping_robots, random_start_poses
 
 CLAMP = 18 * 0.008  # the widest wheel speed inside ±0.15 m/s in 8 mm/s units
+PHYSICAL = 127 * 0.008  # what the robot itself drives: the world's clamp
 
 
 @pytest.fixture(scope="module")
@@ -53,18 +54,31 @@ def test_none_really_saturates_where_sequential_keeps_the_limits(compare_run):
         runs["sequential/operational"],
         runs["sequential/actuator"],
     )
-    # Unmanaged: the sum asks for more than v_max and the wheels sit at the physical clamp.
+    # Unmanaged: the sum asks for more than v_max and the world drives it as a real robot
+    # would, up to the physical clamp (±127 units), far beyond v_max.
     assert raw["max_command_speed_m_s"] > 0.15 * 1.5
     assert raw["max_wheel_demand_m_s"] > 0.15
     assert raw["saturated_fraction"] > 0
-    assert raw["max_wheel_speed_m_s"] == pytest.approx(CLAMP)
+    assert 0.15 < raw["max_wheel_speed_m_s"] <= PHYSICAL + 1e-9
+    assert raw["max_robot_speed_m_s"] > 0.15 * 1.5
     # Managed: the commands respect the bound of their space, so nothing is clipped.
     assert operational["max_command_speed_m_s"] <= 0.15 + 1e-9
     assert actuator["max_wheel_demand_m_s"] <= 0.15 + 1e-9
     assert actuator["saturated_fraction"] == 0
-    for summary in runs.values():  # whatever is asked, the world never exceeds its limits
-        assert summary["max_robot_speed_m_s"] <= 0.15 + 1e-9
-        assert summary["max_wheel_speed_m_s"] <= 0.15 + 1e-9
+    for label, summary in runs.items():  # every managed method keeps the world within v_max
+        if label != "none":
+            assert summary["max_robot_speed_m_s"] <= 0.15 + 1e-9, label
+            assert summary["max_wheel_speed_m_s"] <= CLAMP + 1e-9, label
+
+
+def test_compare_states_the_physical_limit_the_world_clamps_to(compare_run):
+    out, runs = compare_run
+    table = (out / "compare.md").read_text(encoding="utf-8")
+    assert (
+        "The world clamps wheels to the robot's physical limit ±1.016 m/s (127 units);"
+        " controller limit ±0.15 m/s, v_max 0.15 m/s." in table
+    )
+    assert runs["none"]["config"]["wheel_speed_physical_max_m_s"] == pytest.approx(PHYSICAL)
 
 
 def test_a_random_team_of_eight_runs_from_non_overlapping_poses(tmp_path):

@@ -12,7 +12,8 @@ robot_defaults:
   speed_unit_m_s: 0.008      # 1 pulse / 10 ms
   encoder_m_per_pulse: 0.00008
   wheel_speed_min_m_s: -0.15
-  wheel_speed_max_m_s: 0.15
+  wheel_speed_max_m_s: 0.15  # the controller's wheel limits (the driver clamps to them)
+  wheel_speed_physical_max_m_s: 1.016  # the robot's own: ±127 units (the world clamps here)
   v_max_m_s: 0.15            # v_max = 15 cm/s
   body_radius_m: 0.035
   marker_size_m: 0.04
