@@ -3,6 +3,7 @@
     nsblab khepera /dev/rfcomm0 version
     nsblab khepera /dev/rfcomm0 speed 0.05 0.05 [--for 2]
     nsblab khepera socket://127.0.0.1:7001 position
+    nsblab khepera /dev/rfcomm0 write-byte 7 171      (W,171,7: the byte 171 at address 7)
     nsblab khepera --config lab.yaml --robot 3 - proximity     (- : the robot's configured link)
 
 Speeds are rim speeds in m/s, converted with the robot's units and checked against its wheel
@@ -54,6 +55,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     led = commands.add_parser("led", help="switch an LED (L)")
     led.add_argument("n", type=int, choices=(0, 1))
     led.add_argument("action", choices=tuple(LED_ACTIONS))
+    read_byte = commands.add_parser("read-byte", help="read a byte on the extension bus (R)")
+    read_byte.add_argument("address", type=int, help="0..255")
+    write_byte = commands.add_parser(
+        "write-byte",
+        help="write a byte on the extension bus (W; the robot takes W,value,address)",
+    )
+    write_byte.add_argument("address", type=int, help="0..255")
+    write_byte.add_argument("value", type=int, help="0..255")
     raw = commands.add_parser("raw", help="send one raw line, print the reply")
     raw.add_argument("line")
     parser.set_defaults(func=run)
@@ -127,5 +136,7 @@ _ACTIONS = {
     "proximity": lambda k, a: _print_values(k.proximity()),
     "ambient": lambda k, a: _print_values(k.ambient()),
     "led": lambda k, a: k.led(a.n, a.action),
+    "read-byte": lambda k, a: print(k.read_byte(a.address)),
+    "write-byte": lambda k, a: k.write_byte(a.address, a.value),
     "raw": _raw,
 }

@@ -11,8 +11,9 @@ background thread reopens it with exponential backoff, each time trying to deliv
 (``D,0,0``): the firmware has no watchdog and keeps its last speed, so the first thing a robot
 hears after losing its link is a stop. Commands given while the link is down fail at once.
 
-A reboot is noticed from the firmware's banner line or from position counters that jump back to
-about zero faster than the wheels can turn (|Δ| > 127 pulses per 10 ms), and reported.
+A reboot is noticed from the firmware's banner line (it begins ``ROM of minirobot KHEPERA``) or
+from position counters that jump back to about zero faster than the wheels can turn, and
+reported.
 
 A reply must end with ``\r\n``: a line whose ``\r`` was corrupted is rejected even if its
 letter survived. Limitations of the protocol: replies carry no checksum, so a corrupted *digit*
@@ -20,6 +21,17 @@ inside a numeric reply still parses (only the letter, separators, field count an
 checkable); and they carry no sequence number, so a reply that arrives after its attempt timed
 out may confirm the next attempt of the same letter (harmless for D: the robot executes the
 requests in order, and every one it executes is one the driver sent).
+
+Where a bad digit matters — the odometry of ``H`` — a reading is checked against how far the
+wheels could have turned since the last one, at the robot's physical limit v_phys:
+
+    |Δcounts| ≤ v_phys (Δt + timeout_s) / encoder_m_per_pulse + slack    (per wheel, 32-bit wrap)
+
+(Δt between the two replies' arrival; ``timeout_s`` bounds how much earlier than its arrival the
+firmware can have sampled a reply). A reading beyond it is rejected, counted
+(``odometry_rejected``) and read again once: the second reading is taken if it fits the last good
+one, or agrees with the rejected one (then the counters really moved, e.g. a ``G`` from another
+client); otherwise the read fails with ``OdometryError``.
 """
 
 from __future__ import annotations
@@ -37,12 +49,7 @@ from typing import Any, NoReturn
 from nsblab.config.schema import Lab, Robot
 from nsblab.driver import protocol
 from nsblab.driver.link import DEFAULT_BAUD, Link, LinkError, LinkIOError
-from nsblab.driver.units import (
-    MAX_SPEED_UNITS,
-    speed_to_units,
-    units_to_speed,
-    wrap_int32,
-)
+from nsblab.driver.units import speed_to_units, units_to_speed, wrap_int32
 from nsblab.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -52,7 +59,8 @@ DEFAULT_RETRIES = 3
 RTT_WINDOW = 1000  # round trips kept for the median and p99
 LED_ACTIONS = {"off": 0, "on": 1, "toggle": 2}
 _SPEED_EPS = 1e-9  # m/s; absorbs float error at a limit given exactly
-_COUNTER_SLACK = 50  # pulses of jitter tolerated by the reboot test on counters
+_COUNTER_SLACK = 50  # pulses of jitter tolerated by the tests on counters (reboot, jumps)
+_Counters = tuple[int, int, float]  # an H reading: left, right (pulses) and time.monotonic()
 
 
 # --- errors ---------------------------------------------------------------------------------
@@ -80,6 +88,10 @@ class CommandFailedError(DriverError):
 
 class LinkDownError(CommandFailedError):
     """The link is down (being reopened in the background); the command was not sent."""
+
+
+class OdometryError(CommandFailedError):
+    """Two ``H`` readings in a row jumped further than the wheels can turn; neither was kept."""
 
 
 # --- statistics -----------------------------------------------------------------------------
@@ -120,6 +132,7 @@ class LinkStats:
     stop_attempts: int = 0  # stops tried while the link was down
     stops_delivered: int = 0  # … of which confirmed (each one brings the link back up)
     reboots: int = 0
+    odometry_rejected: int = 0  # H readings that jumped further than the wheels can turn
     rtt_last_s: float | None = None
     rtt_median_s: float | None = None
     rtt_p99_s: float | None = None
@@ -194,7 +207,7 @@ class Khepera:
         self._recovery: threading.Thread | None = None
         self._recovering = False  # guarded by _lock: set while a recovery thread owns the link
         self._consecutive_failures = 0
-        self._counters: tuple[int, int, float] | None = None  # last H reading and its time
+        self._counters: _Counters | None = None  # last H reading kept, and its time
 
     @property
     def url(self) -> str:
@@ -292,10 +305,35 @@ class Khepera:
         return units_to_speed(left, self.robot), units_to_speed(right, self.robot)
 
     def read_position(self) -> tuple[int, int]:
-        """The two position counters (pulses, signed 32-bit), from ``H``."""
-        left, right = self._exchange("H")
-        self._check_counters(left, right)
-        return left, right
+        """The two position counters (pulses, signed 32-bit), from ``H``.
+
+        A reading that jumps further than the wheels can turn is rejected and read again once
+        (see the module notes); ``OdometryError`` if the second one does not settle it.
+        """
+        self._require_up()  # as _exchange: fail fast rather than wait for a recovery
+        with self._lock:  # the re-read follows its rejected reading directly
+            first = self._read_counters()
+            if self._counters_plausible(first):
+                return self._keep_counters(first)
+            self._count("odometry_rejected")
+            second = self._read_counters()
+            if self._counters_plausible(second) or _within_reach(first, second, self._reach):
+                return self._keep_counters(second)
+            self._count("odometry_rejected")
+        raise OdometryError(
+            self.name,
+            self.url,
+            f"position counters {first[:2]} then {second[:2]} jump further than the wheels can"
+            f" turn from {self._counters[:2] if self._counters else None}",
+        )
+
+    def read_byte(self, address: int) -> int:
+        """The byte (0..255) at ``address`` (0..255) of the extension bus, with ``R``."""
+        return self._exchange("R", address)[0]
+
+    def write_byte(self, address: int, value: int) -> None:
+        """Write ``value`` at ``address`` on the extension bus (both 0..255): ``W,value,addr``."""
+        self._exchange("W", value, address)
 
     def set_position(self, left: int, right: int) -> None:
         """Set the two position counters (pulses), with ``G``."""
@@ -496,16 +534,32 @@ class Khepera:
         self._event("stop_undelivered", reason)
         return False
 
-    def _check_counters(self, left: int, right: int) -> None:
-        """Report a reboot when the counters fell back near zero faster than wheels can turn."""
-        now = time.monotonic()
-        previous, self._counters = self._counters, (left, right, now)
-        if previous is None:
-            return
-        bound = MAX_SPEED_UNITS * (now - previous[2]) / 0.01 + _COUNTER_SLACK
-        jumped = max(abs(wrap_int32(left - previous[0])), abs(wrap_int32(right - previous[1])))
-        if jumped > bound and max(abs(left), abs(right)) <= bound:
-            self._reboot(f"counters jumped from {previous[:2]} to {(left, right)}")
+    def _read_counters(self) -> _Counters:
+        left, right = self._exchange("H")
+        return left, right, time.monotonic()
+
+    def _reach(self, elapsed_s: float) -> float:
+        """Pulses a wheel can turn at the physical limit in ``elapsed_s`` (+ timing, slack)."""
+        pulses_per_s = self.robot.wheel_speed_physical_max_m_s / self.robot.encoder_m_per_pulse
+        return pulses_per_s * (max(elapsed_s, 0.0) + self.timeout_s) + _COUNTER_SLACK
+
+    def _counters_plausible(self, reading: _Counters) -> bool:
+        """Whether a reading follows the last kept one: within reach, or a reboot's zeroes.
+
+        Counters back near zero further than the wheels can turn are a reboot, reported here.
+        """
+        previous = self._counters
+        if previous is None or _within_reach(previous, reading, self._reach):
+            return True
+        bound = self._reach(reading[2] - previous[2])
+        if max(abs(reading[0]), abs(reading[1])) <= bound:
+            self._reboot(f"counters jumped from {previous[:2]} to {reading[:2]}")
+            return True
+        return False
+
+    def _keep_counters(self, reading: _Counters) -> tuple[int, int]:
+        self._counters = reading
+        return reading[0], reading[1]
 
     def _reboot(self, detail: str) -> None:
         self._count("reboots")
@@ -627,6 +681,12 @@ class _Outcome:
     line: bytes | None = None
     value: Any = None
     accepted: bool = False
+
+
+def _within_reach(earlier: _Counters, later: _Counters, reach: Callable[[float], float]) -> bool:
+    """Whether both wheels moved no further than ``reach(Δt)`` pulses (32-bit wrap-around)."""
+    bound = reach(later[2] - earlier[2])
+    return all(abs(wrap_int32(later[k] - earlier[k])) <= bound for k in range(2))
 
 
 def _parse(cmd: str, line: bytes) -> Any:

@@ -3,7 +3,7 @@
 Following pyserial's split of protocol and transport, this module only turns values into bytes
 and bytes into values; links (pty, TCP, /dev/rfcommN) live elsewhere. The driver uses
 ``encode_request`` and ``parse_reply``; the emulator uses ``RequestFramer``, ``parse_request`` and
-``format_reply``. See ``KHEPERA_PROTOCOL.md`` for the command table.
+``format_reply``. See ``docs/khepera-protocol.md`` for the command table.
 
 Framing:
     request  ``D,10,-10`` + line end (the driver sends ``\\r``; ``\\n``, ``\\r\\n`` also accepted)
@@ -34,10 +34,12 @@ PROTOCOL_ERROR = b"z,Protocol error\r\n"
 # Longest request line accepted, terminator excluded. The firmware's buffer size is not
 # documented; 64 bytes holds the longest legal request (J with four 3-digit values, T) easily.
 MAX_LINE = 64
-# Banner a rebooted robot prints before accepting commands (uncertain: the exact Khepera II
-# text is not in our sources). It starts with an uppercase letter and contains no comma, so no
-# ``parse_reply`` ever takes it for a reply.
-REBOOT_BANNER = b"Khepera II BIOS 5.02 protocol 5.01 (K-Team S.A.) ready\r\n"
+# Banner a rebooted robot prints before accepting commands. The real ROM's banner begins
+# ``ROM of minirobot KHEPERA`` (K-Team's Khepera II FAQ) and some clients look for exactly that
+# text to detect a robot; the rest of the line is ours (uncertain). It starts with an uppercase
+# letter and contains no comma, so no ``parse_reply`` ever takes it for a reply.
+BANNER_PREFIX = b"ROM of minirobot KHEPERA"
+REBOOT_BANNER = BANNER_PREFIX + b" II BIOS 5.02 protocol 5.01 (K-Team S.A.)\r\n"
 
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
@@ -45,6 +47,9 @@ AD_MAX = 1023  # 10-bit A/D, IR and ambient readings
 
 # K reply mode codes (uncertain: the sources only say "mode").
 MODE_SPEED, MODE_POSITION, MODE_PWM = 0, 1, 2
+
+# The extension bus (R, W): 8-bit addresses and values.
+BYTE_MAX = 255
 
 _INT = re.compile(rb"-?[0-9]{1,11}")
 _VERSION = re.compile(rb"[0-9A-Za-z._\-]{1,16}")
@@ -226,11 +231,23 @@ COMMANDS: dict[str, CommandSpec] = {
         CommandSpec("O", (), _eight("ambient"), "8 ambient-light readings"),
         CommandSpec("P", _pair("pwm", -255, 255, clamp=True), (), "raw motor PWM"),
         CommandSpec(
+            "R",
+            (Field("address", 0, BYTE_MAX),),
+            (Field("value", 0, BYTE_MAX),),
+            "read a byte on the extension bus",
+        ),
+        CommandSpec(
             "T",
             (Field("byte", -128, 255),),
             (Field("byte", -128, 255),),
             "pass-through to an extension turret",
             variadic=True,
+        ),
+        CommandSpec(
+            "W",
+            (Field("value", 0, BYTE_MAX), Field("address", 0, BYTE_MAX)),
+            (),
+            "write a byte on the extension bus (value first, then address)",
         ),
     )
 }
@@ -350,8 +367,9 @@ def parse_version_reply(line: bytes | str) -> tuple[str, str]:
 
 
 def is_reboot_banner(line: bytes | str) -> bool:
-    """True for the line a rebooted robot prints (see ``REBOOT_BANNER``)."""
-    return _as_bytes(line).rstrip(b"\r\n") == REBOOT_BANNER.rstrip(b"\r\n")
+    """True for the line a rebooted robot prints: it begins ``BANNER_PREFIX``, whatever follows
+    (the real ROM's tail differs between firmware versions)."""
+    return _as_bytes(line).startswith(BANNER_PREFIX)
 
 
 # --- robot side -----------------------------------------------------------------------------

@@ -13,6 +13,8 @@ Modelling choices (the real controller is not documented in our sources):
   every ``TICK_S`` by a dead-beat position loop; the F gains are stored only.
 - Raw PWM (P): open loop, no load: speed ≈ pwm/255 · 127 pulses/10 ms.
 - T (turret pass-through): no turret is fitted, so it gets ``PROTOCOL_ERROR``.
+- R, W (a byte on the extension bus): a 256-byte register file per robot, zero at power-up;
+  ``W,value,address`` stores, ``R,address`` reads back.
 - Like the real firmware there is no watchdog: a speed holds until the next command.
 """
 
@@ -98,6 +100,7 @@ class FirmwareState:
     profile: tuple[int, int, int, int] = DEFAULT_PROFILE
     pwm: tuple[int, int] = (0, 0)
     move: Move | None = None
+    registers: bytearray = field(default_factory=lambda: bytearray(kp.BYTE_MAX + 1))
 
 
 class Firmware:
@@ -118,7 +121,8 @@ class Firmware:
             "D": self._set_speed, "E": self._read_speed, "F": self._set_position_pid,
             "G": self._set_counters, "H": self._read_counters, "I": self._read_ad,
             "J": self._set_profile, "K": self._status, "L": self._led,
-            "N": self._proximity, "O": self._ambient, "P": self._set_pwm, "T": self._turret,
+            "N": self._proximity, "O": self._ambient, "P": self._set_pwm, "R": self._read_byte,
+            "T": self._turret, "W": self._write_byte,
         }  # fmt: skip
 
     # --- requests ---------------------------------------------------------------------------
@@ -214,6 +218,14 @@ class Firmware:
         rates = (args[0] / 255 * 127, args[1] / 255 * 127)
         self.state.commanded = rates
         self.world.set_wheel_rates(self.index, *rates)
+        return ()
+
+    def _read_byte(self, args: tuple[int, ...], now: float) -> tuple:
+        return (self.state.registers[args[0]],)
+
+    def _write_byte(self, args: tuple[int, ...], now: float) -> tuple:
+        value, address = args
+        self.state.registers[address] = value
         return ()
 
     def _turret(self, args: tuple[int, ...], now: float) -> tuple:

@@ -22,6 +22,7 @@ from nsblab.driver.khepera import (
     Khepera,
     LinkDownError,
     NotAKheperaError,
+    OdometryError,
     RttWindow,
     SpeedOutOfRangeError,
 )
@@ -349,3 +350,57 @@ def test_rtt_window_quantiles():
     assert window.last == 0.2
     assert window.quantile(0.5) == 0.15  # the window holds 0.101 .. 0.200
     assert window.quantile(0.99) == 0.199
+
+
+def test_a_corrupted_digit_in_the_odometry_is_rejected_and_read_again(robot, firmware):
+    """H replies carry no checksum: a digit flipped on the air still parses. The client rejects
+    a reading further than the wheels can turn since the last one, counts it, reads again."""
+    corrupt = []  # H replies to corrupt, in order: (good digits, bad digits)
+
+    def handler(line: bytes) -> bytes | None:
+        reply = firmware(line)
+        if line == b"H" and corrupt:
+            good, bad = corrupt.pop(0)
+            reply = reply.replace(good, bad, 1)
+        return reply
+
+    peer = PtyPeer(handler)
+    try:
+        k = connected(robot, peer.url)
+        k.set_position(500_000, -500_000)
+        corrupt.append((b"500000", b"900000"))  # '5' ^ 0x0C: one flipped byte, still a digit
+        assert k.read_position() == (500_000, -500_000)
+        assert k.stats().odometry_rejected == 1 and peer.received.count(b"H") == 2
+        firmware.counters = (500_120, -499_880)  # ordinary motion is never rejected
+        assert k.read_position() == (500_120, -499_880)
+        assert k.stats().odometry_rejected == 1
+        # Two bad readings that disagree: neither is kept, the read fails, the next one works.
+        corrupt += [(b"500120", b"100120"), (b"499880", b"699880")]
+        with pytest.raises(OdometryError, match="jump further than the wheels can turn"):
+            k.read_position()
+        assert k.stats().odometry_rejected == 3
+        assert k.read_position() == (500_120, -499_880)
+        # Counters really moved (a G from another client): two readings agree, the jump is kept.
+        firmware.counters = (7_000_000, 0)
+        assert k.read_position() == (7_000_000, 0)
+        assert k.stats().odometry_rejected == 4 and k.stats().reboots == 0
+        k.close()
+    finally:
+        peer.close()
+
+
+def test_odometry_jumps_are_bounded_by_the_physical_wheel_speed(robot, firmware):
+    """The bound is the robot's physical limit (127 units = 12 700 pulses/s), not the
+    controller's: a robot driven at full speed is never taken for a corrupted one."""
+    peer = PtyPeer(firmware)
+    try:
+        k = connected(robot, peer.url)
+        k.set_position(0, 0)
+        time.sleep(0.1)
+        firmware.counters = (1270, -1270)  # 0.1 s at ±127 units
+        assert k.read_position() == (1270, -1270)
+        firmware.counters = (1270 + 200, -1270 - 200)
+        assert k.read_position() == (1470, -1470) and k.stats().odometry_rejected == 0
+        k.close()
+    finally:
+        peer.close()

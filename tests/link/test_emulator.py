@@ -75,6 +75,8 @@ def test_every_command_round_trips(emulator, serial_link, exchange, transport):
     # Full PWM drives as fast as the robot can: ±127 units, not the controller's ±0.15 m/s.
     assert snap.mode == kp.MODE_PWM and snap.wheel_speeds == pytest.approx((1.016, -1.016))
     assert ask(port, "D", 0, 0) == ()
+    assert ask(port, "W", 171, 7) == () and firmware.state.registers[7] == 171
+    assert ask(port, "R", 7) == (171,) and ask(port, "R", 8) == (0,)
     h = ask(port, "H")
     assert ask(port, "C", h[0] + 10, h[1] - 10) == () and emu.snapshot().robots[1].mode == 1
     assert exchange(port, kp.encode_request("T", 1, 2)) == kp.PROTOCOL_ERROR
@@ -314,7 +316,8 @@ def test_a_reboot_stops_zeroes_goes_deaf_then_sends_its_banner(emulator, serial_
     ask(port, "L", 1, 1)
     emu.reboot(1)
     port.write(b"B\r")  # sent while booting: ignored
-    assert kp.is_reboot_banner(port.read_until(b"\n"))
+    banner = port.read_until(b"\n")
+    assert banner.startswith(b"ROM of minirobot KHEPERA") and kp.is_reboot_banner(banner)
     snap = emu.snapshot().robots[1]
     assert snap.wheel_speeds == (0.0, 0.0) and snap.leds == (0, 0)
     assert snap.counters["reboots"] == 1 and not snap.booting

@@ -188,3 +188,58 @@ def test_reboot_is_noticed_and_the_robot_driven_again(emulator, khepera, transpo
     assert k.stats().reboots == 1  # the zeroed counters are not taken for a second reboot
     assert emu.snapshot().robots[1].wheel_units == (3, 3)
     print(f"{transport}: reboot noticed ({[e.detail for e in k.events() if e.kind == 'reboot']})")
+
+
+def test_a_reboot_at_rest_is_noticed_from_the_rom_banner_alone(emulator, khepera):
+    """Counters already at zero cannot show a reboot: only the banner (``ROM of minirobot
+    KHEPERA…``, which never parses as a reply) tells the driver."""
+    emu = emulator(QUIET, robots=1)
+    k = khepera(emu.lab.robot(1), emu.urls[1], timeout_s=0.05)
+    k.set_position(0, 0)
+    assert k.read_position() == (0, 0)
+    emu.inject(1, reboot=True)
+
+    def read_when_booted() -> bool:
+        with contextlib.suppress(CommandFailedError):
+            k.read_position()
+        return k.stats().reboots > 0 and k.up
+
+    assert wait_for(read_when_booted)
+    assert next(e.detail for e in k.events() if e.kind == "reboot").startswith("banner")
+    assert k.stats().reboots == 1 and k.stats().odometry_rejected == 0
+
+
+def test_corrupted_odometry_digits_are_rejected_against_the_true_counters(emulator, khepera):
+    """1 % of the bytes flipped while the robot drives: replies whose digits still parse are
+    caught by the jump rule, and no accepted reading is far from the emulator's true counters."""
+    emu = emulator(QUIET, robots=1, seed=11)
+    k = khepera(emu.lab.robot(1), emu.urls[1], timeout_s=0.05)
+    k.set_position(100_000_000, -100_000_000)  # nine digits: most flips land in a high one
+    k.set_speed_units(50, -50)  # 5000 pulses/s each way
+    emu.inject(1, corrupt_byte=0.01)
+    accepted, failed, far = 0, 0, []
+    for _ in range(400):
+        before = emu.snapshot().robots[1].encoders
+        try:
+            reading = k.read_position()
+        except CommandFailedError:
+            failed += 1
+            continue
+        after = emu.snapshot().robots[1].encoders
+        accepted += 1
+        # The truth lies between the two snapshots; a flipped digit in the ten thousands or
+        # above would be ≥ 10 000 pulses away (the bound here is < 4 000 pulses).
+        if not (before[0] - 10_000 < reading[0] < after[0] + 10_000) or not (
+            after[1] - 10_000 < reading[1] < before[1] + 10_000
+        ):
+            far.append((before, reading, after))
+    emu.inject(1, corrupt_byte=0.0)
+    stats, counters = k.stats(), emu.snapshot().robots[1].counters
+    assert counters["replies_corrupted"] > 0
+    assert far == []
+    assert stats.odometry_rejected > 0  # corrupted digits did reach the client, and were caught
+    assert accepted > 300
+    print(
+        f"accepted {accepted} failed {failed} odometry rejected {stats.odometry_rejected}"
+        f" lines rejected {stats.rejected}; emulator corrupted {counters['replies_corrupted']}"
+    )

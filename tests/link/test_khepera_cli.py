@@ -108,6 +108,20 @@ def test_the_other_commands(emulated, capsys):
     assert code == 2 and err.startswith(f"nsblab khepera: error: robot at {url}: command 'G'")
 
 
+def test_a_byte_on_the_extension_bus_is_written_and_read_back(emulated, capsys):
+    url = emulated[2]
+    assert run_main(capsys, url, "read-byte", "42") == (0, "0", "")  # zero at power-up
+    assert run_main(capsys, url, "write-byte", "42", "171") == (0, "", "")
+    assert run_main(capsys, url, "read-byte", "42") == (0, "171", "")
+    assert run_main(capsys, url, "raw", "R,42") == (0, "r,171", "")  # W put the value first
+    assert run_main(capsys, url, "raw", "W,5,42") == (0, "w", "")
+    assert run_main(capsys, url, "read-byte", "42") == (0, "5", "")
+    code, _, err = run_main(capsys, url, "write-byte", "42", "256")
+    assert code == 2 and err == (
+        f"nsblab khepera: error: robot at {url}: command 'W': value=256 outside 0..255"
+    )
+
+
 def test_out_of_range_speed_names_robot_and_url(emulated):
     url = emulated[1]
     out = nsblab("khepera", "--config", "paper", "--robot", "3", url, "speed", "0.3", "0")

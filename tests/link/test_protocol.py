@@ -25,12 +25,14 @@ EXAMPLES = {
     "N": ((), b"n,0,1,2,3,4,5,6,1023\r\n", (0, 1, 2, 3, 4, 5, 6, 1023)),
     "O": ((), b"o,500,450,400,350,300,250,200,50\r\n", (500, 450, 400, 350, 300, 250, 200, 50)),
     "P": ((-255, 255), b"p\r\n", ()),
+    "R": ((7,), b"r,171\r\n", (171,)),
     "T": ((1, 2, 3), b"t,1,2\r\n", (1, 2)),
+    "W": ((171, 7), b"w\r\n", ()),
 }
 
 
 def test_the_table_covers_every_command_of_the_protocol():
-    assert set(kp.COMMANDS) == set("ABCDEFGHIJKLNOPT")
+    assert set(kp.COMMANDS) == set("ABCDEFGHIJKLNOPRTW")
     assert set(EXAMPLES) == set(kp.COMMANDS)
     assert kp.COMMANDS["N"].n_values == 8 and kp.COMMANDS["K"].n_values == 6
 
@@ -198,8 +200,26 @@ def test_an_overlong_line_is_cut_and_refused_and_the_next_line_works():
     assert lines[1] == b"B"
 
 
-def test_the_banner_is_never_a_reply():
+def test_the_extension_bus_takes_bytes_and_w_puts_the_value_first():
+    assert kp.parse_request(b"W,255,0") == kp.Request("W", (255, 0))
+    assert [f.name for f in kp.COMMANDS["W"].args] == ["value", "address"]
+    for line in (b"R,256", b"R,-1", b"W,256,0", b"W,0,256", b"W,1", b"R"):
+        with pytest.raises(kp.RequestError) as caught:
+            kp.parse_request(line)
+        assert caught.value.reply == kp.PROTOCOL_ERROR, line
+    with pytest.raises(kp.CommandValueError, match=r"address=300 outside 0\.\.255"):
+        kp.encode_request("R", 300)
+    with pytest.raises(kp.ReplyError):
+        kp.parse_reply("R", b"r,256\r\n")
+
+
+def test_the_banner_begins_like_the_real_rom_and_is_never_a_reply():
+    assert kp.REBOOT_BANNER.startswith(b"ROM of minirobot KHEPERA")
     assert kp.is_reboot_banner(kp.REBOOT_BANNER)
+    # The real ROM's tail differs by version: the start alone makes it a banner.
+    assert kp.is_reboot_banner(b"ROM of minirobot KHEPERA Version 5.02 (c) K-Team\r\n")
+    assert not kp.is_reboot_banner(b"r,171\r\n")
+    assert not kp.is_reboot_banner(b"Command not found\r\n")
     for cmd, spec in kp.COMMANDS.items():
         with pytest.raises(kp.ReplyError):
             if spec.values is None:
