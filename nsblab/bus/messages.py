@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import struct
+from collections import Counter
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 from pydantic import (
@@ -44,7 +45,10 @@ Vector2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 Wheels = Annotated[list[WheelSpeed], Field(min_length=2, max_length=2)]
 Pose3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
-MissionPhase = Literal["waiting", "entrapping", "escorting", "paused", "done", "stopped"]
+ESTOP_PHASE = "stopped (e-stop)"  # the mission's phase while an e-stop is latched
+MissionPhase = Literal[
+    "waiting", "entrapping", "escorting", "paused", "done", "stopped", "stopped (e-stop)"
+]
 
 
 class MessageError(ValueError):
@@ -119,10 +123,11 @@ class PoseSet(Message):
 
     @model_validator(mode="after")
     def _robots_once(self) -> PoseSet:
-        ids = [r.id for r in self.robots]
-        if len(set(ids)) != len(ids):
-            twice = sorted({i for i in ids if ids.count(i) > 1})
-            raise ValueError(f"robot listed twice: {twice}")
+        counts = Counter(r.id for r in self.robots)  # linear: a flood of duplicates stays cheap
+        if len(counts) != len(self.robots):
+            twice = sorted(i for i, n in counts.items() if n > 1)
+            shown = ", ".join(map(str, twice[:10])) + (", …" if len(twice) > 10 else "")
+            raise ValueError(f"robot listed twice: [{shown}]")
         return self
 
 
@@ -275,7 +280,7 @@ class MissionCommand(Message):
 
     KIND: ClassVar[str] = "mission_command"
     kind: Literal["mission_command"] = "mission_command"
-    action: Literal["start", "pause", "resume", "move_target", "state"]
+    action: Literal["start", "pause", "resume", "stop", "move_target", "state"]
     target: Point2 | None = Field(default=None, description="new goal of move_target (m)")
     by: Name = "operator"
     stamp: Stamp = 0.0

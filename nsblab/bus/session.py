@@ -22,6 +22,10 @@
 ``alive/{node}``, message publishers and decoding subscribers. :class:`Subscriber` decodes every
 sample, drops and counts an invalid one (logged once per kind and key) and never lets an
 exception reach Zenoh's callback thread.
+
+Work per message is bounded: a payload longer than its kind's bound (``payload_bounds(lab)``,
+bytes; a subscription may set its own) is dropped and counted by its length alone, before any
+decoding, so a flood of megabyte messages costs a length check each.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from typing import Any, Generic, Literal, TypeVar
 import zenoh
 
 from nsblab.bus.keys import Keys, check_chunk
-from nsblab.bus.messages import Message, MessageError, NodeStats, decode
+from nsblab.bus.messages import FRAME_HEADER, RAW_HEADER, Message, MessageError, NodeStats, decode
 from nsblab.config.loader import deep_merge
 from nsblab.config.schema import Lab, Zenoh
 from nsblab.errors import UserError
@@ -216,6 +220,40 @@ def _zenoh_reason(exc: BaseException) -> str:
     return re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc)).strip()
 
 
+# --- payload bounds ---------------------------------------------------------------------------
+
+KIB = 1024
+SMALL_MESSAGE_BYTES = 4 * KIB  # commands, e-stop, mission, robot state: a few hundred bytes
+DEFAULT_MAX_BYTES = 64 * KIB  # a kind without its own bound
+
+
+def payload_bounds(lab: Lab) -> dict[str, int]:
+    """The largest payload (bytes) accepted per message kind in ``lab``.
+
+    Each is several times what a valid message of the lab can reach: a float takes at most 24
+    characters in JSON, a text field of 200 characters at most 1200 bytes (``\\u`` escapes), a
+    camera id 64. A camera frame may hold the largest camera's raw image (w·h·3 bytes) plus a
+    sixteenth (a PNG of noise is 0.2 % larger than raw, a JPEG far smaller) and its header.
+    """
+    robots = len(lab.robots)
+    tasks = len(lab.controller.tasks)
+    cameras = max(len(lab.cameras), 2)
+    raw = max((c.width * c.height * 3 for c in lab.cameras), default=1280 * 960 * 3)
+    small = dict.fromkeys(
+        ("wheel_command", "robot_state", "estop", "mission_command", "mission_state", "sim_fault"),
+        SMALL_MESSAGE_BYTES,
+    )
+    return {
+        **small,
+        "pose_set": KIB + robots * (256 + 128 * cameras),
+        "telemetry": 4 * KIB + 256 * tasks + robots * (KIB + 256 * tasks),
+        "sim_truth": KIB + 512 * robots,
+        "vision_status": 32 * KIB + 256 * cameras + 32 * robots,
+        "node_stats": 16 * KIB,
+        "camera_frame": raw + raw // 16 + FRAME_HEADER.size + RAW_HEADER.size + 256,
+    }
+
+
 # --- decoding subscriber ----------------------------------------------------------------------
 
 
@@ -254,6 +292,22 @@ class DropStats:
                 "dropped invalid %s on %s: %s (further ones only counted)", kind, key, str(error)
             )
 
+    def count_oversize(self, kind: str, key: str, size: int, bound: int) -> None:
+        """Count a payload dropped for its length; log the first one of each key only."""
+        with self._lock:
+            self.dropped[kind] += 1
+            first = ("oversize", key) not in self._logged
+            self._logged.add(("oversize", key))
+        if first:
+            log.warning(
+                "dropped %s on %s: %d bytes, over its bound of %d bytes (further ones only "
+                "counted)",
+                kind,
+                key,
+                size,
+                bound,
+            )
+
     def count_handler_error(self, kind: str, key: str) -> None:
         with self._lock:
             self.handler_errors[kind] += 1
@@ -266,8 +320,9 @@ class DropStats:
 class Subscriber(Generic[M]):
     """Decode every sample on ``key`` as ``kind`` and call ``handler(message, key)``.
 
-    An invalid payload is dropped and counted in ``stats.dropped[kind]``; an exception in the
-    handler is counted in ``stats.handler_errors[kind]``. Nothing is raised into Zenoh.
+    A payload over ``max_bytes`` (None: unbounded) is dropped before decoding, and an invalid
+    one after; both are counted in ``stats.dropped[kind]``. An exception in the handler is
+    counted in ``stats.handler_errors[kind]``. Nothing is raised into Zenoh.
     """
 
     def __init__(
@@ -277,15 +332,21 @@ class Subscriber(Generic[M]):
         kind: type[M],
         handler: Callable[[M, str], None],
         stats: DropStats | None = None,
+        max_bytes: int | None = None,
     ) -> None:
         self.key = key
         self.kind = kind
         self.stats = stats or DropStats()
+        self.max_bytes = max_bytes
         self._handler = handler
         self._subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        size = len(sample.payload)
+        if self.max_bytes is not None and size > self.max_bytes:
+            self.stats.count_oversize(self.kind.KIND, key, size, self.max_bytes)
+            return
         try:
             message = decode(sample.payload.to_bytes(), self.kind)
         except MessageError as exc:
@@ -381,6 +442,7 @@ class Bus:
         self.node = check_chunk("node name", node)
         self.keys = Keys(lab.lab)
         self.stats = DropStats()
+        self.max_bytes = payload_bounds(lab)
         self.session = open_session(lab.zenoh, node=node, **overrides)
         self._closers: list[Callable[[], None]] = []
         if announce:
@@ -402,21 +464,43 @@ class Bus:
         )
 
     def subscribe(
-        self, key: str, kind: type[M], handler: Callable[[M, str], None]
+        self,
+        key: str,
+        kind: type[M],
+        handler: Callable[[M, str], None],
+        max_bytes: int | None = None,
     ) -> Subscriber[M]:
-        """Decoded ``kind`` messages on ``key`` (wildcards allowed) → ``handler(message, key)``."""
-        subscriber = Subscriber(self.session, key, kind, handler, self.stats)
+        """Decoded ``kind`` messages on ``key`` (wildcards allowed) → ``handler(message, key)``.
+
+        Payloads over ``max_bytes`` (default: the kind's bound in ``self.max_bytes``) are
+        dropped and counted undecoded.
+        """
+        bound = self._bound(kind, max_bytes)
+        subscriber = Subscriber(self.session, key, kind, handler, self.stats, bound)
         self._closers.append(subscriber.close)
         return subscriber
 
-    def serve(self, key: str, kind: type[M], handler: Callable[[M], Message]) -> None:
+    def serve(
+        self,
+        key: str,
+        kind: type[M],
+        handler: Callable[[M], Message],
+        max_bytes: int | None = None,
+    ) -> None:
         """Answer queries on ``key``: the payload decoded as ``kind``, the reply ``handler``'s.
 
-        An invalid request is counted as dropped and answered with an error reply naming the
-        problem; a failing handler is counted and answered with an error reply.
+        An invalid request, or one over ``max_bytes`` (default: the kind's bound), is counted
+        as dropped and answered with an error reply naming the problem; a failing handler is
+        counted and answered with an error reply.
         """
+        bound = self._bound(kind, max_bytes)
 
         def answer(query: zenoh.Query) -> None:
+            size = 0 if query.payload is None else len(query.payload)
+            if size > bound:
+                self.stats.count_oversize(kind.KIND, key, size, bound)
+                query.reply_err(f"{kind.KIND}: {size} bytes, over its bound of {bound} bytes")
+                return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 request = decode(payload, kind)
@@ -442,6 +526,11 @@ class Bus:
 
         queryable = self.session.declare_queryable(key, on_query)
         self._closers.append(queryable.undeclare)
+
+    def _bound(self, kind: type[Message], max_bytes: int | None) -> int:
+        return (
+            max_bytes if max_bytes is not None else self.max_bytes.get(kind.KIND, DEFAULT_MAX_BYTES)
+        )
 
     def request(self, key: str, message: Message, reply_kind: type[M], timeout_s: float = 2.0) -> M:
         """Send ``message`` as a query on ``key`` and return the first reply, decoded.

@@ -310,3 +310,10 @@ def test_camera_frame_record_carries_base64_data() -> None:
 def test_json_schema_of_an_unknown_kind() -> None:
     with pytest.raises(KeyError, match="unknown message kind 'nope'"):
         json_schema("nope")
+
+
+def test_a_flood_of_duplicate_ids_is_rejected_with_a_short_error() -> None:
+    robots = [{"id": i % 30, "x": 0.1, "y": 0.1, "theta": 0.0} for i in range(60_000)]
+    with pytest.raises(MessageError) as caught:
+        decode(_poses(robots=robots))
+    assert caught.value.problem == "robot listed twice: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, …]"

@@ -186,6 +186,31 @@ def test_mission_queryable_answers_commands(pair: tuple[Bus, Bus], wait_for) -> 
     assert b.stats.dropped["mission_command"] == 1
 
 
+def test_a_payload_over_its_bound_is_dropped_undecoded_and_counted(
+    pair: tuple[Bus, Bus], wait_for, caplog: pytest.LogCaptureFixture
+) -> None:
+    a, b = pair
+    bounded: list[EStop] = []
+    roomy: list[EStop] = []
+    b.subscribe(b.keys.estop, EStop, lambda m, k: bounded.append(m))  # the kind's 4 KiB
+    b.subscribe(b.keys.estop, EStop, lambda m, k: roomy.append(m), max_bytes=1 << 20)
+    b.serve(b.keys.mission, MissionCommand, lambda c: MissionState(state="waiting", stamp=NOW))
+    assert wait_for(lambda: _answers(a))
+    # Valid JSON, padded with whitespace past the bound: only the length can reject it.
+    estop = EStop(engaged=True, by="x", stamp=NOW)
+    padded = estop.encode() + b" " * b.max_bytes["estop"]
+    block = zenoh.CongestionControl.BLOCK
+    a.session.put(a.keys.estop, padded, congestion_control=block)
+    a.session.put(a.keys.estop, estop.encode(), congestion_control=block)
+    assert wait_for(lambda: len(roomy) == 2 and len(bounded) == 1)
+    assert b.stats.dropped == {"estop": 1} and b.stats.received["estop"] == 3
+    assert f"{len(padded)} bytes, over its bound of {b.max_bytes['estop']} bytes" in caplog.text
+    command = MissionCommand(action="state").encode() + b" " * b.max_bytes["mission_command"]
+    replies = list(a.session.get(a.keys.mission, payload=command))
+    assert len(replies) == 1 and "over its bound" in replies[0].err.payload.to_string()
+    assert b.stats.dropped["mission_command"] == 1
+
+
 def _answers(bus: Bus) -> bool:
     try:
         bus.request(bus.keys.mission, MissionCommand(action="state"), MissionState, 0.5)
