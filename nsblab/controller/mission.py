@@ -30,16 +30,24 @@ moving at 2 cm/s spends ~14 samples of 70 ms inside a 1 cm tolerance); the time 
 ``target_arrived_at`` (the summary's ``destination_reached_time_s``). The mission is **done** at
 the first instant after arrival at which the team is entrapped around the target again
 (``done_at``).
+
+**Snapshot**: ``snapshot()`` is the machine as a JSON-able dict (state, pause, route, the next
+waypoint's index, the event times and the clock ``t``, all on the mission clock);
+``restore(data)`` takes one back, or raises ValueError naming what makes it impossible (an
+unknown state, a waypoint index past the route, an event time after ``t``, …) and leaves the
+mission unchanged.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from nsblab.config.schema import Lab
 from nsblab.controller.unicycle import control_points
@@ -193,6 +201,11 @@ class Mission:
         return self.state in _ACTIVE and not self.paused
 
     @property
+    def active(self) -> bool:
+        """Entrapping, escorting or done, paused or not."""
+        return self.state in _ACTIVE
+
+    @property
     def target_should_move(self) -> bool:
         return self.state is MissionState.ESCORTING and not self.paused and not self.arrived
 
@@ -271,3 +284,100 @@ class Mission:
 
     def _log(self, what: str) -> None:
         self.events.append((self.t, what))
+
+    # --- snapshot ---------------------------------------------------------------------------
+
+    @property
+    def next_waypoint(self) -> int:
+        """Index in ``waypoints`` of the next one the target has to reach."""
+        return self._next_waypoint
+
+    def snapshot(self) -> dict[str, Any]:
+        """The machine's state, JSON-able; ``restore`` takes it back."""
+        return {
+            "state": self.state.value,
+            "paused": self.paused,
+            "waypoints": [[float(x), float(y)] for x, y in self.waypoints],
+            "next_waypoint": self._next_waypoint,
+            "t": self.t,
+            **{name: getattr(self, name) for name in _EVENT_TIMES},
+            "leg_t": self._leg_t,
+            "leg_pending": self._leg_pending,
+        }
+
+    def restore(self, data: Mapping[str, Any]) -> None:
+        """Take back a ``snapshot()``; ValueError (the mission unchanged) if it is impossible."""
+        try:
+            snap = _Snapshot.model_validate(dict(data))
+        except ValidationError as exc:
+            err = exc.errors(include_url=False, include_input=False)[0]
+            where = ".".join(map(str, err["loc"])) or "snapshot"
+            raise ValueError(f"{where}: {str(err['msg']).removeprefix('Value error, ')}") from None
+        self.state = MissionState(snap.state)
+        self.paused = snap.paused
+        self.waypoints = [np.array(w, dtype=float) for w in snap.waypoints]
+        self._next_waypoint = snap.next_waypoint
+        self.t = snap.t
+        for name in _EVENT_TIMES:
+            setattr(self, name, getattr(snap, name))
+        self._leg_t, self._leg_pending = snap.leg_t, snap.leg_pending
+        self.entrapped, self.last = False, None  # judged anew at the next update
+        self._log("restored")
+
+
+_EVENT_TIMES = ("started_at", "entrapped_at", "target_started_at", "target_arrived_at", "done_at")
+_Time = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class _Snapshot(BaseModel):
+    """A mission snapshot as ``restore`` accepts it: every field present and consistent."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    state: MissionState = Field(strict=False)  # its value, as the JSON file holds it
+    paused: bool
+    waypoints: list[
+        Annotated[
+            list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)
+        ]
+    ]
+    next_waypoint: Annotated[int, Field(ge=0)]
+    t: _Time | None
+    started_at: _Time | None
+    entrapped_at: _Time | None
+    target_started_at: _Time | None
+    target_arrived_at: _Time | None
+    done_at: _Time | None
+    leg_t: _Time | None
+    leg_pending: bool
+
+    @model_validator(mode="after")
+    def _possible(self) -> _Snapshot:
+        active = self.state in _ACTIVE
+        if self.next_waypoint > len(self.waypoints):
+            raise ValueError(
+                f"next waypoint {self.next_waypoint} past a route of {len(self.waypoints)}"
+            )
+        if active and not self.waypoints:
+            raise ValueError(f"{self.state.value} without a route")
+        if self.paused and not active:
+            raise ValueError(f"paused in {self.state.value}")
+        if self.state in (MissionState.ESCORTING, MissionState.DONE) and (
+            self.target_started_at is None
+        ):
+            raise ValueError(f"{self.state.value} but the target never set off")
+        if self.state is MissionState.DONE and (
+            self.done_at is None or self.next_waypoint < len(self.waypoints)
+        ):
+            raise ValueError("done before the target arrived")
+        if active and not self.leg_pending and self.started_at is None:
+            raise ValueError(f"{self.state.value} without a start time")
+        times = {name: getattr(self, name) for name in (*_EVENT_TIMES, "leg_t")}
+        late = [
+            name
+            for name, value in times.items()
+            if value is not None and (self.t is None or value > self.t)
+        ]
+        if late:
+            raise ValueError(f"{', '.join(late)} after the mission clock t={self.t}")
+        return self

@@ -1,23 +1,39 @@
 """The controller node: answers every pose set with wheel commands and a telemetry message.
 
 It holds the escort mission (waiting, entrapping, escorting, done, stopped) and serves it on the
-``controller/mission`` queryable, so an operator can start, pause, resume or move the target.
-Robots the cameras lost, that left the arena or whose link is down get a zero command at once
-and the team carries on without them; with no target in view every robot is held still. While
-an e-stop is engaged, or for a pose set that arrives stale, every robot gets zeros.
+``controller/mission`` queryable, so an operator can start, pause, resume, stop or move the
+target. Robots the cameras lost, that left the arena or whose link is down get a zero command at
+once and the team carries on without them; with no target in view every robot is held still.
+For a pose set that arrives stale every robot gets zeros. While an e-stop is latched every robot
+gets zeros too, the mission is frozen (the target is not sent on) and reads ``stopped (e-stop)``,
+and the telemetry goes on (the tasks' errors, zero commands); the reset returns to the phase.
+
+With a mission state file the mission survives a restart: the node writes its snapshot there
+(atomically: a temporary file renamed over it) whenever it changes and each second while
+active, and a new node resumes from it. The mission clock is ``time.monotonic()`` less an
+origin; the file keeps the origin, so times run on across the restart (the monotonic clock is
+the machine's, not the process's; after a reboot the clock is re-based on the file's wall-clock
+stamp). A file that cannot be used holds the mission ``paused`` (entrapping anew on resume) with
+the reason in every mission reply.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from nsblab.bus.messages import (
+    ESTOP_PHASE,
     EStop,
     HeldRobot,
+    MessageError,
     MissionCommand,
     MissionState,
     Point2,
@@ -38,10 +54,18 @@ log = logging.getLogger("nsblab.controller")
 # far beyond the loop's latency, so only a stalled vision node or a broken clock trips it
 # (the machines of a lab keep their clocks in step with NTP/chrony).
 STALE_POSES_S = 0.5
+SAVE_EVERY_S = 1.0  # the mission state file is rewritten at least this often while active
+BOOT_ID = Path("/proc/sys/kernel/random/boot_id")  # tells whether time.monotonic() ran on
 
 
 class ControllerNode:
-    def __init__(self, lab: Lab, bus: Bus, autostart: bool = False) -> None:
+    def __init__(
+        self,
+        lab: Lab,
+        bus: Bus,
+        autostart: bool = False,
+        mission_state: Path | None = None,
+    ) -> None:
         self.lab = lab
         self.bus = bus
         self.controller = Controller(lab)
@@ -57,7 +81,13 @@ class ControllerNode:
         self.estop = False
         self.stale = 0  # pose sets answered with zeros because they arrived too old
         self.cycles = 0
-        if autostart:
+        self.held = ""  # why the mission is held paused after a restart, '' if it is not
+        self._state_file = mission_state
+        self._saved: tuple[dict, float] | None = None  # last snapshot written, and when
+        self._save_failing = False
+        if mission_state is not None and mission_state.exists():
+            self._resume(mission_state)
+        elif autostart:
             self.mission.start()
 
     def start(self) -> None:
@@ -97,26 +127,42 @@ class ControllerNode:
             return True
         return False
 
+    def _too_many_robots(self, poses: PoseSet, key: str) -> bool:
+        """A pose set listing more robots than the lab has is not of this lab: dropped."""
+        if len(poses.robots) <= len(self._ids):
+            return False
+        problem = f"{len(poses.robots)} entries for a lab of {len(self._ids)} robots"
+        self.bus.stats.count_dropped(
+            PoseSet.KIND, key, MessageError(PoseSet.KIND, "robots", problem)
+        )
+        return True
+
     def _on_poses(self, poses: PoseSet, key: str) -> None:
         started = time.perf_counter()
-        if self.estop or self._stale(poses):
+        if self._too_many_robots(poses, key):
+            return
+        if self._stale(poses):
             self._send_zeros(poses)
             return
         with self._lock:
+            estop = self.estop  # one value for the whole cycle
             present, matrix = self._usable(poses)
             t = time.monotonic() - self._t0
             out = None
             if present and poses.target is not None:
                 target = np.array([poses.target.x, poses.target.y])
                 velocity = np.array([poses.target.vx, poses.target.vy])
-                self.mission.update(t, matrix, target, present)
+                if not estop:  # the machine is frozen while the e-stop is latched
+                    self.mission.update(t, matrix, target, present)
                 out = self.controller.step(matrix, target, velocity, present)
-            drive = out is not None and self.mission.drive
+            drive = out is not None and self.mission.drive and not estop
             speeds = dict(zip(present, out.wheel_speeds, strict=True)) if drive else {}
             self._command_every_robot(poses, speeds)
             self.cycles += 1
             if out is not None:
-                self._telemetry.put(self._telemetry_of(poses, out, time.perf_counter() - started))
+                cycle_s = time.perf_counter() - started
+                self._telemetry.put(self._telemetry_of(poses, out, cycle_s, drive))
+            self._save_if_due()
 
     def _send_zeros(self, poses: PoseSet) -> None:
         with self._lock:
@@ -165,8 +211,14 @@ class ControllerNode:
         self._excluded = excluded
         return present, np.array(rows, dtype=float).reshape(-1, 3)
 
-    def _telemetry_of(self, poses: PoseSet, out: ControlOutput, cycle_s: float) -> Telemetry:
+    def _telemetry_of(
+        self, poses: PoseSet, out: ControlOutput, cycle_s: float, drive: bool
+    ) -> Telemetry:
+        """The cycle as computed; ``p_velocity`` and ``wheel_speeds`` as commanded (zero unless
+        the robots were driven)."""
         scaled = out.alpha[:, None] * np.linalg.norm(out.task_velocities, axis=-1)
+        p_velocity = out.p_velocity if drive else np.zeros_like(out.p_velocity)
+        wheel_speeds = out.wheel_speeds if drive else np.zeros_like(out.wheel_speeds)
         goal = self.mission.waypoints[-1] if self.mission.waypoints else None
         return Telemetry(
             seq=poses.seq,
@@ -183,8 +235,8 @@ class ControllerNode:
             entrapped=self.mission.entrapped,
             target_arrived=self.mission.target_arrived_at is not None,
             task_velocities=out.task_velocities.tolist(),
-            p_velocity=out.p_velocity.tolist(),
-            wheel_speeds=out.wheel_speeds.tolist(),
+            p_velocity=p_velocity.tolist(),
+            wheel_speeds=wheel_speeds.tolist(),
             excluded=[HeldRobot(id=i, reason=r) for i, r in sorted(self._excluded.items())],
         )
 
@@ -196,6 +248,9 @@ class ControllerNode:
 
     def _apply(self, command: MissionCommand) -> tuple[bool, str]:
         with self._lock:
+            refusal = self._refusal(command)
+            if refusal:
+                return False, refusal
             mission = self.mission
             if command.action == "state":
                 return True, ""
@@ -206,10 +261,16 @@ class ControllerNode:
                 mission.pause()
             elif command.action == "resume":
                 mission.resume()
+            elif command.action == "stop":
+                mission.stop()
             elif command.action == "move_target":
                 mission.request_move([(command.target.x, command.target.y)])
+                self._save_if_due()
                 return True, ""
             changed = (mission.state, mission.paused) != before
+            if changed:
+                self.held = ""  # the operator has taken the held mission on
+                self._save_if_due()
             event(
                 log,
                 "mission command",
@@ -223,8 +284,24 @@ class ControllerNode:
                 "" if changed else f"{command.action} has no effect in {before[0].value}",
             )
 
+    def _refusal(self, command: MissionCommand) -> str:
+        """Why ``command`` cannot be carried out now, '' if it can."""
+        if command.action in ("start", "resume") and self.estop:
+            return "e-stop latched"
+        if command.action == "move_target":
+            arena, target = self.lab.arena, command.target
+            if not (0 <= target.x <= arena.width_m and 0 <= target.y <= arena.height_m):
+                return (
+                    f"target ({target.x:g}, {target.y:g}) m is outside the arena "
+                    f"0..{arena.width_m:g} x 0..{arena.height_m:g} m"
+                )
+        return ""
+
     def phase(self) -> str:
-        """The mission state as the bus reports it: ``paused`` while paused."""
+        """The mission state as the bus reports it: ``stopped (e-stop)`` while the e-stop is
+        latched, ``paused`` while paused."""
+        if self.estop:
+            return ESTOP_PHASE
         return "paused" if self.mission.paused else self.mission.state.value
 
     def _state(self, accepted: bool, detail: str) -> MissionState:
@@ -241,5 +318,111 @@ class ControllerNode:
             elapsed_s=max(elapsed, 0.0),
             goal=Point2(x=float(goal[0]), y=float(goal[1])) if goal is not None else None,
             accepted=accepted,
-            detail=detail[:200],
+            detail=(detail or self.held)[:200],
         )
+
+    # --- the mission state file -------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        """Until ``stop``: keep the mission state file fresh even when no pose set arrives."""
+        while not stop.wait(SAVE_EVERY_S / 2):
+            with self._lock:
+                self._save_if_due()
+
+    def _save_if_due(self) -> None:
+        """Write the snapshot if the mission changed, or if active and the last one is a second
+        old (callers hold the lock)."""
+        if self._state_file is None:
+            return
+        snapshot = self.mission.snapshot()
+        moved = {k: v for k, v in snapshot.items() if k != "t"}
+        now = time.monotonic()
+        if self._saved is not None and self._saved[0] == moved:
+            written_at = self._saved[1]
+            if not self.mission.active or now - written_at < SAVE_EVERY_S:
+                return
+        record = {
+            "lab": self.lab.lab,
+            "stamp": time.time(),
+            "clock_origin": self._t0,
+            "boot": _boot_id(),
+            "mission": snapshot,
+        }
+        try:
+            _write_atomically(self._state_file, json.dumps(record))
+        except OSError as exc:
+            if not self._save_failing:  # once per failing streak
+                event(
+                    log,
+                    "mission state not saved",
+                    logging.ERROR,
+                    file=str(self._state_file),
+                    reason=str(exc),
+                )
+            self._save_failing = True
+            return
+        self._saved, self._save_failing = (moved, now), False
+
+    def _resume(self, path: Path) -> None:
+        """Take the mission back from ``path``; hold it paused, saying why, if it cannot be."""
+        try:
+            record = json.loads(path.read_text())
+            origin = self._clock_origin(record)
+            self.mission.restore(record["mission"])
+        except (OSError, ValueError) as exc:
+            self._hold(f"mission state {path} unusable: {exc}")
+            return
+        self._t0 = origin
+        mission = self.mission
+        goal = mission.waypoints[-1] if mission.waypoints else None
+        event(
+            log,
+            "mission resumed after restart",
+            state=mission.state.value,
+            paused=mission.paused,
+            target=None if goal is None else [float(goal[0]), float(goal[1])],
+            waypoints_done=mission.next_waypoint,
+            waypoints=len(mission.waypoints),
+            saved_s_ago=round(time.time() - record["stamp"], 3),
+        )
+
+    def _clock_origin(self, record: Any) -> float:
+        """The mission clock's origin (time.monotonic() s) that continues ``record``'s times;
+        ValueError naming what is wrong with the record."""
+        if not isinstance(record, dict):
+            raise ValueError("not a JSON object")
+        if record.get("lab") != self.lab.lab:
+            raise ValueError(f"of lab {record.get('lab')!r}, not {self.lab.lab!r}")
+        for name in ("stamp", "clock_origin"):
+            if not isinstance(record.get(name), (int, float)):
+                raise ValueError(f"{name}: not a number")
+        if not isinstance(record.get("mission"), dict):
+            raise ValueError("mission: not a JSON object")
+        if record.get("boot") == _boot_id():
+            return float(record["clock_origin"])
+        # Another boot: the monotonic clock began anew; count the time away on the wall clock.
+        t = record["mission"].get("t")
+        t = float(t) if isinstance(t, (int, float)) else 0.0
+        return time.monotonic() - t - max(0.0, time.time() - float(record["stamp"]))
+
+    def _hold(self, reason: str) -> None:
+        """A mission the node cannot know: entrapping and paused, so ``resume`` continues."""
+        self.mission.start()  # restore() failed, so the mission is still the fresh one
+        self.mission.pause()
+        self.held = reason[:200]
+        event(log, "mission held paused", logging.WARNING, reason=reason)
+
+
+def _boot_id() -> str:
+    """This boot's id ('' where the system has none): the span of time.monotonic()."""
+    try:
+        return BOOT_ID.read_text().strip()
+    except OSError:
+        return ""
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so a reader sees the old file or the new one, never half."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -35,6 +35,7 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 from nsblab.bus.messages import (
+    ESTOP_PHASE,
     EStop,
     MissionState,
     PoseSet,
@@ -333,7 +334,7 @@ class LabModel:
         """
         with self._lock:
             self._set_mission(state.state, state.stamp)
-            self._mission_detail = "" if state.accepted else state.detail
+            self._mission_detail = state.detail  # why refused, or why held paused
             if state.accepted and action == "pause":
                 self._paused = True
             elif state.accepted and action in ("resume", "start"):
@@ -411,7 +412,8 @@ class LabModel:
             lab=self.lab.lab,
             time=datetime.fromtimestamp(now, UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
             stamp=now,
-            mission=self._mission,
+            # Even before the controller's next cycle says so (or with no poses to answer).
+            mission=ESTOP_PHASE if engaged else self._mission,
             paused=self._paused or self._mission == "paused",
             mission_detail=self._mission_detail,
             estop=engaged,

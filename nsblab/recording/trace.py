@@ -20,8 +20,9 @@ Pairing by stamp and seq rather than by arrival makes the trace independent of h
 threads interleave two streams (truth ~50 Hz beside telemetry ~14 Hz): a live run and its
 recording give the same rows.
 
-``t`` is the telemetry stamp less the first row's (s). A paused cycle (no trace state) and a
-telemetry without per-robot vectors are skipped and counted in ``skipped``.
+``t`` is the telemetry stamp less the first row's (s). A paused cycle or one under a latched
+e-stop (``paused``, ``stopped (e-stop)``: no trace state, the mission frozen) and a telemetry
+without per-robot vectors are skipped and counted in ``skipped``.
 """
 
 from __future__ import annotations

@@ -76,7 +76,7 @@ def _build(kind: str, lab: Lab, bus: Bus, config_dir: Path, args: argparse.Names
     if kind == "controller":
         from nsblab.controller.node import ControllerNode
 
-        return ControllerNode(lab, bus, autostart=args.autostart)
+        return ControllerNode(lab, bus, autostart=args.autostart, mission_state=args.mission_state)
     if kind == "vision":
         from nsblab.vision.node import VisionNode
 
@@ -110,6 +110,13 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", help="node name (liveliness token); default: the kind")
     parser.add_argument("--robots", help="driver: comma-separated robot ids it owns")
     parser.add_argument("--autostart", action="store_true", help="controller: start the mission")
+    parser.add_argument(
+        "--mission-state",
+        type=Path,
+        metavar="FILE",
+        help="controller: keep the mission in FILE and resume it from there after a restart "
+        "(a missing FILE starts afresh; one it cannot use holds the mission paused)",
+    )
     parser.add_argument("--tcp", type=int, help="emulator: TCP ports from this one, not ptys")
     parser.add_argument("--seed", type=int, help="emulator: random seed")
     parser.add_argument(

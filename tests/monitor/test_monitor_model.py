@@ -298,3 +298,30 @@ def test_spark_scales_to_the_top():
     assert spark([0.0, 0.5, 1.0], top=1.0) == " ▄█"
     assert spark([2.0, 4.0]) == "▄█"
     assert spark([]) == "" and spark([0.0, 0.0]) == "  "
+
+
+def test_a_latched_estop_reads_in_the_mission_cell_and_the_telemetry_goes_on(model):
+    model.on_telemetry(telemetry(T0, mission="escorting"), now=T0)
+    model.on_estop(EStop(engaged=True, by="alice", stamp=T0 + 0.5))
+    # At once, before the controller's next cycle says so.
+    assert model.snapshot(now=T0 + 0.5).header.mission == "stopped (e-stop)"
+    for k in range(1, 50):  # the controller keeps publishing through the e-stop
+        stamp = T0 + 0.07 * k
+        model.on_telemetry(telemetry(stamp, mission="stopped (e-stop)"), now=stamp)
+    snap = model.snapshot(now=T0 + 0.07 * 49)
+    assert snap.header.mission == "stopped (e-stop)" and "silent" not in kinds(snap)
+    console = Console(record=True, width=160, file=io.StringIO())
+    console.print(snapshot_renderable(snap))
+    assert "mission stopped (e-stop)" in console.export_text()
+    model.on_estop(EStop(engaged=False, by="alice", stamp=T0 + 4))
+    model.on_telemetry(telemetry(T0 + 4.07, mission="escorting"), now=T0 + 4.07)
+    assert model.snapshot(now=T0 + 4.07).header.mission == "escorting"
+
+
+def test_an_accepted_reply_shows_why_the_mission_is_held(model):
+    held = "mission state /var/lib/nsblab/mission.json unusable: not a JSON object"
+    model.on_mission(MissionState(state="paused", stamp=T0, detail=held), "state")
+    snap = model.snapshot(now=T0)
+    assert snap.header.paused and snap.header.mission_detail == held
+    model.on_mission(MissionState(state="entrapping", stamp=T0 + 1), "resume")
+    assert model.snapshot(now=T0 + 1).header.mission_detail == ""
