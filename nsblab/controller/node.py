@@ -110,10 +110,14 @@ class ControllerNode:
 
     def _on_estop(self, estop: EStop, key: str) -> None:
         """Remember the e-stop too: a driver restarted during one would not know it is latched,
-        so the controller holds every robot at zero until the reset."""
-        if estop.engaged != self.estop:
-            event(log, "e-stop engaged: holding every robot" if estop.engaged else "e-stop reset")
-        self.estop = estop.engaged
+        so the controller holds every robot at zero until the reset. It is kept in the mission
+        state file too, so a controller restarted during an e-stop still holds them."""
+        if estop.engaged == self.estop:
+            return
+        event(log, "e-stop engaged: holding every robot" if estop.engaged else "e-stop reset")
+        with self._lock:
+            self.estop = estop.engaged
+            self._save_if_due()
 
     def _stale(self, poses: PoseSet) -> bool:
         """A pose set older than STALE_POSES_S at arrival no longer says where the robots are."""
@@ -335,7 +339,7 @@ class ControllerNode:
         if self._state_file is None:
             return
         snapshot = self.mission.snapshot()
-        moved = {k: v for k, v in snapshot.items() if k != "t"}
+        moved = {**{k: v for k, v in snapshot.items() if k != "t"}, "estop": self.estop}
         now = time.monotonic()
         if self._saved is not None and self._saved[0] == moved:
             written_at = self._saved[1]
@@ -346,6 +350,7 @@ class ControllerNode:
             "stamp": time.time(),
             "clock_origin": self._t0,
             "boot": _boot_id(),
+            "estop": self.estop,
             "mission": snapshot,
         }
         try:
@@ -373,6 +378,7 @@ class ControllerNode:
             self._hold(f"mission state {path} unusable: {exc}")
             return
         self._t0 = origin
+        self.estop = record.get("estop") is True
         mission = self.mission
         goal = mission.waypoints[-1] if mission.waypoints else None
         event(
@@ -383,6 +389,7 @@ class ControllerNode:
             target=None if goal is None else [float(goal[0]), float(goal[1])],
             waypoints_done=mission.next_waypoint,
             waypoints=len(mission.waypoints),
+            estop=self.estop,
             saved_s_ago=round(time.time() - record["stamp"], 3),
         )
 

@@ -16,6 +16,7 @@ import argparse
 import logging
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from nsblab.bus import address
@@ -34,14 +35,28 @@ DEFAULT_NODES = ("vision", "controller", "driver")
 POLL_S = 0.02  # how often exits are acted on (a dead driver's robots are stopped at once anyway)
 
 
-def node_specs(lab: Lab, config: str, kinds: list[str], bus_args: list[str]) -> list[NodeSpec]:
+def node_specs(
+    lab: Lab, config: str, kinds: list[str], bus_args: list[str], mission_state: Path
+) -> list[NodeSpec]:
+    """The daemon's nodes: a driver knows its robots (stopped through their links if it dies),
+    the controller keeps its mission in ``mission_state`` (resumed if it is restarted)."""
     robots = tuple(r.id for r in lab.robots)
+    extra = {"controller": ["--mission-state", str(mission_state)]}
     return [
         NodeSpec(
-            kind, node_command(kind, config, bus_args), robots=robots if kind == "driver" else ()
+            kind,
+            node_command(kind, config, [*bus_args, *extra.get(kind, [])]),
+            robots=robots if kind == "driver" else (),
         )
         for kind in kinds
     ]
+
+
+def fresh_mission_state(lab: Lab) -> Path:
+    """Where this run's controller keeps its mission; a new daemon starts a new mission."""
+    path = address.runtime_dir() / f"{lab.lab}.mission.json"
+    path.unlink(missing_ok=True)
+    return path
 
 
 def parse_nodes(text: str | None) -> list[str]:
@@ -93,7 +108,7 @@ def run_daemon(args: argparse.Namespace) -> int:
     claim = address.claim(lab.lab, endpoint, "nsblab run", str(path))
     bus = None
     supervisor = Supervisor(
-        node_specs(lab, str(path), kinds, node_bus_args),
+        node_specs(lab, str(path), kinds, node_bus_args, fresh_mission_state(lab)),
         stop_robots=lambda ids: stop_robots(lab, ids),
     )
     recorder = None

@@ -179,6 +179,12 @@ class EmulatedLab:
             argv = nsblab_command("run", "--config", config, "--nodes", ",".join(self.nodes))
             return [NodeSpec("daemon", argv, node_env.get("daemon", {}))]
         robots = tuple(r.id for r in self.lab.robots)
+        mission_state = self.run_dir / "mission.json"
+        mission_state.unlink(missing_ok=True)
+        node_args = {
+            **node_args,
+            "controller": [*node_args.get("controller", []), "--mission-state", str(mission_state)],
+        }
         return [
             NodeSpec(
                 k,

@@ -295,6 +295,27 @@ def test_the_estop_freezes_the_mission_and_reads_as_such_until_the_reset(
     assert any(w.left or w.right for w in rig.commands_for(telemetry.seq))
 
 
+def test_a_controller_restarted_during_an_estop_still_holds_every_robot(
+    rig_for: Callable[[str], Rig], tmp_path: Path
+) -> None:
+    rig = rig_for("immediately")
+    state_file = tmp_path / "mission.json"
+    first = rig.controller(mission_state=state_file)
+    assert rig.ask("start").accepted
+    assert wait_for(lambda: rig.cycle().mission == "escorting")
+    rig.bus.put(rig.keys.estop, EStop(engaged=True, by="test", stamp=time.time()))
+    assert wait_for(lambda: json.loads(state_file.read_text()).get("estop") is True)
+    rig.stop(first)
+
+    second = rig.controller(mission_state=state_file)  # never heard the e-stop itself
+    assert second.estop and rig.ask("state").state == "stopped (e-stop)"
+    telemetry = rig.cycle()
+    assert all(c.left == 0 and c.right == 0 for c in rig.commands_for(telemetry.seq))
+    rig.bus.put(rig.keys.estop, EStop(engaged=False, by="test", stamp=time.time()))
+    assert wait_for(lambda: not second.estop)
+    assert rig.cycle().mission == "escorting"
+
+
 def test_stop_ends_the_mission_and_a_target_outside_the_arena_is_refused(
     rig_for: Callable[[str], Rig],
 ) -> None:
