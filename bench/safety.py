@@ -42,8 +42,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-# Claims of this bench's labs in a folder of its own: other runs on the machine claim "paper" too.
-os.environ.setdefault("NSBLAB_RUNTIME_DIR", tempfile.mkdtemp(prefix="bench-safety-runtime-"))
 
 from nsblab.bus.address import lookup
 from nsblab.bus.messages import EStop, MissionCommand, MissionState, SimFault
@@ -525,14 +523,26 @@ def stamp(rounds: int, wall_s: float, load: tuple[float, float, float]) -> str:
     )
 
 
+TABLE = re.compile(re.escape(MARKERS[0]) + ".*?" + re.escape(MARKERS[1]), re.S)
+
+
+def check_doc(path: Path) -> None:
+    """Fail before the run, not after it, when ``path`` has nowhere to put the table."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SystemExit(f"bench/safety.py: --doc {path}: {exc.strerror}") from exc
+    if not TABLE.search(text):
+        raise SystemExit(
+            f"bench/safety.py: --doc {path}: no '{MARKERS[0]}' … '{MARKERS[1]}' markers"
+        )
+
+
 def rewrite_doc(path: Path, block: str) -> None:
     """Replace what lies between the marker comments of ``path`` with ``block``."""
-    begin, end = MARKERS
     text = path.read_text(encoding="utf-8")
-    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
-    if not pattern.search(text):
-        raise SystemExit(f"{path}: no '{begin}' … '{end}' markers to put the table between")
-    path.write_text(pattern.sub(lambda _: f"{begin}\n{block}\n{end}", text, count=1), "utf-8")
+    new = TABLE.sub(lambda _: f"{MARKERS[0]}\n{block}\n{MARKERS[1]}", text, count=1)
+    path.write_text(new, encoding="utf-8")
 
 
 # --- a round -------------------------------------------------------------------------------
@@ -579,6 +589,19 @@ def run_round(rows: dict[str, Row], folder: Path) -> None:
         attempt(rows[key], fault)
 
 
+def run_rounds(rows: list[Row], rounds: int) -> None:
+    by_key = {row.key: row for row in rows}
+    for k in range(rounds):
+        print(f"round {k + 1} of {rounds}", file=sys.stderr)
+        before = {row.key: len(row.notes) for row in rows}
+        with tempfile.TemporaryDirectory(prefix="bench-safety-") as tmp:
+            run_round(by_key, Path(tmp))
+        if rounds > 1:
+            for row in rows:
+                fresh = row.notes[before[row.key] :]
+                row.notes[before[row.key] :] = [f"round {k + 1}: {n}" for n in fresh]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeat", type=int, default=1, help="rounds of every measured fault")
@@ -588,20 +611,15 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeat < 1:
         parser.error(f"--repeat: must be >= 1, got {args.repeat}")
+    if args.doc is not None:
+        check_doc(args.doc)
     rows = measured_rows() + static_rows()
-    by_key = {row.key: row for row in rows}
     load = os.getloadavg()
     started = time.monotonic()
-    for k in range(args.repeat):
-        print(f"round {k + 1} of {args.repeat}", file=sys.stderr)
-        before = {row.key: len(row.notes) for row in rows}
-        with tempfile.TemporaryDirectory(prefix="bench-safety-") as tmp:
-            run_round(by_key, Path(tmp))
-        if args.repeat > 1:
-            for row in rows:
-                row.notes[before[row.key] :] = [
-                    f"round {k + 1}: {n}" for n in row.notes[before[row.key] :]
-                ]
+    # The labs' claims in a folder of their own: other runs on the machine claim "paper" too.
+    with tempfile.TemporaryDirectory(prefix="bench-safety-runtime-") as runtime:
+        os.environ.setdefault("NSBLAB_RUNTIME_DIR", runtime)
+        run_rounds(rows, args.repeat)
     block = stamp(args.repeat, time.monotonic() - started, load) + "\n\n" + table(rows, args.repeat)
     print(block)
     if args.doc is not None:
