@@ -108,11 +108,19 @@ class Rig:
         node.bus.close()
         self.nodes = [(n, b) for n, b in self.nodes if n is not node]
 
-    def feed(self, target: tuple[float, float] = (0.76, 0.70)) -> int:
-        """Publish one pose set of the robots at their start poses; returns its seq."""
+    def feed(
+        self,
+        target: tuple[float, float] = (0.76, 0.70),
+        moved: dict[int, tuple[float, float]] | None = None,
+    ) -> int:
+        """Publish one pose set of the robots at their start poses (those in ``moved`` at the
+        given x, y instead); returns its seq."""
         self.seq += 1
+        moved = moved or {}
         robots = [
             RobotPose(id=r.id, x=float(p[0]), y=float(p[1]), theta=float(p[2]))
+            if r.id not in moved
+            else RobotPose(id=r.id, x=moved[r.id][0], y=moved[r.id][1], theta=float(p[2]))
             for r, p in zip(self.lab.robots, start_poses(self.lab), strict=True)
         ]
         poses = PoseSet(
@@ -314,6 +322,23 @@ def test_a_controller_restarted_during_an_estop_still_holds_every_robot(
     rig.bus.put(rig.keys.estop, EStop(engaged=False, by="test", stamp=time.time()))
     assert wait_for(lambda: not second.estop)
     assert rig.cycle().mission == "escorting"
+
+
+def test_a_robot_seen_outside_the_arena_is_held_and_the_team_carries_on(
+    rig_for: Callable[[str], Rig],
+) -> None:
+    rig = rig_for("immediately")
+    rig.controller()
+    assert rig.ask("start").accepted
+    outside = rig.lab.robots[0].id
+    beyond = rig.lab.arena.width_m + rig.lab.arena.leave_margin_m + 0.05
+    seq = rig.feed(moved={outside: (beyond, 0.5)})
+    commands = {c.robot: c for c in rig.commands_for(seq)}
+    assert (commands[outside].left, commands[outside].right) == (0.0, 0.0)
+    assert any(c.left or c.right for r, c in commands.items() if r != outside)
+    telemetry = wait_for(lambda: next((t for t in rig.telemetry if t.seq == seq), None))
+    assert [(h.id, h.reason) for h in telemetry.excluded] == [(outside, "left the arena")]
+    assert outside not in telemetry.robots
 
 
 def test_stop_ends_the_mission_and_a_target_outside_the_arena_is_refused(
