@@ -90,8 +90,9 @@ def static_rows() -> list[Row]:
             "a robot leaves the arena (geofence)",
             "the controller sends it zeros and leaves it out of the team "
             "(`arena.leave_margin_m`, `nsblab/controller/node.py`)",
-            reason="the emulator has no fault that puts a robot outside the arena, and no "
-            "test drives this rule yet",
+            reason="the emulator has no fault that puts a robot outside the arena; the "
+            "zeros answer the very pose set that shows it outside (tests/controller/"
+            "test_controller_node.py::test_a_robot_seen_outside_the_arena_is_held…)",
         ),
         Row(
             "power",
