@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "locate": ("nsblab.vision.commands", "the floor poses seen in still images, as JSON"),
     "router": ("nsblab.bus.commands", "run a Zenoh router joining the lab's machines"),
     "estop": ("nsblab.bus.commands", "stop every robot of the lab (latched until --reset)"),
+    "mission": ("nsblab.bus.mission_command", "start, pause, resume, stop or read the mission"),
     "monitor": ("nsblab.monitor.commands", "the live terminal monitor"),
     "record": ("nsblab.recording.commands", "record every message of the lab to MCAP"),
     "replay": ("nsblab.recording.commands", "republish a recording on Zenoh"),

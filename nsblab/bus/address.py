@@ -139,3 +139,30 @@ def reach_overrides(lab: Lab, connect: Sequence[str] = ()) -> dict[str, Any]:
         f"lab {lab.lab!r} is not running on this machine (no nsblab run or nsblab demo of it, "
         f"and its lab file names no Zenoh endpoint; looked for {address_file(lab.lab)})"
     )
+
+
+def command_overrides(
+    lab: Lab, connect: Sequence[str] = (), listen: Sequence[str] = ()
+) -> dict[str, Any]:
+    """``reach_overrides`` for a command that may also ``--listen``: its listen endpoints are
+    added, and a command that listens can be reached, so an unserved lab is no error for it."""
+    try:
+        overrides = reach_overrides(lab, connect)
+    except LabNotRunning:
+        if not listen:
+            raise
+        overrides = {}
+    if listen:
+        overrides["listen"] = [*overrides.get("listen", []), *listen]
+    return overrides
+
+
+def reach_description(lab: Lab, connect: Sequence[str] = ()) -> str:
+    """Where ``reach_overrides`` looks for the lab, for a 'nothing answered' line."""
+    if connect:
+        return f"at {', '.join(connect)}"
+    address = lookup(lab.lab)
+    if address is not None and address.endpoint is not None:
+        return f"at {address.endpoint} of {address.describe()}"
+    endpoints = [*lab.zenoh.connect, *lab.zenoh.listen]
+    return f"at {', '.join(endpoints)}" if endpoints else "by multicast scouting"

@@ -7,6 +7,7 @@ import os
 import sys
 import time
 
+from nsblab.bus.address import command_overrides
 from nsblab.bus.messages import EStop
 from nsblab.bus.router import run_router
 from nsblab.bus.session import Bus
@@ -35,7 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "estop",
         help="stop every robot of the lab (latched until --reset)",
         description="Publish an engaged e-stop on control/estop (sent several times); every "
-        "driver stops its robots and keeps them stopped until 'nsblab estop --reset'.",
+        "driver stops its robots and keeps them stopped until 'nsblab estop --reset'. Reaches "
+        "the lab that 'nsblab run' or 'nsblab demo' runs on this machine with the same --config, "
+        "else the lab file's endpoints; exit 1 if no subscriber was reachable.",
     )
     estop.add_argument("--config", default="paper", help="lab file or built-in name (paper)")
     estop.add_argument("--reset", action="store_true", help="release the latched e-stop")
@@ -62,7 +65,8 @@ def _estop(args: argparse.Namespace) -> int:
     lab = load_config(args.config)
     engaged = not args.reset
     node = f"estop-{os.getpid()}"
-    with Bus(lab, node, announce=False, listen=args.listen, connect=args.connect) as bus:
+    overrides = command_overrides(lab, args.connect, args.listen)
+    with Bus(lab, node, announce=False, **overrides) as bus:
         publisher = bus.publisher(bus.keys.estop, EStop)
         matched = publisher.wait_matching(MATCH_WAIT_S)
         for _ in range(ESTOP_REPEATS):
@@ -72,7 +76,7 @@ def _estop(args: argparse.Namespace) -> int:
     if not matched:
         print(
             f"nsblab estop: {what}, but no subscriber of {bus.keys.estop} was reachable "
-            "(are the drivers running and connected?)",
+            f"(is lab {lab.lab!r} running, its drivers connected?)",
             file=sys.stderr,
         )
         return 1

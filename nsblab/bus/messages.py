@@ -275,7 +275,7 @@ class MissionCommand(Message):
 
     KIND: ClassVar[str] = "mission_command"
     kind: Literal["mission_command"] = "mission_command"
-    action: Literal["start", "pause", "resume", "move_target", "state"]
+    action: Literal["start", "pause", "resume", "stop", "move_target", "state"]
     target: Point2 | None = Field(default=None, description="new goal of move_target (m)")
     by: Name = "operator"
     stamp: Stamp = 0.0

@@ -455,6 +455,22 @@ class Bus:
             raise BusError(f"{key}: {reply.err.payload.to_string()}")
         raise BusError(f"{key}: no reply within {timeout_s} s (is its node running?)")
 
+    def wait_queryable(self, key: str, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a queryable on ``key`` to be reachable; True if one is.
+
+        A peer's session opens before its links are up: a query sent at once finds no route.
+        """
+        querier = self.session.declare_querier(key)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while not querier.matching_status.matching:
+                if time.monotonic() >= deadline:
+                    return False
+                time.sleep(0.005)
+            return True
+        finally:
+            _undeclare(querier.undeclare)
+
     def node_stats(self) -> NodeStats:
         """This node's bus counters as a message (what ``node/{name}/stats`` answers)."""
         return self.stats.snapshot(self.node)

@@ -1,9 +1,11 @@
 """The monitor's bus side: one session that feeds a :class:`LabModel` and sends operator acts.
 
-``MonitorClient(lab, connect=[…])`` opens a Zenoh session from the lab's ``zenoh`` section (peer
-mode, or client through the router) plus extra connect endpoints, subscribes to everything the
-model reads, watches liveliness and asks the controller for the mission state every
-``MISSION_POLL_S`` (telemetry carries the phase too, but not while the controller is idle).
+``MonitorClient(lab, connect=[…])`` opens a Zenoh session to the lab: the one ``nsblab run`` or
+``nsblab demo`` runs on this machine, else the lab file's ``zenoh`` section (peer mode, or client
+through the router); given ``connect`` endpoints are added to the file's instead (see
+:mod:`nsblab.bus.address`). It subscribes to everything the model reads, watches liveliness and
+asks the controller for the mission state every ``MISSION_POLL_S`` (telemetry carries the
+phase too, but not while the controller is idle).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import threading
 import time
 from collections.abc import Sequence
 
+from nsblab.bus.address import reach_overrides
 from nsblab.bus.messages import (
     EStop,
     MissionCommand,
@@ -59,7 +62,7 @@ class MonitorClient:
         poll_mission: bool = True,
     ) -> None:
         self.lab = lab
-        self.bus = Bus(lab, node or f"monitor-{os.getpid()}", connect=list(connect))
+        self.bus = Bus(lab, node or f"monitor-{os.getpid()}", **reach_overrides(lab, connect))
         self.model = LabModel(lab, stale_frames, drop_counts=lambda: drop_counts(self.bus.stats))
         keys, model = self.bus.keys, self.model
         self.bus.subscribe(keys.poses, PoseSet, model.on_poses)
@@ -75,6 +78,10 @@ class MonitorClient:
         if poll_mission:
             self._poller = threading.Thread(target=self._poll, name="mission-poll", daemon=True)
             self._poller.start()
+
+    def other_nodes(self) -> list[str]:
+        """The lab's nodes whose liveliness this client sees, itself left out."""
+        return [n for n in self.model.snapshot().header.nodes if n != self.bus.node]
 
     def _poll(self) -> None:
         while not self._stop.is_set():

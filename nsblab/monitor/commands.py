@@ -30,7 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="live terminal dashboard of a lab (or --once / --json without a terminal)",
         description="Watch a lab over Zenoh: mission, e-stop, nodes, one row per robot (pose, "
         "age, rate, command, link, IR), cameras, controller timing and tasks, alerts. Keys: "
-        "e/space e-stop, r reset, p pause/resume, s start, Enter robot detail, q quit.",
+        "e/space e-stop, r reset, p pause/resume, s start, Enter robot detail, q quit. Reaches "
+        "the lab that 'nsblab run' or 'nsblab demo' runs on this machine with the same --config, "
+        "else the lab file's endpoints; --once and --json exit 1 when no node of the lab answers.",
     )
     monitor.add_argument("--config", default="paper", help="lab file or built-in name (paper)")
     monitor.add_argument(
@@ -73,17 +75,40 @@ def _monitor(args: argparse.Namespace) -> int:
         raise UserError("no terminal to draw on: use --once or --json")
     with MonitorClient(lab, connect=args.connect, stale_frames=args.stale_frames) as client:
         if args.once:
-            return _once(client, as_json=args.json)
+            return _once(client, args.connect, as_json=args.json)
         if args.json:
-            return _json_lines(client, args.duration)
+            return _json_lines(client, args.connect, args.duration)
         from nsblab.monitor.app import MonitorApp
 
         MonitorApp(client).run()
     return 0
 
 
-def _once(client: MonitorClient, as_json: bool) -> int:
+def _nobody_answers(client: MonitorClient, connect: list[str]) -> int:
+    from nsblab.bus.address import reach_description
+
+    lab = client.lab
+    print(
+        f"nsblab monitor: no node of lab {lab.lab!r} answered within {ONCE_LISTEN_S:g} s "
+        f"(looked {reach_description(lab, connect)})",
+        file=sys.stderr,
+    )
+    return 1
+
+
+def _wait_for_a_node(client: MonitorClient, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not client.other_nodes():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def _once(client: MonitorClient, connect: list[str], as_json: bool) -> int:
     time.sleep(ONCE_LISTEN_S)
+    if not client.other_nodes():
+        return _nobody_answers(client, connect)
     snapshot = client.model.snapshot()
     if as_json:
         print(json.dumps(snapshot.to_dict()), flush=True)
@@ -97,7 +122,10 @@ def _once(client: MonitorClient, as_json: bool) -> int:
     return 0
 
 
-def _json_lines(client: MonitorClient, duration: float | None) -> int:
+def _json_lines(client: MonitorClient, connect: list[str], duration: float | None) -> int:
+    # Nodes leaving later is news the lines report; a lab never heard from is an error.
+    if not _wait_for_a_node(client, ONCE_LISTEN_S):
+        return _nobody_answers(client, connect)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     deadline = None if duration is None else time.monotonic() + duration

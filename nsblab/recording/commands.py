@@ -12,7 +12,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="record every message of the lab into an MCAP file (until Ctrl-C)",
         description="Write every message on nsblab/{lab}/** to an MCAP file (one channel per key, "
         "JSON schemas; opens in Foxglove and the mcap tools). Invalid payloads are counted, not "
-        "written. SIGINT/SIGTERM or --duration ends it and finishes the file.",
+        "written. SIGINT/SIGTERM or --duration ends it and finishes the file. Reaches the lab "
+        "that 'nsblab run' or 'nsblab demo' runs on this machine with the same --config, else "
+        "the lab file's endpoints.",
     )
     record.add_argument("--config", default="paper", help="lab file or built-in name")
     record.add_argument("--out", required=True, type=Path, help="the MCAP file to write")
@@ -30,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(or --speed times faster), their stamps shifted to now unless --keep-stamps. Robot "
         "commands (robot/*/cmd) and e-stops (control/estop) are NOT republished unless "
         "--include-commands: old commands would move a live lab's robots, an old e-stop reset "
-        "would release its e-stop.",
+        "would release its e-stop. Reaches the lab that 'nsblab run' or 'nsblab demo' runs on "
+        "this machine under the same name, else the lab file's endpoints.",
     )
     replay.add_argument("recording", type=Path, help="the MCAP file")
     replay.add_argument(
@@ -91,6 +94,7 @@ def _endpoints(parser: argparse.ArgumentParser) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
+    from nsblab.bus.address import command_overrides
     from nsblab.config import load_config
     from nsblab.errors import UserError
     from nsblab.recording.record import record_command
@@ -98,7 +102,7 @@ def _record(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration must be > 0 s, got {args.duration}")
     lab = load_config(args.config)
-    overrides = {"connect": args.connect, "listen": args.listen}
+    overrides = command_overrides(lab, args.connect, args.listen)
     return record_command(lab, args.out, args.frames, args.duration, overrides)
 
 

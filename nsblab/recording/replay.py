@@ -38,6 +38,7 @@ from typing import Any
 
 import zenoh
 
+from nsblab.bus.address import command_overrides
 from nsblab.bus.keys import ROOT
 from nsblab.bus.messages import EStop, Message, WheelCommand
 from nsblab.bus.session import Bus
@@ -310,17 +311,20 @@ def replay_command(args: argparse.Namespace) -> int:
 def _bus_setup(args: argparse.Namespace, recording: Recording) -> tuple[Lab, dict[str, Any]]:
     """The lab to publish as and the session's endpoints.
 
-    With ``--config``: that lab file, ``--connect``/``--listen`` added to its endpoints. Without:
-    the recorded lab, whose endpoints belonged to the recorded run — replaced by the given ones.
+    With ``--config``: that lab file, reached as every command reaches it (the running lab of
+    that name on this machine, else the file's endpoints), ``--connect``/``--listen`` added.
+    Without: the recorded lab, whose endpoints belonged to the recorded run — replaced by the
+    given ones, or, with none given, reached as its name's running lab.
     """
-    endpoints = {"connect": args.connect, "listen": args.listen}
     if args.config:
-        return load_config(args.config), endpoints
+        lab = load_config(args.config)
+        return lab, command_overrides(lab, args.connect, args.listen)
     if recording.lab is None:
         raise RecordingError(f"{recording.path}: no lab.json in the recording: give --config")
     if args.connect or args.listen:
+        endpoints = {"connect": args.connect, "listen": args.listen}
         return recording.lab, {**endpoints, "replace_endpoints": True}
-    return recording.lab, {}
+    return recording.lab, command_overrides(recording.lab)
 
 
 def _plan(replayer: Replayer, everything: str, include_commands: bool) -> str:

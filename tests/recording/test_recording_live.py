@@ -629,8 +629,9 @@ def test_a_bad_file_is_a_one_line_error(run, tmp_path, capsys, damage, own_signa
 
 
 def test_record_into_an_unwritable_place_is_a_one_line_error(capsys, own_signals):
+    # Listening: reachable, so no running lab is needed to get as far as the file.
     argv = ["record", "--out", "/proc/no-such-dir/run.mcap", "--duration", "1"]
-    assert cli.main(argv) == 2
+    assert cli.main([*argv, "--listen", "tcp/127.0.0.1:0"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("nsblab record: error: /proc/no-such-dir/run.mcap: cannot write")
     assert cli.main(["record", "--out", "x.mcap", "--duration", "0"]) == 2
