@@ -116,9 +116,11 @@ def _mission(args: argparse.Namespace) -> int:
     )
     overrides = reach_overrides(lab, args.connect)
     with Bus(lab, f"mission-{os.getpid()}", announce=False, **overrides) as bus:
+        key = bus.keys.mission
         try:
-            bus.wait_queryable(bus.keys.mission, args.timeout)  # else the request says so
-            reply = bus.request(bus.keys.mission, command, MissionState, timeout_s=args.timeout)
+            if not bus.wait_queryable(key, args.timeout):
+                raise BusError(f"{key}: no controller within {args.timeout:g} s")
+            reply = bus.request(key, command, MissionState, timeout_s=args.timeout)
         except (BusError, MessageError) as exc:
             where = reach_description(lab, args.connect)
             print(
