@@ -311,11 +311,10 @@ class ControllerNode:
     def _state(self, accepted: bool, detail: str) -> MissionState:
         mission = self.mission
         goal = mission.waypoints[-1] if mission.waypoints else None
-        elapsed = (
-            0.0
-            if mission.started_at is None or mission.t is None
-            else (mission.t - mission.started_at)
-        )
+        # On the mission clock now, not at the last pose set: a restarted controller that has
+        # not seen one yet still reports the time the mission has been running.
+        now = time.monotonic() - self._t0
+        elapsed = 0.0 if mission.started_at is None else now - mission.started_at
         return MissionState(
             state=self.phase(),
             stamp=time.time(),
