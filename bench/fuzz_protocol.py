@@ -26,7 +26,7 @@ import nsblab.config  # noqa: F401  (pydantic and the schema stay uninstrumented
 
 with atheris.instrument_imports(include=["nsblab"]):
     from nsblab.config import load_config
-    from nsblab.driver import protocol as kp
+    from nsblab.khepera import protocol as kp
     from nsblab.sim_backend.firmware import TICK_S, Firmware
     from nsblab.sim_backend.world import World
 

@@ -6,7 +6,7 @@ Runs the in-process emulator (the paper's six robots) over pseudo-terminals and 
 with no latency model, then with a 20 ms Bluetooth latency model (``emulation.latency.mean_s``),
 and prints one table. Round trip = from the driver's write to a reply that parses (the client's
 own RTT window). A round = one D to each of the six robots, sent one after the other
-(sequential) or all at once by :class:`~nsblab.driver.khepera.Team` (concurrent).
+(sequential) or all at once by :class:`~nsblab.driver.client.Team` (concurrent).
 
 Goals: sub-millisecond median round trip without latency; a concurrent six-robot round well
 inside one 70 ms control period with 20 ms latency.
@@ -24,7 +24,7 @@ from collections.abc import Callable
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from nsblab.config import Lab, load_config
-from nsblab.driver.khepera import Khepera, Team
+from nsblab.driver.client import Khepera, Team
 from nsblab.sim_backend.emulator import Emulator
 
 PERIOD_S = 0.07

@@ -38,9 +38,10 @@ from nsblab.controller.saturation import (
     sequential_norm_scaling,
 )
 from nsblab.controller.tasks import Formation, TaskStep, build_tasks
-from nsblab.controller.unicycle import quantise_wheels, to_wheels
-from nsblab.driver.units import physical_limits_units, speed_limits_units
+from nsblab.controller.unicycle import quantise_wheels
 from nsblab.errors import UserError
+from nsblab.khepera.kinematics import to_wheels
+from nsblab.khepera.units import physical_limits_units, speed_limits_units
 
 PROJECTIONS = ("nested", "augmented")
 _TEAM_CACHE = 64  # per-robot parameter sets kept for the subsets of robots seen

@@ -20,7 +20,7 @@ from nsblab.controller import nsb
 from nsblab.controller.controller import Controller, _Team
 from nsblab.controller.pinv import damped_pinv
 from nsblab.controller.tasks import Task, TaskStep, build_tasks
-from nsblab.controller.unicycle import wheel_matrices
+from nsblab.khepera.kinematics import wheel_matrices
 
 
 def dense_compose(steps: Sequence[TaskStep], projection: str, damping: float) -> np.ndarray:

@@ -50,7 +50,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from nsblab.config.schema import Lab
-from nsblab.controller.unicycle import control_points
+from nsblab.khepera.kinematics import control_points
 
 
 class MissionState(str, Enum):

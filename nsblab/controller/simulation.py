@@ -37,8 +37,8 @@ from nsblab.config.loader import validate_config
 from nsblab.config.schema import Lab, Projection, SaturationMethod, SaturationSpace
 from nsblab.controller.controller import Controller
 from nsblab.controller.mission import STATE_NAMES, Mission, MissionState
-from nsblab.controller.unicycle import control_points, to_wheels
 from nsblab.errors import UserError
+from nsblab.khepera.kinematics import control_points, to_wheels
 from nsblab.sim_backend.world import World, overlapping_robots, random_start_poses, start_poses
 
 SCENARIOS = ("paper-escort",)

@@ -1,1 +1,2 @@
-"""The Khepera II link: protocol codec, serial transport and the robot client."""
+"""The host side of the robots: the serial transport (``link``), the robot client with timeouts,
+retries and counters (``client``), the driver node, and the stop-only helper a supervisor uses."""

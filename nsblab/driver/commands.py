@@ -18,10 +18,10 @@ import argparse
 import time
 
 from nsblab.config import Robot, load_config
-from nsblab.driver.khepera import LED_ACTIONS, DriverError, Khepera
+from nsblab.driver.client import LED_ACTIONS, DriverError, Khepera
 from nsblab.driver.link import DEFAULT_BAUD, LinkError
-from nsblab.driver.protocol import CommandValueError
 from nsblab.errors import UserError
+from nsblab.khepera.protocol import CommandValueError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

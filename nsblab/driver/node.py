@@ -25,7 +25,7 @@ from nsblab.bus.messages import (
 )
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab, Robot
-from nsblab.driver.khepera import DriverError, Khepera
+from nsblab.driver.client import DriverError, Khepera
 from nsblab.driver.link import LinkError
 from nsblab.logs import event
 

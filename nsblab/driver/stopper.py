@@ -14,8 +14,8 @@ from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 
 from nsblab.config.schema import Lab
-from nsblab.driver import protocol
 from nsblab.driver.link import Link, LinkError
+from nsblab.khepera import protocol
 
 STOP_BUDGET_S = 0.25  # every robot of a dead driver at 0 well inside 0.3 s of its death
 REPLY_WAIT_S = 0.05

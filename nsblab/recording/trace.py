@@ -37,7 +37,7 @@ from nsblab.bus.messages import Message, PoseSet, RobotState, SimTruth, Telemetr
 from nsblab.config import Lab
 from nsblab.controller.mission import STATE_NAMES
 from nsblab.controller.simulation import trace_constants
-from nsblab.controller.unicycle import control_points, point_speed, to_wheels
+from nsblab.khepera.kinematics import control_points, point_speed, to_wheels
 
 Source = Literal["truth", "vision"]
 HISTORY = 64  # truths / pose sets kept for pairing (≈ 1.3 s of truth, 4.5 s of poses)

@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 
 from nsblab.config.schema import Lab, Robot
-from nsblab.driver import protocol as kp
+from nsblab.khepera import protocol as kp
 from nsblab.sim_backend.endpoints import PtyEndpoint, TcpEndpoint, is_link_path
 from nsblab.sim_backend.faults import FaultSchedule, LinkModel, LinkSettings
 from nsblab.sim_backend.firmware import TICK_S, Firmware

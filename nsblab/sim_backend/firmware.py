@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nsblab.config.schema import Robot
-from nsblab.driver import protocol as kp
-from nsblab.driver.units import wrap_int32
+from nsblab.khepera import protocol as kp
+from nsblab.khepera.units import wrap_int32
 from nsblab.sim_backend.world import World
 
 TICK_S = 0.01  # period of the firmware's motion controller

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nsblab.config.schema import Lab, Pose, Robot
-from nsblab.driver.units import MAX_SPEED_UNITS, speed_to_units, wrap_int32
+from nsblab.khepera import kinematics
+from nsblab.khepera.units import MAX_SPEED_UNITS, speed_to_units, wrap_int32
 
 # IR sensor directions (rad, robot frame), in the firmware's order: left 90°, left 45°,
 # front-left 10°, front-right 10°, right 45°, right 90°, rear-right, rear-left.
@@ -177,15 +178,11 @@ class World:
 
     def control_points(self) -> np.ndarray:
         """Points P at Δ_P ahead of each axle centre, shape (l, 2)."""
-        heading = np.stack([np.cos(self.poses[:, 2]), np.sin(self.poses[:, 2])], axis=1)
-        return self.poses[:, :2] + self._delta_p[:, None] * heading
+        return kinematics.control_points(self.poses, self._delta_p)
 
     def control_point_speeds(self) -> np.ndarray:
         """‖v_P‖ of each robot from its applied wheel speeds (m/s), shape (l,)."""
-        vl, vr = self.wheel_speeds[:, 0], self.wheel_speeds[:, 1]
-        v = 0.5 * (vl + vr)
-        omega = (vr - vl) / (2.0 * self._half_axle)
-        return np.hypot(v, self._delta_p * omega)
+        return kinematics.point_speed(self.wheel_speeds, self._half_axle / self._delta_p)
 
     def encoders(self, i: int) -> tuple[int, int]:
         """Position counters as the firmware reports them (signed 32-bit, wrapping)."""

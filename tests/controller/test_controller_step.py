@@ -11,14 +11,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from nsblab.controller.controller import Controller, ControlOutput
-from nsblab.controller.unicycle import (
-    from_wheels,
-    point_speed,
-    quantise_wheels,
-    to_wheels,
-    wheel_matrices,
-)
+from nsblab.controller.unicycle import quantise_wheels
 from nsblab.errors import UserError
+from nsblab.khepera.kinematics import from_wheels, point_speed, to_wheels, wheel_matrices
 from nsblab.sim_backend.world import World, start_poses
 
 TARGET = np.array([0.80, 1.10])

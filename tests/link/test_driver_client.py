@@ -16,8 +16,7 @@ from collections.abc import Callable
 import pytest
 
 from nsblab.config import load_config
-from nsblab.driver import protocol
-from nsblab.driver.khepera import (
+from nsblab.driver.client import (
     CommandFailedError,
     Khepera,
     LinkDownError,
@@ -27,6 +26,7 @@ from nsblab.driver.khepera import (
     SpeedOutOfRangeError,
 )
 from nsblab.driver.link import Link, PortOpenError
+from nsblab.khepera import protocol
 
 Handler = Callable[[bytes], bytes | None]
 

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from nsblab.driver.khepera import Khepera, SpeedOutOfRangeError, Team
+from nsblab.driver.client import Khepera, SpeedOutOfRangeError, Team
 from nsblab.driver.link import PortOpenError
 
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}

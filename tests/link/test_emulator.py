@@ -16,8 +16,8 @@ import pytest
 import serial
 
 from nsblab.config import load_config
-from nsblab.driver import protocol as kp
 from nsblab.errors import UserError
+from nsblab.khepera import protocol as kp
 from nsblab.sim_backend.firmware import trapezoid
 from nsblab.sim_backend.world import wrap_angle
 

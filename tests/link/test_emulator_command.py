@@ -15,7 +15,7 @@ import serial
 
 from nsblab.cli import main
 from nsblab.config.loader import BUILTIN_DIR
-from nsblab.driver import protocol as kp
+from nsblab.khepera import protocol as kp
 
 STARTUP_TIMEOUT_S = 60.0  # imports on a loaded 2-core machine; the test ends either way
 

@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from nsblab.driver.khepera import CommandFailedError, Khepera
-from nsblab.driver.protocol import REPLY_END
+from nsblab.driver.client import CommandFailedError, Khepera
+from nsblab.khepera.protocol import REPLY_END
 
 COMMANDS_PER_ROBOT = 1000
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}

@@ -12,7 +12,7 @@ import time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nsblab.driver import protocol as kp
+from nsblab.khepera import protocol as kp
 
 TOKENS = [*"ABCDEFGHIJKLNOPTXabdz", *"0123456789", ",", "-", "+", " ", ".", "\r", "\n", "\x00"]
 # Byte streams: raw binary, and streams built from protocol tokens (so valid commands occur too).

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nsblab.driver import protocol as kp
+from nsblab.khepera import protocol as kp
 
 # One legal request and one legal reply per command of the table.
 EXAMPLES = {

@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 
 from nsblab.config import load_config
-from nsblab.controller.mission import (
-    Mission,
-    MissionState,
-    control_points,
-    entrapment,
-    polygon_edges,
-)
+from nsblab.controller.mission import Mission, MissionState, entrapment, polygon_edges
+from nsblab.khepera.kinematics import control_points
 
 TARGET = np.array([0.80, 1.10])
 DELTA = 0.0265

@@ -47,10 +47,10 @@ from dataclasses import dataclass, field, replace
 from typing import Any, NoReturn
 
 from nsblab.config.schema import Lab, Robot
-from nsblab.driver import protocol
 from nsblab.driver.link import DEFAULT_BAUD, Link, LinkError, LinkIOError
-from nsblab.driver.units import speed_to_units, units_to_speed, wrap_int32
 from nsblab.errors import UserError
+from nsblab.khepera import protocol
+from nsblab.khepera.units import speed_to_units, units_to_speed, wrap_int32
 
 log = logging.getLogger(__name__)
 
