@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("nsblab.system.commands", "the escort mission on the built-in emulated lab"),
     "run": ("nsblab.system.commands", "the lab daemon: start and supervise the nodes"),
     "node": ("nsblab.system.commands", "run one node (vision, controller, driver, emulator)"),
-    "sim": ("nsblab.controller.commands", "the escort mission offline, faster than real time"),
+    "sim": ("nsblab.experiments.commands", "the escort mission offline, faster than real time"),
     "emulate": ("nsblab.sim_backend.emulate_command", "emulate a Khepera II team"),
     "khepera": ("nsblab.driver.commands", "send one command to one robot over its serial link"),
     "render": ("nsblab.sim_backend.render_command", "write the virtual cameras' views as PNG"),
@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("nsblab.monitor.commands", "the live terminal monitor"),
     "record": ("nsblab.recording.commands", "record every message of the lab to MCAP"),
     "replay": ("nsblab.recording.commands", "republish a recording on Zenoh"),
-    "plot": ("nsblab.recording.commands", "the paper's figures from a recording"),
+    "plot": ("nsblab.experiments.commands", "the paper's figures from a recording"),
 }
 
 

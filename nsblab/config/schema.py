@@ -8,7 +8,7 @@ unknown fields so a typo fails at load instead of being silently ignored.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -258,6 +258,10 @@ TaskConfig = Annotated[
 SaturationMethod = Literal["none", "uniform", "worst_case", "sequential", "sequential_norm"]
 SaturationSpace = Literal["operational", "actuator"]
 Projection = Literal["nested", "augmented"]
+# The one list of each, for the checks and help texts outside the schema.
+SATURATION_METHODS: tuple[str, ...] = get_args(SaturationMethod)
+SATURATION_SPACES: tuple[str, ...] = get_args(SaturationSpace)
+PROJECTIONS: tuple[str, ...] = get_args(Projection)
 
 
 class Saturation(Strict):

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nsblab.config.schema import Lab
+from nsblab.config.schema import PROJECTIONS, Lab
 from nsblab.controller import nsb
 from nsblab.controller.saturation import (
     BOX_STRATEGIES,
@@ -43,7 +43,6 @@ from nsblab.errors import UserError
 from nsblab.khepera.kinematics import to_wheels
 from nsblab.khepera.units import physical_limits_units, speed_limits_units
 
-PROJECTIONS = ("nested", "augmented")
 _TEAM_CACHE = 64  # per-robot parameter sets kept for the subsets of robots seen
 
 

@@ -33,25 +33,25 @@ from collections.abc import Callable
 
 import numpy as np
 
+from nsblab.config.schema import SATURATION_METHODS, SATURATION_SPACES
 from nsblab.errors import UserError
 
 RESIDUAL_TOL = 1e-12
 
-METHODS = ("none", "uniform", "worst_case", "sequential", "sequential_norm")
-SPACES = ("operational", "actuator")
-
 
 def check_method(method: str) -> str:
-    if method not in METHODS:
+    if method not in SATURATION_METHODS:
         raise UserError(
-            f"unknown saturation method {method!r}; valid methods: {', '.join(METHODS)}"
+            f"unknown saturation method {method!r}; valid methods: {', '.join(SATURATION_METHODS)}"
         )
     return method
 
 
 def check_space(space: str) -> str:
-    if space not in SPACES:
-        raise UserError(f"unknown saturation space {space!r}; valid spaces: {', '.join(SPACES)}")
+    if space not in SATURATION_SPACES:
+        raise UserError(
+            f"unknown saturation space {space!r}; valid spaces: {', '.join(SATURATION_SPACES)}"
+        )
     return space
 
 

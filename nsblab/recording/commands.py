@@ -1,4 +1,4 @@
-"""``nsblab record``, ``nsblab replay`` and ``nsblab plot`` (heavy imports inside the commands)."""
+"""``nsblab record`` and ``nsblab replay`` (heavy imports inside the commands)."""
 
 from __future__ import annotations
 
@@ -70,19 +70,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _endpoints(replay)
     replay.set_defaults(func=_replay)
 
-    plot = subparsers.add_parser(
-        "plot",
-        help="the paper's figures and a summary page from a recorded run",
-        description="Build the run's trace from the recorded telemetry and the emulator's true "
-        "world (or, without it, the vision poses and the drivers' last wheel commands) and draw "
-        "the paper's figures, summary.png, summary.json and trace.npz into --out.",
-    )
-    plot.add_argument("recording", type=Path, help="the MCAP file")
-    plot.add_argument("--out", required=True, type=Path, help="folder for the figures")
-    plot.add_argument("--robot", type=int, help="robot of the per-robot figures (default 4)")
-    plot.add_argument("--config", help="lab file (default: the lab in the recording)")
-    plot.set_defaults(func=_plot)
-
 
 def _endpoints(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -110,9 +97,3 @@ def _replay(args: argparse.Namespace) -> int:
     from nsblab.recording.replay import replay_command
 
     return replay_command(args)
-
-
-def _plot(args: argparse.Namespace) -> int:
-    from nsblab.recording.plots import plot_command
-
-    return plot_command(args)

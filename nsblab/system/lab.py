@@ -27,8 +27,8 @@ from nsblab.config import deep_merge, resolve_config_path, validate_config
 from nsblab.config.schema import Lab
 from nsblab.driver.stopper import stop_robots
 from nsblab.errors import UserError
+from nsblab.experiments.live import LiveRecorder
 from nsblab.lifecycle import supervisor_env
-from nsblab.system.live import LiveRecorder
 from nsblab.system.supervisor import NodeSpec, Supervisor, node_command, nsblab_command
 
 LAB_NODES = ("emulator", "vision", "controller", "driver")

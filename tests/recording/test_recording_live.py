@@ -33,10 +33,10 @@ from mcap.writer import Writer
 from nsblab import cli
 from nsblab.bus.messages import MessageError, Telemetry, decode
 from nsblab.bus.session import Bus
-from nsblab.controller.figures import fig_alpha, fig_errors, fig_speed
 from nsblab.errors import UserError
+from nsblab.experiments.figures import fig_alpha, fig_errors, fig_speed
+from nsblab.experiments.plots import fig_summary, plot_recording, recorded_trace
 from nsblab.recording.fileformat import frame_from_record, open_recording
-from nsblab.recording.plots import fig_summary, plot_recording, recorded_trace
 from nsblab.recording.record import Recorder
 from nsblab.recording.replay import COMMAND_KINDS, Replayer
 from nsblab.system.lab import EmulatedLab, free_port

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from matplotlib.patches import Circle
 
-from nsblab.controller import figures
+from nsblab.experiments import figures
 
 
 def lines_by_label(ax):

@@ -13,7 +13,9 @@ import yaml
 
 from nsblab.cli import main
 from nsblab.config import builtin_configs, load_config
-from nsblab.controller.simulation import COMPARE_RUNS, load_trace, run_label, team_of
+from nsblab.experiments.compare import COMPARE_RUNS, run_label
+from nsblab.experiments.offline import team_of
+from nsblab.experiments.trace import load_trace
 from nsblab.sim_backend.world import overlapping_robots, random_start_poses
 
 CLAMP = 18 * 0.008  # the widest wheel speed inside ±0.15 m/s in 8 mm/s units

@@ -12,9 +12,9 @@ from matplotlib.image import imread
 
 from nsblab.cli import main
 from nsblab.config import load_config
-from nsblab.controller import figures
+from nsblab.experiments import figures
 from nsblab.controller.mission import STATE_NAMES, entrapment
-from nsblab.controller.simulation import load_trace
+from nsblab.experiments.trace import load_trace
 from nsblab.khepera.kinematics import control_points
 
 DESTINATION = np.array([0.76, 0.70])

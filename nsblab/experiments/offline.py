@@ -27,38 +27,22 @@ import dataclasses
 import json
 import math
 import time
-import typing
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from nsblab.config.loader import validate_config
-from nsblab.config.schema import Lab, Projection, SaturationMethod, SaturationSpace
+from nsblab.config.schema import PROJECTIONS, SATURATION_METHODS, SATURATION_SPACES, Lab
 from nsblab.controller.controller import Controller
-from nsblab.controller.mission import STATE_NAMES, Mission, MissionState
+from nsblab.controller.mission import STATE_NAMES, Mission
 from nsblab.errors import UserError
+from nsblab.experiments.metrics import summarize
+from nsblab.experiments.trace import Trace, save_trace, trace_constants
 from nsblab.khepera.kinematics import control_points, to_wheels
 from nsblab.sim_backend.world import World, overlapping_robots, random_start_poses, start_poses
 
 SCENARIOS = ("paper-escort",)
-METHODS: tuple[str, ...] = typing.get_args(SaturationMethod)
-SPACES: tuple[str, ...] = typing.get_args(SaturationSpace)
-PROJECTIONS: tuple[str, ...] = typing.get_args(Projection)
-
-#: The runs of ``--compare``: every method, in both spaces where the space changes anything
-#: (``none`` ignores it: the raw sum is sent and the wheels clamp; ``sequential_norm`` is the
-#: Euclidean bound on ‖v_P‖, an operational-space rule).
-COMPARE_RUNS: tuple[tuple[str, str], ...] = (
-    ("none", "operational"),
-    ("uniform", "operational"),
-    ("uniform", "actuator"),
-    ("worst_case", "operational"),
-    ("worst_case", "actuator"),
-    ("sequential", "operational"),
-    ("sequential", "actuator"),
-    ("sequential_norm", "operational"),
-)
 
 
 @dataclasses.dataclass
@@ -120,8 +104,8 @@ class SimResult:
 def check_saturation(method: str, space: str, projection: str) -> None:
     """Raise a ``UserError`` naming the valid choices for an unknown method, space or projection."""
     for what, value, valid in (
-        ("saturation method", method, METHODS),
-        ("saturation space", space, SPACES),
+        ("saturation method", method, SATURATION_METHODS),
+        ("saturation space", space, SATURATION_SPACES),
         ("projection", projection, PROJECTIONS),
     ):
         if value not in valid:
@@ -315,109 +299,13 @@ class _Recorder:
         for key, value in row.items():
             self.rows.setdefault(key, []).append(value)
 
-    def arrays(self, task_names: list[str]) -> dict[str, np.ndarray]:
+    def arrays(self, task_names: list[str]) -> Trace:
         trace = {key: np.asarray(values) for key, values in self.rows.items()}
         trace.update(trace_constants(self.lab, task_names))
         return trace
 
 
-def trace_constants(lab: Lab, task_names: list[str]) -> dict[str, np.ndarray]:
-    """The per-run entries of a trace (names, robots' limits, mission geometry), from the lab.
-
-    Shared with the live recorder, so a live run's trace has the offline one's format.
-    """
-    robots = lab.robots
-    tasks = {t.type: t for t in lab.controller.tasks}
-    avoidance = tasks.get("obstacle_avoidance")
-    return {
-        "task_names": np.array(task_names),
-        "state_names": np.array(STATE_NAMES),
-        "robot_ids": np.array([r.id for r in robots]),
-        "v_max": np.array([r.v_max_m_s for r in robots]),
-        "wheel_limits": np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
-        "wheel_radius": np.array([r.wheel_radius_m for r in robots]),
-        "body_radius": np.array([r.body_radius_m for r in robots]),
-        "radius": np.array(lab.controller.radius_m),
-        "safety_distance": np.array(avoidance.safety_distance_m if avoidance else math.nan),
-        "target_radius": np.array(lab.target.radius_m),
-        "period": np.array(lab.period_s),
-    }
-
-
-# --- metrics --------------------------------------------------------------------------------
-
-
-def _first_time(t: np.ndarray, flags: np.ndarray) -> float | None:
-    hits = np.flatnonzero(flags)
-    return float(t[hits[0]]) if hits.size else None
-
-
-def _finite(value: float) -> float | None:
-    """JSON has no infinity: a distance that does not exist (one robot) is null."""
-    return value if math.isfinite(value) else None
-
-
-def pair_distances_min(points: np.ndarray) -> np.ndarray:
-    """Smallest distance between two of the l points, for each step: (T, l, 2) → (T,)."""
-    if points.shape[1] < 2:
-        return np.full(points.shape[0], math.inf)
-    gaps = np.linalg.norm(points[:, :, None, :] - points[:, None, :, :], axis=-1)
-    upper = np.triu_indices(points.shape[1], k=1)
-    return gaps[:, upper[0], upper[1]].min(axis=1)
-
-
-def summarize(trace: dict[str, np.ndarray], config: dict[str, Any]) -> dict[str, Any]:
-    """The run's metrics from its trace alone (so a recorded live run can be summarised too).
-
-    Times are the first sample at which the condition holds; distances are between axle centres
-    at the samples (robots move at most v_max T ≈ 1 cm between samples); speeds are the world's.
-    """
-    t = trace["t"]
-    names = [str(n) for n in trace["task_names"]]
-    errors, alpha = trace["errors"], trace["alpha"]
-    done = trace["state"] == STATE_NAMES.index(MissionState.DONE.value)
-    limits = trace["wheel_limits"]
-    demand = trace["wheel_demand"]
-    beyond = (demand < limits[None, :, 0:1] - 1e-9) | (demand > limits[None, :, 1:2] + 1e-9)
-    step_us = trace["step_us"]
-    centres = trace["poses"][:, :, :2]
-    to_target = np.linalg.norm(centres - trace["target"][:, None, :], axis=-1)
-    return {
-        "entrapment_time_s": _first_time(t, trace["entrapped"]),
-        "destination_reached_time_s": _first_time(t, trace["target_arrived"]),
-        "done_time_s": _first_time(t, done),
-        "max_robot_speed_m_s": float(trace["p_speed"].max()),
-        "max_wheel_speed_m_s": float(np.abs(trace["wheel_applied"]).max()),
-        "max_command_speed_m_s": float(np.linalg.norm(trace["p_velocity"], axis=-1).max()),
-        "max_wheel_demand_m_s": float(np.abs(demand).max()),
-        "saturated_fraction": float(beyond.any(axis=(1, 2)).mean()),
-        "min_robot_distance_m": _finite(float(pair_distances_min(centres).min())),
-        "min_target_distance_m": float(to_target.min()),
-        "final_errors": {n: float(errors[-1, k]) for k, n in enumerate(names)},
-        "rms_errors": {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
-        "alpha_mean": {n: float(alpha[:, k].mean()) for k, n in enumerate(names)},
-        "scaled_fraction": {n: float((alpha[:, k] < 1 - 1e-9).mean()) for k, n in enumerate(names)},
-        "beta_min": float(trace["beta"].min()),
-        "controller_step_us": {
-            "median": float(np.median(step_us)),
-            "p99": float(np.percentile(step_us, 99)),
-        },
-        "steps": len(t),
-        "simulated_s": float(len(t) * trace["period"]),
-        "config": config,
-    }
-
-
 # --- files ----------------------------------------------------------------------------------
-
-
-def save_trace(trace: dict[str, np.ndarray], path: Path) -> None:
-    np.savez_compressed(path, **trace)
-
-
-def load_trace(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as data:
-        return {key: data[key] for key in data.files}
 
 
 def write_run(result: SimResult, out_dir: Path) -> list[Path]:
@@ -431,83 +319,3 @@ def write_run(result: SimResult, out_dir: Path) -> list[Path]:
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", "utf-8")
     save_trace(result.trace, trace_path)
     return [summary_path, trace_path]
-
-
-# --- --compare ------------------------------------------------------------------------------
-
-
-def run_label(method: str, space: str) -> str:
-    """``sequential/actuator``; ``none`` alone, since it ignores the space."""
-    return "none" if method == "none" else f"{method}/{space}"
-
-
-def compare(setup: SimSetup, out_dir: Path) -> list[tuple[str, dict[str, Any]]]:
-    """Run the scenario with every method of ``COMPARE_RUNS``; each run's summary and trace go
-    to ``out_dir/<method>-<space>/``, the table to ``out_dir/compare.md``."""
-    runs = []
-    for method, space in COMPARE_RUNS:
-        result = simulate(setup.with_saturation(method, space))
-        write_run(result, out_dir / run_label(method, space).replace("/", "-"))
-        runs.append((run_label(method, space), result.summary))
-    (out_dir / "compare.md").write_text(compare_table(runs) + "\n", encoding="utf-8")
-    return runs
-
-
-def _cell(value: float | None, digits: int = 3, missing: str = "never") -> str:
-    return missing if value is None else f"{value:.{digits}f}"
-
-
-def clamp_note(config: dict[str, Any]) -> str:
-    """The line saying which limit the world clamps wheels to, and which the controller keeps."""
-    return (
-        "world clamps wheels to the robot's physical limit"
-        f" ±{config['wheel_speed_physical_max_m_s']:.3f} m/s ({config['physical_max_units']}"
-        f" units); controller limit ±{config['wheel_speed_max_m_s']:g} m/s"
-    )
-
-
-def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
-    """A markdown table: one row per run; times (s), speeds (m/s), RMS errors, scaled fractions."""
-    tasks = list(runs[0][1]["rms_errors"])
-    head = [
-        "method",
-        "entrapment (s)",
-        "target arrived (s)",
-        "done (s)",
-        "max ‖v_d‖ cmd",
-        "max ‖v_P‖ world",
-        "max wheel",
-        "saturated steps",
-        "min robot dist (m)",
-    ]
-    head += [f"RMS {k}" for k in tasks] + [f"scaled {k}" for k in tasks]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for label, s in runs:
-        cells = [
-            label,
-            _cell(s["entrapment_time_s"], 2),
-            _cell(s["destination_reached_time_s"], 2),
-            _cell(s["done_time_s"], 2),
-            _cell(s["max_command_speed_m_s"]),
-            _cell(s["max_robot_speed_m_s"]),
-            _cell(s["max_wheel_speed_m_s"]),
-            f"{s['saturated_fraction']:.0%}",
-            _cell(s["min_robot_distance_m"], missing="-"),
-        ]
-        cells += [f"{s['rms_errors'][k]:.4f}" for k in tasks]
-        cells += [f"{s['scaled_fraction'][k]:.0%}" for k in tasks]
-        lines.append("| " + " | ".join(cells) + " |")
-    c = runs[0][1]["config"]
-    lines.append("")
-    lines.append(
-        f"The {clamp_note(c)}, v_max {c['v_max_m_s']:g} m/s. 'none' is unmanaged: only the"
-        " physical limit holds its wheels (on a live robot the driver also clamps it to the"
-        " controller limit)."
-    )
-    lines.append("")
-    lines.append(
-        f"Scenario {c['scenario']}, {c['robots']} robots, {c['projection']} projection, "
-        f"{c['duration_s']:g} s; speeds in m/s; 'scaled' is the fraction of steps with "
-        "ᾱ_k < 1; 'saturated steps' those where eq. (12) asked a wheel beyond its limit."
-    )
-    return "\n".join(lines)

@@ -22,9 +22,9 @@ import numpy as np
 from nsblab.bus.messages import PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
-from nsblab.controller.figures import write_figures
-from nsblab.controller.simulation import save_trace, summarize
-from nsblab.recording.trace import TraceBuilder
+from nsblab.experiments.figures import write_figures
+from nsblab.experiments.metrics import summarize
+from nsblab.experiments.trace import TraceBuilder, save_trace
 
 
 def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None]:

@@ -1,4 +1,5 @@
-"""``nsblab sim``: the paper's escort case offline, faster than real time, with its figures."""
+"""``nsblab sim`` (the paper's escort case offline, faster than real time, with its figures) and
+``nsblab plot`` (the same figures and metrics from a recorded run)."""
 
 from __future__ import annotations
 
@@ -63,13 +64,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sim.set_defaults(func=run_sim)
 
+    plot = subparsers.add_parser(
+        "plot",
+        help="the paper's figures and a summary page from a recorded run",
+        description="Build the run's trace from the recorded telemetry and the emulator's true "
+        "world (or, without it, the vision poses and the drivers' last wheel commands) and draw "
+        "the paper's figures, summary.png, summary.json and trace.npz into --out.",
+    )
+    plot.add_argument("recording", type=Path, help="the MCAP file")
+    plot.add_argument("--out", required=True, type=Path, help="folder for the figures")
+    plot.add_argument("--robot", type=int, help="robot of the per-robot figures (default 4)")
+    plot.add_argument("--config", help="lab file (default: the lab in the recording)")
+    plot.set_defaults(func=_plot)
+
 
 def run_sim(args: argparse.Namespace) -> int:
     # Imported here so that `nsblab --help` does not pay for matplotlib and the controller.
-    from nsblab.controller import figures, simulation
+    from nsblab.experiments import compare, figures, offline
 
     lab = load_config(args.config)
-    setup = simulation.prepare(
+    setup = offline.prepare(
         lab,
         scenario=args.scenario,
         method=args.saturation,
@@ -90,13 +104,13 @@ def run_sim(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from exc
     if args.compare:
-        runs = simulation.compare(setup, out)
-        print(simulation.compare_table(runs))
+        runs = compare.compare(setup, out)
+        print(compare.compare_table(runs))
         figures.fig_compare(runs).savefig(out / "compare.png", dpi=110)
         print(f"wrote {out}/compare.md, compare.png and one folder per run")
         return 0
-    result = simulation.simulate(setup)
-    written = simulation.write_run(result, out)
+    result = offline.simulate(setup)
+    written = offline.write_run(result, out)
     if not args.no_figures:
         written += figures.write_figures(result.trace, out, args.robot)
     print(human_summary(result.summary, out, len(written)))
@@ -137,3 +151,9 @@ def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     ]
     lines += [f"  note: {note}" for note in summary.get("notes", [])]
     return "\n".join(lines)
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from nsblab.experiments.plots import plot_command
+
+    return plot_command(args)

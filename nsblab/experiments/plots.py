@@ -2,7 +2,7 @@
 
 The recording's telemetry, true world (``sim/truth``, emulated labs) or vision poses and robot
 states (a real lab) go through ``TraceBuilder`` in log-time order; the resulting trace is the
-offline simulation's, so the figures are ``controller.figures.write_figures``' and the metrics
+offline simulation's, so the figures are ``experiments.figures.write_figures``' and the metrics
 ``simulation.summarize``'s. Written into the output folder: the six ``fig*.png``, ``summary.png``
 (one page: metrics, team paths, task errors, ᾱ_k and the chosen robot's speed), ``summary.json``
 and ``trace.npz``.
@@ -21,11 +21,11 @@ from matplotlib.figure import Figure
 
 from nsblab.bus.messages import MessageError, PoseSet, RobotState, SimTruth, Telemetry, decode
 from nsblab.config import Lab, load_config
-from nsblab.controller.figures import event_times, robot_index, write_figures
-from nsblab.controller.simulation import save_trace, summarize
 from nsblab.errors import UserError
+from nsblab.experiments.figures import event_times, robot_index, write_figures
+from nsblab.experiments.metrics import summarize
+from nsblab.experiments.trace import Source, TraceBuilder, save_trace
 from nsblab.recording.fileformat import Recording, RecordingError, open_recording
-from nsblab.recording.trace import Source, TraceBuilder
 
 TRACE_KINDS = (Telemetry.KIND, SimTruth.KIND, PoseSet.KIND, RobotState.KIND)
 

@@ -24,9 +24,9 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from nsblab.controller.simulation import clamp_note
+from nsblab.experiments.compare import clamp_note
+from nsblab.experiments.trace import Trace
 
-Trace = Mapping[str, np.ndarray]
 DEFAULT_ROBOT = 4  # the paper follows robot n. 4 in Figs. 2-4
 ERROR_UNITS = {"obstacle_avoidance": "m", "circumference": "m²", "centroid": "m", "polygon": "m"}
 TASK_TITLES = {

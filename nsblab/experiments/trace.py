@@ -1,8 +1,13 @@
-"""The offline simulation's trace, built from bus messages (a live run or its recording).
+"""A run's trace: one typed set of arrays for offline, live and recorded runs alike.
+
+``Trace`` names every key with its shape and unit (T steps, l robots, n tasks); the offline
+simulation stacks its rows into one, ``TraceBuilder`` builds the same rows from bus messages
+(a live run or its recording), ``trace_constants`` adds the per-run entries from the lab, and
+``save_trace``/``load_trace`` keep it as ``trace.npz``.
 
 ``TraceBuilder(lab, source)`` takes the decoded messages in arrival order; every control cycle
 (a Telemetry of the whole team, in priority order, with the mission running) becomes one row in
-the format of ``controller.simulation`` (keys in ``controller.figures``), so ``summarize`` and
+the format of ``Trace``, so ``summarize`` and
 ``write_figures`` serve live runs too. Beside what the controller computed, a row holds what
 the robots did, from one of two sources:
 
@@ -29,18 +34,88 @@ from __future__ import annotations
 
 import math
 from collections import Counter, OrderedDict, deque
-from typing import Any, Literal
+from pathlib import Path
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 
 from nsblab.bus.messages import Message, PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.config import Lab
 from nsblab.controller.mission import STATE_NAMES
-from nsblab.controller.simulation import trace_constants
 from nsblab.khepera.kinematics import control_points, point_speed, to_wheels
 
 Source = Literal["truth", "vision"]
 HISTORY = 64  # truths / pose sets kept for pairing (≈ 1.3 s of truth, 4.5 s of poses)
+
+
+class Trace(TypedDict):
+    """The arrays of one run (``trace.npz``); T steps, l robots, n tasks."""
+
+    t: np.ndarray  # (T,) s since the first step
+    poses: np.ndarray  # (T, l, 3) axle centres C and headings (m, rad)
+    p: np.ndarray  # (T, l, 2) control points P (m)
+    target: np.ndarray  # (T, 2) target position (m)
+    target_velocity: np.ndarray  # (T, 2) m/s
+    task_velocities: np.ndarray  # (T, n, l, 2) v̄_k per robot before scaling (m/s)
+    alpha: np.ndarray  # (T, n) ᾱ_k
+    beta: np.ndarray  # (T,) β of eq. (11)
+    p_velocity: np.ndarray  # (T, l, 2) commanded v_d (m/s)
+    wheel_demand: np.ndarray  # (T, l, 2) eq. (12) of v_d before quantisation (m/s)
+    wheel_cmd: np.ndarray  # (T, l, 2) commanded rim speeds (m/s)
+    wheel_applied: np.ndarray  # (T, l, 2) rim speeds the robots ran (m/s)
+    p_speed: np.ndarray  # (T, l) ‖v_P‖ the robots ran (m/s)
+    errors: np.ndarray  # (T, n) ‖σ_d − σ‖ per task (task units)
+    state: np.ndarray  # (T,) index into state_names
+    entrapped: np.ndarray  # (T,) bool
+    entrapment_error: np.ndarray  # (T,) worst entrapment error (m)
+    target_arrived: np.ndarray  # (T,) bool
+    step_us: np.ndarray  # (T,) controller step time (µs)
+    task_names: np.ndarray  # (n,)
+    state_names: np.ndarray  # mission states, indexed by ``state``
+    robot_ids: np.ndarray  # (l,)
+    v_max: np.ndarray  # (l,) m/s
+    wheel_limits: np.ndarray  # (l, 2) controller rim-speed limits (m/s)
+    wheel_radius: np.ndarray  # (l,) m
+    body_radius: np.ndarray  # (l,) m
+    radius: np.ndarray  # () circle radius of the formation (m)
+    safety_distance: np.ndarray  # () obstacle-avoidance distance d (m), NaN without it
+    target_radius: np.ndarray  # () m
+    period: np.ndarray  # () s
+
+
+TRACE_KEYS: tuple[str, ...] = tuple(Trace.__annotations__)
+
+
+def trace_constants(lab: Lab, task_names: list[str]) -> dict[str, np.ndarray]:
+    """The per-run entries of a trace (names, robots' limits, mission geometry), from the lab.
+
+    Shared with the live recorder, so a live run's trace has the offline one's format.
+    """
+    robots = lab.robots
+    tasks = {t.type: t for t in lab.controller.tasks}
+    avoidance = tasks.get("obstacle_avoidance")
+    return {
+        "task_names": np.array(task_names),
+        "state_names": np.array(STATE_NAMES),
+        "robot_ids": np.array([r.id for r in robots]),
+        "v_max": np.array([r.v_max_m_s for r in robots]),
+        "wheel_limits": np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
+        "wheel_radius": np.array([r.wheel_radius_m for r in robots]),
+        "body_radius": np.array([r.body_radius_m for r in robots]),
+        "radius": np.array(lab.controller.radius_m),
+        "safety_distance": np.array(avoidance.safety_distance_m if avoidance else math.nan),
+        "target_radius": np.array(lab.target.radius_m),
+        "period": np.array(lab.period_s),
+    }
+
+
+def save_trace(trace: Trace, path: Path) -> None:
+    np.savez_compressed(path, **trace)
+
+
+def load_trace(path: Path) -> Trace:
+    with np.load(path, allow_pickle=False) as data:
+        return {key: data[key] for key in data.files}
 
 
 class TraceBuilder:

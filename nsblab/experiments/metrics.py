@@ -1,0 +1,72 @@
+"""The metrics of one run, from its trace alone (offline, live or recorded alike)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from nsblab.controller.mission import STATE_NAMES, MissionState
+from nsblab.experiments.trace import Trace
+
+
+def _first_time(t: np.ndarray, flags: np.ndarray) -> float | None:
+    hits = np.flatnonzero(flags)
+    return float(t[hits[0]]) if hits.size else None
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no infinity: a distance that does not exist (one robot) is null."""
+    return value if math.isfinite(value) else None
+
+
+def pair_distances_min(points: np.ndarray) -> np.ndarray:
+    """Smallest distance between two of the l points, for each step: (T, l, 2) → (T,)."""
+    if points.shape[1] < 2:
+        return np.full(points.shape[0], math.inf)
+    gaps = np.linalg.norm(points[:, :, None, :] - points[:, None, :, :], axis=-1)
+    upper = np.triu_indices(points.shape[1], k=1)
+    return gaps[:, upper[0], upper[1]].min(axis=1)
+
+
+def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
+    """The run's metrics from its trace alone (so a recorded live run can be summarised too).
+
+    Times are the first sample at which the condition holds; distances are between axle centres
+    at the samples (robots move at most v_max T ≈ 1 cm between samples); speeds are the world's.
+    """
+    t = trace["t"]
+    names = [str(n) for n in trace["task_names"]]
+    errors, alpha = trace["errors"], trace["alpha"]
+    done = trace["state"] == STATE_NAMES.index(MissionState.DONE.value)
+    limits = trace["wheel_limits"]
+    demand = trace["wheel_demand"]
+    beyond = (demand < limits[None, :, 0:1] - 1e-9) | (demand > limits[None, :, 1:2] + 1e-9)
+    step_us = trace["step_us"]
+    centres = trace["poses"][:, :, :2]
+    to_target = np.linalg.norm(centres - trace["target"][:, None, :], axis=-1)
+    return {
+        "entrapment_time_s": _first_time(t, trace["entrapped"]),
+        "destination_reached_time_s": _first_time(t, trace["target_arrived"]),
+        "done_time_s": _first_time(t, done),
+        "max_robot_speed_m_s": float(trace["p_speed"].max()),
+        "max_wheel_speed_m_s": float(np.abs(trace["wheel_applied"]).max()),
+        "max_command_speed_m_s": float(np.linalg.norm(trace["p_velocity"], axis=-1).max()),
+        "max_wheel_demand_m_s": float(np.abs(demand).max()),
+        "saturated_fraction": float(beyond.any(axis=(1, 2)).mean()),
+        "min_robot_distance_m": _finite(float(pair_distances_min(centres).min())),
+        "min_target_distance_m": float(to_target.min()),
+        "final_errors": {n: float(errors[-1, k]) for k, n in enumerate(names)},
+        "rms_errors": {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
+        "alpha_mean": {n: float(alpha[:, k].mean()) for k, n in enumerate(names)},
+        "scaled_fraction": {n: float((alpha[:, k] < 1 - 1e-9).mean()) for k, n in enumerate(names)},
+        "beta_min": float(trace["beta"].min()),
+        "controller_step_us": {
+            "median": float(np.median(step_us)),
+            "p99": float(np.percentile(step_us, 99)),
+        },
+        "steps": len(t),
+        "simulated_s": float(len(t) * trace["period"]),
+        "config": config,
+    }
