@@ -44,8 +44,9 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from nsblab.bus.address import lookup
+from nsblab.bus.connection import BusError
 from nsblab.bus.messages import EStop, MissionCommand, MissionState, SimFault
-from nsblab.bus.session import Bus, BusError
+from nsblab.bus.session import Bus
 from nsblab.config import load_config
 from nsblab.controller.node import STALE_POSES_S
 from nsblab.system.probe import (

@@ -8,6 +8,14 @@ Typical node::
         state.put(RobotState(robot=3, stamp=time.time(), link="up"))
 """
 
+from nsblab.bus.connection import (
+    ENV_PASSWORD,
+    ENV_USER,
+    BusError,
+    build_config,
+    open_session,
+    zenoh_config,
+)
 from nsblab.bus.keys import Keys
 from nsblab.bus.messages import (
     MESSAGE_TYPES,
@@ -29,18 +37,7 @@ from nsblab.bus.messages import (
     decode,
     json_schema,
 )
-from nsblab.bus.session import (
-    ENV_PASSWORD,
-    ENV_USER,
-    Bus,
-    BusError,
-    DropStats,
-    Publisher,
-    Subscriber,
-    build_config,
-    open_session,
-    zenoh_config,
-)
+from nsblab.bus.session import Bus, DropStats, Publisher, Subscriber
 
 __all__ = [
     "ENV_PASSWORD",

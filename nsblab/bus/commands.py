@@ -5,17 +5,13 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 from nsblab.bus.address import command_overrides
+from nsblab.bus.estop import send_estop
 from nsblab.bus.messages import EStop
 from nsblab.bus.router import run_router
 from nsblab.bus.session import Bus
 from nsblab.config import load_config
-
-ESTOP_REPEATS = 5  # an e-stop is sent several times: one lost datagram must not lose it
-ESTOP_INTERVAL_S = 0.02
-MATCH_WAIT_S = 1.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -68,10 +64,7 @@ def _estop(args: argparse.Namespace) -> int:
     overrides = command_overrides(lab, args.connect, args.listen)
     with Bus(lab, node, announce=False, **overrides) as bus:
         publisher = bus.publisher(bus.keys.estop, EStop)
-        matched = publisher.wait_matching(MATCH_WAIT_S)
-        for _ in range(ESTOP_REPEATS):
-            publisher.put(EStop(engaged=engaged, by=args.by, stamp=time.time(), reason=args.reason))
-            time.sleep(ESTOP_INTERVAL_S)
+        matched = send_estop(publisher, engaged, args.by, args.reason)
     what = "engaged" if engaged else "reset"
     if not matched:
         print(

@@ -99,8 +99,9 @@ def check_in_arena(lab_name: str, width_m: float, height_m: float, x: float, y: 
 
 def _mission(args: argparse.Namespace) -> int:
     from nsblab.bus.address import reach_description, reach_overrides
+    from nsblab.bus.connection import BusError
     from nsblab.bus.messages import MessageError, MissionCommand, MissionState, Point2
-    from nsblab.bus.session import Bus, BusError
+    from nsblab.bus.session import Bus
     from nsblab.config import load_config
 
     if not args.timeout > 0:

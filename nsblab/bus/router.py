@@ -19,7 +19,7 @@ from typing import TextIO
 
 import zenoh
 
-from nsblab.bus.session import BusError, open_session
+from nsblab.bus.connection import BusError, open_session
 from nsblab.config.schema import Lab
 from nsblab.lifecycle import STOP_SIGNALS, stop_on_signals, watch_supervisor
 

@@ -53,7 +53,10 @@ from nsblab.config.schema import Lab
 from nsblab.khepera.kinematics import control_points
 
 
-class MissionState(str, Enum):
+class MachineState(str, Enum):
+    """The escort machine's own states (the bus reports them, plus paused and e-stop, as the
+    mission phase)."""
+
     WAITING = "waiting"
     ENTRAPPING = "entrapping"
     ESCORTING = "escorting"
@@ -62,8 +65,8 @@ class MissionState(str, Enum):
 
 
 #: Integer codes of the states, for traces (index into this tuple).
-STATE_NAMES: tuple[str, ...] = tuple(s.value for s in MissionState)
-_ACTIVE = (MissionState.ENTRAPPING, MissionState.ESCORTING, MissionState.DONE)
+STATE_NAMES: tuple[str, ...] = tuple(s.value for s in MachineState)
+_ACTIVE = (MachineState.ENTRAPPING, MachineState.ESCORTING, MachineState.DONE)
 
 
 def polar_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -125,7 +128,7 @@ class Mission:
     """
 
     lab: Lab
-    state: MissionState = MissionState.WAITING
+    state: MachineState = MachineState.WAITING
     paused: bool = False
     waypoints: list[np.ndarray] = field(default_factory=list)
     started_at: float | None = None
@@ -152,10 +155,10 @@ class Mission:
     def start(self) -> None:
         """Begin the mission (from ``waiting``, or anew from ``stopped``); the leg clock starts at
         the next ``update``."""
-        if self.state not in (MissionState.WAITING, MissionState.STOPPED):
+        if self.state not in (MachineState.WAITING, MachineState.STOPPED):
             return
         self._reset_times()
-        self.state = MissionState.ENTRAPPING
+        self.state = MachineState.ENTRAPPING
         self.paused = False
         self._leg_pending = True
         self._log("start")
@@ -172,8 +175,8 @@ class Mission:
 
     def stop(self) -> None:
         """End the mission: robots stopped, target not moved, until ``start()`` again."""
-        if self.state is not MissionState.STOPPED:
-            self.state = MissionState.STOPPED
+        if self.state is not MachineState.STOPPED:
+            self.state = MachineState.STOPPED
             self.paused = False
             self._log("stop")
 
@@ -187,8 +190,8 @@ class Mission:
         self._next_waypoint = 0
         self.target_arrived_at = None
         self.done_at = None
-        if self.state is MissionState.DONE:
-            self.state = MissionState.ENTRAPPING
+        if self.state is MachineState.DONE:
+            self.state = MachineState.ENTRAPPING
             self.target_started_at = None
             self._leg_pending = True
         self._log(f"move to {[tuple(np.round(w, 3)) for w in route]}")
@@ -207,7 +210,7 @@ class Mission:
 
     @property
     def target_should_move(self) -> bool:
-        return self.state is MissionState.ESCORTING and not self.paused and not self.arrived
+        return self.state is MachineState.ESCORTING and not self.paused and not self.arrived
 
     @property
     def arrived(self) -> bool:
@@ -220,7 +223,7 @@ class Mission:
         poses: np.ndarray,
         target_position: np.ndarray,
         robot_ids: Sequence[int] | None = None,
-    ) -> MissionState:
+    ) -> MachineState:
         """Advance the machine with one pose sample taken at mission time t (s).
 
         ``robot_ids`` names the robots of ``poses`` (default: all the lab's robots, in order); a
@@ -247,14 +250,14 @@ class Mission:
             self._log("entrapped")
         if self.paused:
             return self.state
-        if self.state is MissionState.ENTRAPPING and self._start_rule(t):
-            self.state = MissionState.ESCORTING
+        if self.state is MachineState.ENTRAPPING and self._start_rule(t):
+            self.state = MachineState.ESCORTING
             self.target_started_at = t
             self._log("target sets off")
-        if self.state is MissionState.ESCORTING:
+        if self.state is MachineState.ESCORTING:
             self._track_arrival(t, target)
             if self.arrived and self.entrapped:
-                self.state = MissionState.DONE
+                self.state = MachineState.DONE
                 self.done_at = t
                 self._log("done")
         return self.state
@@ -313,7 +316,7 @@ class Mission:
             err = exc.errors(include_url=False, include_input=False)[0]
             where = ".".join(map(str, err["loc"])) or "snapshot"
             raise ValueError(f"{where}: {str(err['msg']).removeprefix('Value error, ')}") from None
-        self.state = MissionState(snap.state)
+        self.state = MachineState(snap.state)
         self.paused = snap.paused
         self.waypoints = [np.array(w, dtype=float) for w in snap.waypoints]
         self._next_waypoint = snap.next_waypoint
@@ -334,7 +337,7 @@ class _Snapshot(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    state: MissionState = Field(strict=False)  # its value, as the JSON file holds it
+    state: MachineState = Field(strict=False)  # its value, as the JSON file holds it
     paused: bool
     waypoints: list[
         Annotated[
@@ -362,11 +365,11 @@ class _Snapshot(BaseModel):
             raise ValueError(f"{self.state.value} without a route")
         if self.paused and not active:
             raise ValueError(f"paused in {self.state.value}")
-        if self.state in (MissionState.ESCORTING, MissionState.DONE) and (
+        if self.state in (MachineState.ESCORTING, MachineState.DONE) and (
             self.target_started_at is None
         ):
             raise ValueError(f"{self.state.value} but the target never set off")
-        if self.state is MissionState.DONE and (
+        if self.state is MachineState.DONE and (
             self.done_at is None or self.next_waypoint < len(self.waypoints)
         ):
             raise ValueError("done before the target arrived")

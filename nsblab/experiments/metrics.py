@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from nsblab.controller.mission import STATE_NAMES, MissionState
+from nsblab.controller.mission import STATE_NAMES, MachineState
 from nsblab.experiments.trace import Trace
 
 
@@ -39,7 +39,7 @@ def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
     t = trace["t"]
     names = [str(n) for n in trace["task_names"]]
     errors, alpha = trace["errors"], trace["alpha"]
-    done = trace["state"] == STATE_NAMES.index(MissionState.DONE.value)
+    done = trace["state"] == STATE_NAMES.index(MachineState.DONE.value)
     limits = trace["wheel_limits"]
     demand = trace["wheel_demand"]
     beyond = (demand < limits[None, :, 0:1] - 1e-9) | (demand > limits[None, :, 1:2] + 1e-9)

@@ -15,7 +15,7 @@ from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Label, Sparkline, Static
 
-from nsblab.bus.session import BusError
+from nsblab.bus.connection import BusError
 from nsblab.monitor.client import MonitorClient
 from nsblab.monitor.model import Snapshot
 from nsblab.monitor.render import (

@@ -17,6 +17,8 @@ import time
 from collections.abc import Sequence
 
 from nsblab.bus.address import reach_overrides
+from nsblab.bus.connection import BusError
+from nsblab.bus.estop import send_estop
 from nsblab.bus.messages import (
     EStop,
     MissionCommand,
@@ -27,15 +29,12 @@ from nsblab.bus.messages import (
     VisionStatus,
     WheelCommand,
 )
-from nsblab.bus.session import Bus, BusError, DropStats
+from nsblab.bus.session import Bus, DropStats
 from nsblab.config.schema import Lab
 from nsblab.monitor.model import LabModel
 
 MISSION_POLL_S = 2.0
 MISSION_TIMEOUT_S = 2.0
-ESTOP_REPEATS = 5  # as `nsblab estop`: one lost datagram must not lose an e-stop
-ESTOP_INTERVAL_S = 0.02
-MATCH_WAIT_S = 1.0
 
 
 def drop_counts(stats: DropStats) -> dict[str, int]:
@@ -106,13 +105,8 @@ class MonitorClient:
 
     def estop(self, engaged: bool, reason: str = "") -> bool:
         """Publish an e-stop (engaged) or its reset, several times; False if nobody listened."""
-        matched = self._estop.wait_matching(MATCH_WAIT_S)
-        for _ in range(ESTOP_REPEATS):
-            message = EStop(engaged=engaged, by="monitor", stamp=time.time(), reason=reason)
-            self._estop.put(message)
-            self.model.on_estop(message)  # shown at once (a local echo is harmless)
-            time.sleep(ESTOP_INTERVAL_S)
-        return matched
+        # Shown at once (a local echo is harmless).
+        return send_estop(self._estop, engaged, "monitor", reason, on_sent=self.model.on_estop)
 
     def close(self) -> None:
         self._stop.set()

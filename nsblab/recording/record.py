@@ -34,6 +34,7 @@ from nsblab.bus.messages import FRAME_MAGIC, CameraFrame, Message, MessageError,
 from nsblab.bus.session import Bus
 from nsblab.config import Lab
 from nsblab.errors import UserError
+from nsblab.lifecycle import stop_on_signals
 from nsblab.recording.fileformat import (
     LAB_ATTACHMENT,
     META_COUNTS,
@@ -226,7 +227,6 @@ def record_command(
     lab: Lab, out: Path, frames: bool, duration_s: float | None, overrides: dict[str, Any]
 ) -> int:
     """``nsblab record``: record until SIGINT/SIGTERM or ``duration_s``, then finish the file."""
-    from nsblab.system.runtime import stop_on_signals
 
     stop = threading.Event()
     with Bus(lab, f"recorder-{os.getpid()}", **overrides) as bus:

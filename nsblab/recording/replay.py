@@ -44,6 +44,7 @@ from nsblab.bus.messages import EStop, Message, WheelCommand
 from nsblab.bus.session import Bus
 from nsblab.config import Lab, load_config
 from nsblab.errors import UserError
+from nsblab.lifecycle import stop_on_signals
 from nsblab.recording.fileformat import (
     NS,
     RecordedMessage,
@@ -275,7 +276,6 @@ def _matches(exprs: list[zenoh.KeyExpr], topic: str) -> bool:
 
 def replay_command(args: argparse.Namespace) -> int:
     """``nsblab replay``: the recording on the lab's bus until its end (or Ctrl-C with --loop)."""
-    from nsblab.system.runtime import stop_on_signals
 
     if args.wait < 0:
         raise UserError(f"--wait must be >= 0 s, got {args.wait}")

@@ -21,8 +21,9 @@ from typing import IO, Any
 import yaml
 
 from nsblab.bus import address
+from nsblab.bus.connection import BusError
 from nsblab.bus.messages import MissionCommand, MissionState
-from nsblab.bus.session import Bus, BusError
+from nsblab.bus.session import Bus
 from nsblab.config import deep_merge, resolve_config_path, validate_config
 from nsblab.config.schema import Lab
 from nsblab.driver.stopper import stop_robots

@@ -12,8 +12,8 @@ from matplotlib.image import imread
 
 from nsblab.cli import main
 from nsblab.config import load_config
-from nsblab.experiments import figures
 from nsblab.controller.mission import STATE_NAMES, entrapment
+from nsblab.experiments import figures
 from nsblab.experiments.trace import load_trace
 from nsblab.khepera.kinematics import control_points
 

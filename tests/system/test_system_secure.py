@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 
+from nsblab.bus.connection import BusError, open_session
 from nsblab.bus.messages import WheelCommand
-from nsblab.bus.session import BusError, open_session
 from nsblab.system.lab import EmulatedLab
 from nsblab.system.probe import SHORT_MISSION, Observer, wait_until
 

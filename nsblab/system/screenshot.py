@@ -1,6 +1,6 @@
 """Save an SVG screenshot of the monitor watching a live emulated mission (for the docs).
 
-``python -m nsblab.monitor.screenshot docs/monitor.svg [--after 15]`` brings up the emulated
+``python -m nsblab.system.screenshot docs/monitor.svg [--after 15]`` brings up the emulated
 paper lab as processes, starts the mission, runs the real app headless for ``--after`` seconds
 and saves what its screen shows.
 """
