@@ -8,6 +8,10 @@ standard output and error are pointed at /dev/null: a late ``print`` must not ki
 ``watch_supervisor(stop)`` ends a supervised process whose supervisor died, even by SIGKILL: the
 supervisor passes its pid in ``NSBLAB_SUPERVISOR_PID`` and the child sets ``stop`` as soon as
 it is re-parented.
+
+``Node`` is the one lifecycle of every lab process (``nsblab node KIND``): ``start()`` wires it
+to the bus and returns, ``run(stop)`` works until ``stop`` is set, ``stop()`` releases what it
+holds (a driver stops its robots there, before the bus closes), ``stats()`` its own counters.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import os
 import signal
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 ENV_SUPERVISOR_PID = "NSBLAB_SUPERVISOR_PID"
 STOP_SIGNALS = (signal.SIGHUP, signal.SIGINT, signal.SIGTERM, signal.SIGQUIT)
@@ -72,3 +76,15 @@ def watch_supervisor(
     thread = threading.Thread(target=watch, name="supervisor-watch", daemon=True)
     thread.start()
     return thread
+
+
+class Node(Protocol):
+    """A lab process's part: built by the node registry, run by ``nsblab node`` (see above)."""
+
+    def start(self) -> None: ...
+
+    def run(self, stop: threading.Event) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def stats(self) -> dict[str, int]: ...

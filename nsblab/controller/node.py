@@ -326,6 +326,14 @@ class ControllerNode:
 
     # --- the mission state file -------------------------------------------------------------
 
+    def stats(self) -> dict[str, int]:
+        return {"cycles": self.cycles, "stale_pose_sets": self.stale}
+
+    def stop(self) -> None:
+        """Leave the mission state file as the mission is now."""
+        with self._lock:
+            self._save_if_due()
+
     def run(self, stop: threading.Event) -> None:
         """Until ``stop``: keep the mission state file fresh even when no pose set arrives."""
         while not stop.wait(SAVE_EVERY_S / 2):

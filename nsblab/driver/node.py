@@ -327,7 +327,21 @@ class DriverNode:
     def _publish(self, robot_id: int, state: RobotState) -> None:
         self._publishers[robot_id].put(state)
 
-    def shutdown(self) -> None:
+    def run(self, stop: threading.Event) -> None:
+        """The workers do the work; the node waits for the end."""
+        stop.wait()
+
+    def stats(self) -> dict[str, int]:
+        clients = [w.client.stats() for w in self.workers.values()]
+        return {
+            "robots": len(clients),
+            "sent": sum(c.sent for c in clients),
+            "retried": sum(c.retried for c in clients),
+            "failed": sum(c.failed for c in clients),
+            "clamped": sum(w.clamped for w in self.workers.values()),
+        }
+
+    def stop(self) -> None:
         """Stop every robot, concurrently, before anything else goes."""
         threads = [threading.Thread(target=w.shutdown) for w in self.workers.values()]
         for thread in threads:

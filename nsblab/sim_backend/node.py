@@ -68,17 +68,17 @@ class EmulatorNode:
             for c in rig.cameras
         }
         self._unix_offset = 0.0
+        self.frames_sent = 0
         last = lab.mission.waypoints[-1] if lab.mission.waypoints else None
         self._goal = (last.x, last.y) if last is not None else None  # the route the world has
 
-    def start(self) -> dict[int, str]:
+    def start(self) -> None:
         self.emulator.start()
         self._unix_offset = time.time() - self.emulator.now()
         self.bus.subscribe(self.bus.keys.telemetry, Telemetry, self._on_telemetry)
         self.bus.serve(self.bus.keys.sim_fault, SimFault, self._on_fault)
         for robot_id, url in self.emulator.urls.items():
             event(log, "robot endpoint", robot=robot_id, url=url)
-        return self.emulator.urls
 
     def run(self, stop: threading.Event) -> None:
         """The truth every 20 ms in its own thread; here, each camera's frame when it is due.
@@ -176,6 +176,7 @@ class EmulatorNode:
                 data=data,
             )
         )
+        self.frames_sent += 1
 
     def _on_fault(self, fault: SimFault) -> SimFault:
         """Inject a fault into one emulated robot now (KeyError names an unknown robot)."""
@@ -209,6 +210,9 @@ class EmulatorNode:
                 world.target.moving = False
 
         self.emulator.with_world(steer)
+
+    def stats(self) -> dict[str, int]:
+        return {"robots": len(self.emulator.urls), "frames": self.frames_sent}
 
     def stop(self) -> None:
         if self._pool is not None:

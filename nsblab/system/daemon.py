@@ -24,14 +24,13 @@ from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
 from nsblab.driver.stopper import stop_robots
-from nsblab.errors import UserError
 from nsblab.lifecycle import stop_on_signals
 from nsblab.logs import event, setup_logging
 from nsblab.system.lab import free_port
-from nsblab.system.runtime import NODE_KINDS, bus_overrides
+from nsblab.system.nodes import DAEMON_NODES, parse_kinds
+from nsblab.system.runtime import bus_overrides
 from nsblab.system.supervisor import NodeSpec, Supervisor, node_command
 
-DEFAULT_NODES = ("vision", "controller", "driver")
 POLL_S = 0.02  # how often exits are acted on (a dead driver's robots are stopped at once anyway)
 
 
@@ -57,14 +56,6 @@ def fresh_mission_state(lab: Lab) -> Path:
     path = address.runtime_dir() / f"{lab.lab}.mission.json"
     path.unlink(missing_ok=True)
     return path
-
-
-def parse_nodes(text: str | None) -> list[str]:
-    kinds = [k.strip() for k in text.split(",")] if text else list(DEFAULT_NODES)
-    unknown = [k for k in kinds if k not in NODE_KINDS]
-    if unknown or not kinds:
-        raise UserError(f"--nodes: unknown node kind(s) {unknown}; known: {', '.join(NODE_KINDS)}")
-    return kinds
 
 
 def forwarded_bus_args(args: argparse.Namespace) -> list[str]:
@@ -100,7 +91,7 @@ def bus_wiring(lab: Lab, args: argparse.Namespace) -> tuple[dict[str, Any], list
 def run_daemon(args: argparse.Namespace) -> int:
     path = resolve_config_path(args.config)
     lab = load_config(path)
-    kinds = parse_nodes(args.nodes)
+    kinds = parse_kinds(args.nodes, DAEMON_NODES)
     log = setup_logging("daemon", args.log_level.upper())
     stop = threading.Event()
     stop_on_signals(stop, lambda signum: event(log, "stop signal", signal=signum))

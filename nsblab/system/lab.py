@@ -30,9 +30,9 @@ from nsblab.driver.stopper import stop_robots
 from nsblab.errors import UserError
 from nsblab.experiments.live import LiveRecorder
 from nsblab.lifecycle import supervisor_env
+from nsblab.system.nodes import EMULATED_LAB_NODES
 from nsblab.system.supervisor import NodeSpec, Supervisor, node_command, nsblab_command
 
-LAB_NODES = ("emulator", "vision", "controller", "driver")
 READY_TIMEOUT_S = 60.0
 
 
@@ -127,7 +127,7 @@ class EmulatedLab:
         run_dir: Path,
         config: str | Path = "paper",
         overrides: dict[str, Any] | None = None,
-        nodes: Sequence[str] = LAB_NODES,
+        nodes: Sequence[str] = EMULATED_LAB_NODES,
         node_args: dict[str, list[str]] | None = None,
         *,
         mode: str = "peer",

@@ -13,11 +13,10 @@ from nsblab.bus.address import names_endpoints, reach_overrides
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
-from nsblab.errors import UserError
-from nsblab.lifecycle import stop_on_signals, watch_supervisor
+from nsblab.lifecycle import Node, stop_on_signals, watch_supervisor
 from nsblab.logs import event, setup_logging
+from nsblab.system.nodes import NODE_KINDS, build_node, parse_robot_ids
 
-NODE_KINDS = ("vision", "controller", "driver", "emulator")
 DRIVERS_GONE_WAIT_S = 0.5  # an orphaned node outlives the drivers this long at most
 
 
@@ -31,22 +30,6 @@ def node_bus_overrides(lab: Lab, args: argparse.Namespace) -> dict[str, Any]:
     if args.connect or args.listen:
         return bus_overrides(args)
     return {} if names_endpoints(lab) else reach_overrides(lab)
-
-
-def parse_robot_ids(text: str | None, lab: Lab) -> list[int] | None:
-    """``--robots 1,3`` → [1, 3]; UserError naming an id that is not a number or not the lab's."""
-    if not text:
-        return None
-    ids = []
-    for part in (p.strip() for p in text.split(",")):
-        if not part.isdigit():
-            raise UserError(f"--robots: {part!r} is not a robot id (comma-separated integers)")
-        ids.append(int(part))
-    known = [r.id for r in lab.robots]
-    unknown = [i for i in ids if i not in known]
-    if unknown:
-        raise UserError(f"--robots: no robot {unknown} in lab {lab.lab!r} (robots: {known})")
-    return ids
 
 
 def run_node(args: argparse.Namespace) -> int:
@@ -68,20 +51,15 @@ def run_node(args: argparse.Namespace) -> int:
     watch_supervisor(stop, orphaned)
     node = None
     try:
-        node = _build(args.kind, lab, bus, path.parent, args)
+        node = build_node(args.kind, lab, bus, args, path.parent)
         node.start()
         event(log, "node running", kind=args.kind, lab=lab.lab)
-        runner = getattr(node, "run", None)
-        if runner is not None:
-            runner(stop)
-        else:
-            stop.wait()
+        node.run(stop)
     finally:
         # The driver stops its robots here, before the bus (and with it the e-stop) goes away.
-        if node is not None:
-            _shutdown(node)
+        stats = _stop(node, log) if node is not None else {}
         bus.close()
-        event(log, "node stopped", kind=args.kind)
+        event(log, "node stopped", kind=args.kind, **stats)
     return 0
 
 
@@ -99,40 +77,14 @@ def _a_driver_is_alive(bus: Bus) -> bool:
     return any(node.startswith("driver") for node in nodes)
 
 
-def _build(kind: str, lab: Lab, bus: Bus, config_dir: Path, args: argparse.Namespace):
-    if kind == "driver":
-        from nsblab.driver.node import DriverNode
-
-        return DriverNode(lab, bus, parse_robot_ids(args.robots, lab))
-    if kind == "controller":
-        from nsblab.controller.node import ControllerNode
-
-        return ControllerNode(lab, bus, autostart=args.autostart, mission_state=args.mission_state)
-    if kind == "vision":
-        from nsblab.vision.node import VisionNode
-
-        return VisionNode(lab, bus, config_dir)
-    from nsblab.sim_backend.node import EmulatorNode
-
-    return EmulatorNode(
-        lab,
-        bus,
-        transport="tcp" if args.tcp else "pty",
-        base_port=args.tcp,
-        seed=args.seed,
-        frame_encoding=args.frames,
-    )
-
-
-def _shutdown(node: object) -> None:
-    for name in ("shutdown", "stop", "close"):
-        method = getattr(node, name, None)
-        if method is not None:
-            try:
-                method()
-            except Exception:
-                logging.getLogger("nsblab").exception("shutdown of %s failed", type(node).__name__)
-            return
+def _stop(node: Node, log: logging.Logger) -> dict[str, int]:
+    """Stop the node and return its counters; a failing stop is logged, never left to skip the
+    bus's close."""
+    try:
+        node.stop()
+    except Exception:
+        log.exception("stop of %s failed", type(node).__name__)
+    return node.stats()
 
 
 def add_node_arguments(parser: argparse.ArgumentParser) -> None:

@@ -34,11 +34,10 @@ from typing import IO
 
 from nsblab.lifecycle import supervisor_env
 from nsblab.logs import event
+from nsblab.system.nodes import stop_order
 
 log = logging.getLogger("nsblab.daemon")
 
-# Lower stops first: drivers own the robots, so they stop before anything that feeds them.
-STOP_ORDER = {"driver": 0, "controller": 1, "vision": 2, "emulator": 3}
 EXIT_CONFIG_ERROR = 2  # what `nsblab` returns for a UserError: a restart cannot mend it
 TAIL_LINES = 20
 
@@ -56,7 +55,7 @@ class NodeSpec:
 
     @property
     def stop_order(self) -> int:
-        return STOP_ORDER.get(self.kind, 9)
+        return stop_order(self.kind)
 
 
 @dataclass(frozen=True)

@@ -168,7 +168,10 @@ class VisionNode:
                     warning=warning,
                 )
 
-    def close(self) -> None:
+    def stats(self) -> dict[str, int]:
+        return {"pose_sets": self.seq, "warnings": sum(self.warnings_seen.values())}
+
+    def stop(self) -> None:
         self.reader.stop()
         self.localizer.close()
 

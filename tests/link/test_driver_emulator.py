@@ -69,12 +69,12 @@ def test_six_robots_driven_at_once_from_one_process(emulator):
             for i in ids:
                 assert truth[i].wheel_units == ((i + k) % 7, -((i * k) % 5))
         # All six requests of a round are out before the first reply can be back: with a
-        # 0.2 s reply latency, a sequential round would apply them ≥ 0.2 s apart.
+        # 0.5 s reply latency, a sequential round would apply them ≥ 5 × 0.5 s apart.
         for i in ids:
-            emu.inject(i, latency_mean_s=0.2)
+            emu.inject(i, latency_mean_s=0.5)
         assert all(team.send_round(dict.fromkeys(ids, (0.04, 0.04))).values())
         applied_at = [emu.history(i)[-1].t for i in ids]
-        assert max(applied_at) - min(applied_at) < 0.2
+        assert max(applied_at) - min(applied_at) < 0.5
         states = team.states()
         assert all(s.up and s.last_speed_units == (5, 5) for s in states.values())
         assert all(team.stop_all().values())

@@ -135,7 +135,9 @@ def test_killed_controller_leaves_no_robot_moving(lab: EmulatedLab, seen: Observ
     assert "controller" not in lab.alive
 
 
-def test_restarted_controller_rejoins(lab: EmulatedLab, seen: Observer) -> None:
+def test_restarted_controller_rejoins_and_resumes_the_mission(
+    lab: EmulatedLab, seen: Observer
+) -> None:
     wait_until(
         lambda: (lab.supervisor.poll(), "controller" in lab.alive)[1], 30, "a new controller"
     )
@@ -143,7 +145,9 @@ def test_restarted_controller_rejoins(lab: EmulatedLab, seen: Observer) -> None:
     wait_until(
         lambda: len(seen.commands_since(since)) >= 12, 10, "commands from the new controller"
     )
-    assert lab.mission("start").state == "entrapping"
+    # The mission the killed controller ran (done by now, or still escorting) goes on.
+    assert lab.mission("state").state in ("entrapping", "escorting", "done")
+    assert lab.mission("move_target", target={"x": 0.80, "y": 1.10}).accepted
     seen.wait_moving()
 
 

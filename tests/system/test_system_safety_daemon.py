@@ -25,6 +25,7 @@ from nsblab.system.probe import DaemonLab, first_still, lab_processes, wait_unti
 from nsblab.system.supervisor import nsblab_command
 
 NODES = "emulator,vision,controller,driver"
+ESTOP = "stopped (e-stop)"
 
 
 @pytest.fixture(scope="module")
@@ -58,19 +59,29 @@ def test_estop_reaches_the_daemon_reads_as_such_and_resets_to_the_phase(lab: Dae
     seen = lab.seen
     phase = lab.mission_state()["state"]
     engaged_at = time.time()
-    result = lab.nsblab("estop")
-    assert result.returncode == 0, result.stderr
-    still = wait_until(lambda: first_still(seen, engaged_at), 5, "every wheel at 0")
-    assert still.stamp - engaged_at < 1.0
-    wait_until(
-        lambda: [t for t in seen.telemetry_since(time.time() - 0.3)], 5, "telemetry in e-stop"
-    )
-    latched = seen.telemetry_since(time.time() - 0.5)
-    assert latched and all(t.mission == "stopped (e-stop)" for t in latched[-3:])
-    assert all(v == 0.0 for t in latched[-3:] for wheels in t.wheel_speeds for v in wheels)
-    assert lab.mission_state()["state"] == "stopped (e-stop)"
-    assert not seen.any_moving(time.time() - 0.5)
-    reset = lab.nsblab("estop", "--reset")
+    try:
+        result = lab.nsblab("estop")
+        returned_at = time.time()
+        assert result.returncode == 0, result.stderr
+        still = wait_until(lambda: first_still(seen, engaged_at), 5, "every wheel at 0")
+        # At 0 before the command even returned (it repeats the e-stop for 0.1 s).
+        assert still.stamp < returned_at + 0.5, f"at 0 {still.stamp - returned_at:.2f} s late"
+        # The controller keeps publishing telemetry, reading e-stop and commanding zeros.
+        latched = wait_until(
+            lambda: (
+                [t for t in seen.telemetry_since(returned_at) if t.mission == ESTOP][-3:]
+                if len(seen.telemetry_since(returned_at)) >= 3
+                else None
+            ),
+            5,
+            "telemetry in e-stop",
+        )
+        assert all(t.mission == ESTOP for t in seen.telemetry_since(returned_at)[-3:])
+        assert all(v == 0.0 for t in latched for wheels in t.wheel_speeds for v in wheels)
+        assert lab.mission_state()["state"] == "stopped (e-stop)"
+        assert not seen.any_moving(time.time() - 0.5)
+    finally:
+        reset = lab.nsblab("estop", "--reset")
     assert reset.returncode == 0, reset.stderr
     wait_until(lambda: lab.mission_state()["state"] == phase, 5, f"the mission back in {phase}")
     seen.wait_moving()

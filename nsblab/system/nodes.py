@@ -1,0 +1,109 @@
+"""The node registry: every kind of lab process, how it is built, and the order they stop in.
+
+``nsblab node KIND``, the daemon (``nsblab run``) and the emulated lab (``nsblab demo``, the
+tests) all read this table, so a node kind is added in one place. Each builder imports its
+package lazily: the command line lists the kinds without importing OpenCV or Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from nsblab.bus.session import Bus
+from nsblab.config.schema import Lab
+from nsblab.errors import UserError
+from nsblab.lifecycle import Node
+
+Builder = Callable[[Lab, Bus, argparse.Namespace, Path], Node]
+
+
+@dataclass(frozen=True)
+class NodeKind:
+    """One kind of node: its name, when it stops (lower first) and how it is built."""
+
+    name: str
+    stop_order: int  # drivers own the robots: they stop before anything that feeds them
+    build: Builder
+
+
+def parse_robot_ids(text: str | None, lab: Lab) -> list[int] | None:
+    """``--robots 1,3`` → [1, 3]; UserError naming an id that is not a number or not the lab's."""
+    if not text:
+        return None
+    ids = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit():
+            raise UserError(f"--robots: {part!r} is not a robot id (comma-separated integers)")
+        ids.append(int(part))
+    known = [r.id for r in lab.robots]
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        raise UserError(f"--robots: no robot {unknown} in lab {lab.lab!r} (robots: {known})")
+    return ids
+
+
+def _vision(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
+    from nsblab.vision.node import VisionNode
+
+    return VisionNode(lab, bus, config_dir)
+
+
+def _controller(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
+    from nsblab.controller.node import ControllerNode
+
+    return ControllerNode(lab, bus, autostart=args.autostart, mission_state=args.mission_state)
+
+
+def _driver(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
+    from nsblab.driver.node import DriverNode
+
+    return DriverNode(lab, bus, parse_robot_ids(args.robots, lab))
+
+
+def _emulator(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
+    from nsblab.sim_backend.node import EmulatorNode
+
+    return EmulatorNode(
+        lab,
+        bus,
+        transport="tcp" if args.tcp else "pty",
+        base_port=args.tcp,
+        seed=args.seed,
+        frame_encoding=args.frames,
+    )
+
+
+NODES: dict[str, NodeKind] = {
+    kind.name: kind
+    for kind in (
+        NodeKind("vision", 2, _vision),
+        NodeKind("controller", 1, _controller),
+        NodeKind("driver", 0, _driver),
+        NodeKind("emulator", 3, _emulator),
+    )
+}
+NODE_KINDS: tuple[str, ...] = tuple(NODES)
+DAEMON_NODES = ("vision", "controller", "driver")  # a real lab: its robots and cameras are real
+EMULATED_LAB_NODES = ("emulator", "vision", "controller", "driver")
+
+
+def stop_order(kind: str) -> int:
+    """When a node of ``kind`` stops (lower first); anything unknown stops last."""
+    known = NODES.get(kind)
+    return known.stop_order if known is not None else len(NODES)
+
+
+def parse_kinds(text: str | None, default: Sequence[str]) -> list[str]:
+    """``--nodes vision,driver`` → the kinds; UserError naming an unknown one."""
+    kinds = [k.strip() for k in text.split(",")] if text else list(default)
+    unknown = [k for k in kinds if k not in NODES]
+    if unknown or not kinds:
+        raise UserError(f"--nodes: unknown node kind(s) {unknown}; known: {', '.join(NODES)}")
+    return kinds
+
+
+def build_node(kind: str, lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
+    return NODES[kind].build(lab, bus, args, config_dir)
