@@ -28,9 +28,10 @@ plane's homography says nothing about other heights.
 The reported error: corner reprojection (px, rms and max) and the corners mapped back onto their
 own plane against their known positions (mm, rms and max).
 
-Marker direction convention (shared with the virtual cameras): a marker's *direction* φ is the
-floor angle of its "up" vector, from the middle of its bottom edge to the middle of its top
-edge; ArUco's corner order is top-left, top-right, bottom-right, bottom-left of the marker.
+Marker direction convention (``nsblab.camera_model``, shared with the virtual cameras): a
+marker's *direction* φ is the floor angle of its "up" vector, from the middle of its bottom edge
+to the middle of its top edge; ArUco's corner order is top-left, top-right, bottom-right,
+bottom-left of the marker.
 """
 
 from __future__ import annotations
@@ -46,9 +47,10 @@ import numpy as np
 import yaml
 from scipy.optimize import least_squares
 
+from nsblab.camera_model import aruco_dictionary, camera_matrix, marker_corners
 from nsblab.config.schema import Intrinsics, Lab, Vision
 from nsblab.errors import UserError
-from nsblab.vision.detect import MarkerDetection, MarkerDetector, aruco_dictionary, camera_matrix
+from nsblab.vision.detect import MarkerDetection, MarkerDetector
 
 FORMAT = "nsblab-camera-calibration/1"
 LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
@@ -70,20 +72,7 @@ class ReferenceMarker:
 
     def corners(self) -> np.ndarray:
         """Floor positions of the four corners in ArUco order, shape (4, 3)."""
-        xy = marker_corners(np.array([self.x, self.y]), self.size, self.direction)
-        return np.column_stack([xy, np.full(4, self.z)])
-
-
-def marker_corners(centre: np.ndarray, size: float, direction: float) -> np.ndarray:
-    """Floor corners (4, 2) of a square marker: TL, TR, BR, BL around its centre.
-
-    up = (cos φ, sin φ), right = (sin φ, −cos φ) (up turned −90° seen from above).
-    """
-    up = np.array([math.cos(direction), math.sin(direction)])
-    right = np.array([up[1], -up[0]])
-    half = size / 2
-    signs = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], dtype=float)  # (right, up)
-    return centre + half * (signs[:, :1] * right + signs[:, 1:] * up)
+        return marker_corners(self.x, self.y, self.z, self.direction, self.size)
 
 
 def load_reference(path: str | Path, default_size: float | None = None) -> list[ReferenceMarker]:

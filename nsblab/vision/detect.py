@@ -1,4 +1,4 @@
-"""ArUco marker detection: the dictionary, corner refinement and lens model from the config.
+"""ArUco marker detection with the config's dictionary, corner refinement and lens model.
 
 Corners come out in ArUco's order — the marker's own top-left, top-right, bottom-right,
 bottom-left — in *undistorted* pixel coordinates when intrinsics are given (``cv2.undistortPoints``
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from nsblab.camera_model import aruco_dictionary, camera_matrix
 from nsblab.config.schema import Intrinsics, Vision
-from nsblab.errors import UserError
 
 REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -44,23 +44,6 @@ class MarkerDetection:
 
     marker_id: int
     corners: np.ndarray
-
-
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    """A predefined dictionary by its OpenCV name, e.g. ``DICT_4X4_50``."""
-    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
-    if not isinstance(code, int):
-        known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
-        raise UserError(f"vision.aruco_dictionary: unknown dictionary {name!r} (known: {known})")
-    return cv2.aruco.getPredefinedDictionary(code)
-
-
-def camera_matrix(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """K (3×3) and the distortion vector of a camera's intrinsics."""
-    k = np.array(
-        [[intrinsics.fx, 0.0, intrinsics.cx], [0.0, intrinsics.fy, intrinsics.cy], [0, 0, 1.0]]
-    )
-    return k, np.array(intrinsics.dist, dtype=float)
 
 
 class MarkerDetector:

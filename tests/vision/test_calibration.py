@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
+from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
@@ -18,7 +19,6 @@ from nsblab.vision.calibration import (
     ReferenceMarker,
     calibrate_image,
     load_reference,
-    marker_corners,
     save_reference,
 )
 from nsblab.vision.detect import MarkerDetector, offset_edges
@@ -68,7 +68,7 @@ def _in_image(camera, uv: np.ndarray) -> np.ndarray:
 
 def test_reference_corners_follow_the_shared_convention():
     # direction 90°: up along +y, the marker reads upright in a top view
-    corners = marker_corners(np.array([1.0, 2.0]), 0.04, math.pi / 2)
+    corners = marker_corners(1.0, 2.0, 0.0, math.pi / 2, 0.04)[:, :2]
     assert np.allclose(corners, [[0.98, 2.02], [1.02, 2.02], [1.02, 1.98], [0.98, 1.98]])
 
 

@@ -13,19 +13,12 @@ import numpy as np
 import pytest
 import yaml
 
+from nsblab.camera_model import CameraGeometry, aruco_dictionary, marker_corners
 from nsblab.cli import main
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import (
-    CARD_WHITE,
-    MARKER_BLACK,
-    CameraGeometry,
-    VirtualCamera,
-    aruco_dictionary,
-    marker_corners,
-    reference_layout,
-)
+from nsblab.sim_backend.cameras import CARD_WHITE, MARKER_BLACK, VirtualCamera, reference_layout
 from nsblab.sim_backend.world import World, random_start_poses
 
 

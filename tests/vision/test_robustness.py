@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
-from nsblab.sim_backend.cameras import VirtualCamera, marker_corners
+from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.world import World
 from nsblab.vision.calibration import CameraCalibration, calibrate_virtual
 from nsblab.vision.localizer import Localizer
