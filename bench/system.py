@@ -239,8 +239,8 @@ def image_costs(iterations: int = 20) -> None:
     """Per frame set, in this process: rendering and JPEG work of the two virtual cameras."""
     import cv2
 
-    from nsblab.sim_backend.cameras import VirtualCameraRig
     from nsblab.sim_backend.node import JPEG_QUALITY
+    from nsblab.sim_backend.rig import VirtualCameraRig
     from nsblab.sim_backend.world import World
 
     lab = load_config("paper")

@@ -23,8 +23,8 @@ from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.logs import event
-from nsblab.sim_backend.cameras import VirtualCameraRig
 from nsblab.sim_backend.emulator import Emulator
+from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World
 
 log = logging.getLogger("nsblab.emulator")

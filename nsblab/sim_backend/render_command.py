@@ -19,7 +19,8 @@ import yaml
 
 from nsblab.config.loader import load_config
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.world import World
 
 

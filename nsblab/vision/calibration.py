@@ -579,13 +579,14 @@ def calibrate_virtual(lab: Lab, seed: int = 0) -> dict[str, CameraCalibration]:
     """Calibrations of the lab's virtual cameras, fitted from their rendered reference images.
 
     What an emulated lab's vision node uses in place of calibration files: each mounted camera
-    renders the reference layout of ``sim_backend.cameras`` (markers on the floor and at the
+    renders the reference layout of ``sim_backend.layout`` (markers on the floor and at the
     robots' marker height), and the camera is calibrated from that image exactly as a real one
     would be — never from the renderer's true projection. A camera with configured
     ``intrinsics`` (a lens) is undistorted with them and fitted by PnP, as ``nsblab calibrate``
     does.
     """
-    from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
+    from nsblab.sim_backend.cameras import VirtualCamera
+    from nsblab.sim_backend.layout import reference_layout
 
     size = lab.robots[0].marker_size_m
     out = {}

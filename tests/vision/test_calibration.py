@@ -12,7 +12,8 @@ from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
 from nsblab.vision.calibration import (
     CalibrationError,
     CameraCalibration,

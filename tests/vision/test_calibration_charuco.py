@@ -14,7 +14,8 @@ from nsblab.cli import main
 from nsblab.config import load_config
 from nsblab.config.loader import builtin_configs
 from nsblab.config.schema import Intrinsics
-from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.world import World
 from nsblab.vision.calibration import CalibrationError, intrinsics_from_charuco
 

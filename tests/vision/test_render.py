@@ -18,7 +18,9 @@ from nsblab.cli import main
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import CARD_WHITE, MARKER_BLACK, VirtualCamera, reference_layout
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
+from nsblab.sim_backend.scene import CARD_WHITE, MARKER_BLACK
 from nsblab.sim_backend.world import World, random_start_poses
 
 

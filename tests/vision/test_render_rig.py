@@ -7,7 +7,7 @@ import pytest
 
 from nsblab.config import load_config
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import VirtualCameraRig
+from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World
 
 

@@ -272,7 +272,7 @@ def test_reader_goes_on_when_one_camera_is_silent():
 def test_rig_sources_pull_paired_frames_from_the_virtual_cameras():
     """The virtual camera rig behind sim sources, the world stepped by another thread."""
     from nsblab.config import load_config
-    from nsblab.sim_backend.cameras import VirtualCameraRig
+    from nsblab.sim_backend.rig import VirtualCameraRig
     from nsblab.sim_backend.world import World
 
     lab = load_config("paper")

@@ -1,0 +1,88 @@
+"""The lab's virtual cameras together: captures at each camera's period, dropped or late frames."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nsblab.config.schema import Lab
+from nsblab.errors import UserError
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.world import World
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One captured frame: ``image`` is None if the frame was dropped; ``stamp`` is capture time."""
+
+    camera_id: str
+    stamp: float
+    image: np.ndarray | None
+    seq: int = 0
+    late: bool = False
+
+
+class VirtualCameraRig:
+    """All virtual cameras of a lab (those with a mount), capturing at their periods.
+
+    ``frames(world)`` is called as the world advances. A camera captures when its next capture
+    time has come — once per call, showing the world as it is, stamped with ``world.t`` (periods
+    skipped by a caller that steps too coarsely are lost, as on a busy camera). With probability
+    ``drop_frame`` a capture is lost (a RenderedFrame with image None, so the loss is visible)
+    and with probability ``late_frame`` it is held back and delivered on a later call, between ½
+    and 1½ periods after its capture, still with its true capture stamp.
+    """
+
+    def __init__(self, lab: Lab, seed: int | None = None) -> None:
+        mounted = [c for c in lab.cameras if c.mount is not None]
+        if not mounted:
+            raise UserError("cameras: no camera has a mount, so there is nothing to simulate")
+        streams = np.random.SeedSequence(seed).spawn(len(mounted) + 1)
+        self.cameras = [
+            VirtualCamera(c, lab, seed=int(s.generate_state(1)[0]))
+            for c, s in zip(mounted, streams, strict=False)
+        ]
+        self._rng = np.random.default_rng(streams[-1])
+        self._next: list[float | None] = [None] * len(mounted)
+        self._seq = [0] * len(mounted)
+        self._late: list[tuple[float, RenderedFrame]] = []  # (delivery time, frame)
+
+    def camera(self, camera_id: str) -> VirtualCamera:
+        for cam in self.cameras:
+            if cam.camera.id == camera_id:
+                return cam
+        raise KeyError(f"no virtual camera {camera_id!r}")
+
+    def frames(self, world: World) -> list[RenderedFrame]:
+        """Frames captured or delivered by now, in capture order."""
+        now = world.t
+        out = [frame for due, frame in self._late if due <= now + 1e-9]
+        self._late = [(due, frame) for due, frame in self._late if due > now + 1e-9]
+        for k, cam in enumerate(self.cameras):
+            if not self._due(k, now):
+                continue
+            config = cam.camera
+            self._seq[k] += 1
+            if self._rng.random() < config.drop_frame:
+                out.append(RenderedFrame(config.id, now, None, self._seq[k]))
+                continue
+            late = self._rng.random() < config.late_frame
+            frame = RenderedFrame(config.id, now, cam.render(world, now), self._seq[k], late)
+            if late:
+                self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
+            else:
+                out.append(frame)
+        return sorted(out, key=lambda f: (f.stamp, f.camera_id))
+
+    def _due(self, k: int, now: float) -> bool:
+        """Whether camera k captures at ``now``; advances its capture clock if so."""
+        period = self.cameras[k].camera.period_s
+        if self._next[k] is None:
+            self._next[k] = now
+        if now + 1e-9 < self._next[k]:
+            return False
+        skipped = math.floor((now - self._next[k]) / period + 1e-9)
+        self._next[k] += (skipped + 1) * period
+        return True

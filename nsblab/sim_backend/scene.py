@@ -1,0 +1,246 @@
+"""The emulated lab's scene as the virtual cameras draw it: sizes, colours and drawable items.
+
+The scene
+---------
+- A robot is a dark grey cylinder of ``body_radius_m`` and height ``BODY_HEIGHT_M`` (3 cm, a
+  Khepera II) centred on its wheel-axle centre C, with a red dot at the front rim of its top as a
+  heading cue for people.
+- It wears its ArUco marker (placed and turned as ``nsblab.camera_model`` says) printed on a
+  white card with a quiet zone of one marker cell (a sixth of the side for 4×4 markers) all
+  round (reference cards: two cells).
+- The target is a yellow disc of ``target.radius_m`` with its top at ``target.height_m``.
+- The arena is a light mat of ``arena.width_m × arena.height_m`` from the origin, fenced by white
+  boards (``WALL_HEIGHT_M`` high, ``WALL_THICKNESS_M`` thick) just outside it; obstacles are
+  cylinders ``OBSTACLE_HEIGHT_M`` high.
+- Reference markers for calibration (``VirtualCamera.render_reference``, placed by
+  ``layout.reference_layout``) are cards like the robots' (default side: the first robot's
+  ``marker_size_m``), face at height z, marker centre above (x, y), up along floor +y
+  (φ = 90°); a card above the floor stands on a grey block.
+
+Drawable items have ``points()`` (floor points that bound them, for the renderer's regions),
+a ``height`` (items are drawn from low to high) and ``draw(canvas, to_canvas)``; ``to_canvas`` is
+the renderer's floor → canvas-pixel projection (``ToCanvas``).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from nsblab.camera_model import aruco_dictionary, marker_corners
+from nsblab.config.schema import Lab
+
+BODY_HEIGHT_M = 0.03  # top of a Khepera II's body
+WALL_HEIGHT_M = 0.05
+WALL_THICKNESS_M = 0.02
+OBSTACLE_HEIGHT_M = 0.08
+QUIET_ZONE_CELLS = 1  # white margin round a robot's marker, in marker cells
+REFERENCE_QUIET_ZONE_CELLS = 2  # printed reference cards have room for a wider margin
+TEXELS_PER_CELL = 8  # card texture resolution: coarser than the supersampled canvas on purpose
+FLOOR_TEXEL_M = 0.002
+FLOOR_MARGIN_M = 0.8  # floor drawn beyond the arena on every side
+CIRCLE_VERTICES = 96
+
+# Colours (BGR).
+MAT = (172, 176, 178)
+LAB_FLOOR = (96, 100, 104)
+WALL_TOP = (222, 224, 222)
+WALL_SIDE = (150, 152, 150)
+BODY_SIDE = (38, 38, 40)
+BODY_TOP = (78, 78, 80)
+HEADING_CUE = (40, 40, 200)
+CARD_WHITE = 236
+MARKER_BLACK = 22
+TARGET_TOP = (24, 205, 232)  # HSV ≈ (27, 229, 232): inside the default target range
+TARGET_SIDE = (16, 150, 170)
+OBSTACLE_TOP = (70, 70, 150)
+OBSTACLE_SIDE = (45, 45, 100)
+BLOCK_SIDE = (128, 128, 128)
+
+
+class ToCanvas(Protocol):
+    """Floor → pixels of the canvas being drawn on: points (N, 3) and the plane at height z."""
+
+    def __call__(self, xyz: np.ndarray) -> np.ndarray: ...
+
+    def homography(self, z: float) -> np.ndarray: ...
+
+
+@lru_cache(maxsize=256)
+def card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarray:
+    """A white card with the marker and a quiet zone, BGR, TEXELS_PER_CELL texels per cell."""
+    aruco = aruco_dictionary(dictionary)
+    cells = aruco.markerSize + 2
+    marker = cv2.aruco.generateImageMarker(aruco, marker_id, cells * TEXELS_PER_CELL)
+    marker = np.where(marker > 127, CARD_WHITE, MARKER_BLACK).astype(np.uint8)
+    quiet = quiet_cells * TEXELS_PER_CELL
+    card = cv2.copyMakeBorder(
+        marker, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=CARD_WHITE
+    )
+    return cv2.cvtColor(card, cv2.COLOR_GRAY2BGR)
+
+
+def card_side(dictionary: str, marker_size_m: float, quiet_cells: int) -> float:
+    cells = aruco_dictionary(dictionary).markerSize + 2
+    return marker_size_m * (cells + 2 * quiet_cells) / cells
+
+
+def circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
+    angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return np.stack([x + radius * np.cos(angles), y + radius * np.sin(angles)], axis=1)
+
+
+def rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
+
+
+def at_height(xy: np.ndarray, z: float) -> np.ndarray:
+    return np.column_stack([xy, np.full(len(xy), z)])
+
+
+# --- drawable items -------------------------------------------------------------------------
+
+
+class Prism:
+    """A vertical prism over a floor polygon, from z0 to z1: its sides, then its top face."""
+
+    def __init__(
+        self,
+        footprint: np.ndarray,
+        z0: float,
+        z1: float,
+        top: tuple[int, int, int],
+        side: tuple[int, int, int] | None = None,
+    ) -> None:
+        self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
+        self.height = z1
+
+    def points(self) -> np.ndarray:
+        return np.vstack([at_height(self.footprint, self.z0), at_height(self.footprint, self.z1)])
+
+    def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
+        top = to_canvas(at_height(self.footprint, self.z1))
+        if self.side is not None and self.z1 > self.z0:
+            bottom = to_canvas(at_height(self.footprint, self.z0))
+            hull = cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
+            fill(canvas, hull, self.side)
+        fill(canvas, top, self.top)
+
+
+class Card:
+    """A horizontal textured square of side ``side_m`` centred at (x, y), face at z, up along φ."""
+
+    def __init__(
+        self, texture: np.ndarray, x: float, y: float, z: float, phi: float, side_m: float
+    ) -> None:
+        self.texture, self.x, self.y, self.z, self.phi, self.side_m = texture, x, y, z, phi, side_m
+        self.height = z
+
+    def points(self) -> np.ndarray:
+        return marker_corners(self.x, self.y, self.z, self.phi, self.side_m)
+
+    def texture_to_floor(self) -> np.ndarray:
+        """3×3 map from texture pixel coordinates (col, row, 1) to floor (x, y, 1) on the card."""
+        rows, cols = self.texture.shape[:2]
+        up = np.array([math.cos(self.phi), math.sin(self.phi)])
+        right = np.array([math.sin(self.phi), -math.cos(self.phi)])
+        step_a, step_b = self.side_m / cols, self.side_m / rows
+        a0 = 0.5 * step_a - self.side_m / 2  # texel centres: (j + ½) / N of the side
+        b0 = self.side_m / 2 - 0.5 * step_b
+        origin = np.array([self.x, self.y]) + a0 * right + b0 * up
+        return np.array(
+            [
+                [right[0] * step_a, -up[0] * step_b, origin[0]],
+                [right[1] * step_a, -up[1] * step_b, origin[1]],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
+    def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
+        corners = to_canvas(self.points())
+        x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int) - 2, 0)
+        x1, y1 = np.minimum(
+            np.ceil(corners.max(axis=0)).astype(int) + 3, [canvas.shape[1], canvas.shape[0]]
+        )
+        if x1 <= x0 or y1 <= y0:
+            return
+        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        warp = shift @ to_canvas.homography(self.z) @ self.texture_to_floor()
+        patch = canvas[y0:y1, x0:x1].copy()
+        cv2.warpPerspective(
+            self.texture,
+            warp,
+            (x1 - x0, y1 - y0),
+            dst=patch,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_TRANSPARENT,
+        )
+        canvas[y0:y1, x0:x1] = patch
+
+
+def nonempty(box: tuple[int, int, int, int]) -> bool:
+    x0, y0, x1, y1 = box
+    return x1 > x0 and y1 > y0
+
+
+def fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) -> None:
+    """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
+    shift = 4
+    pts = np.round(points * (1 << shift)).astype(np.int32)
+    cv2.fillConvexPoly(canvas, pts, colour, lineType=cv2.LINE_AA, shift=shift)
+
+
+# --- the floor ------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=4)
+def floor_texture(width_m: float, height_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The lab floor as a map (rows go down = −y): a mottled mat on a darker floor.
+
+    Returns the texture and its 3×3 map from texel coordinates (col, row, 1) to floor (x, y, 1).
+    The floor is the same for every camera (a fixed seed), as it is one physical floor.
+    """
+    rng = np.random.default_rng(20240607)
+    x_min, y_max = -FLOOR_MARGIN_M, height_m + FLOOR_MARGIN_M
+    cols = math.ceil((width_m + 2 * FLOOR_MARGIN_M) / FLOOR_TEXEL_M)
+    rows = math.ceil((height_m + 2 * FLOOR_MARGIN_M) / FLOOR_TEXEL_M)
+    xs = x_min + (np.arange(cols) + 0.5) * FLOOR_TEXEL_M
+    ys = y_max - (np.arange(rows) + 0.5) * FLOOR_TEXEL_M
+    inside = ((xs >= 0) & (xs <= width_m))[None, :] & ((ys >= 0) & (ys <= height_m))[:, None]
+    base = np.where(inside[..., None], np.array(MAT, np.float32), np.array(LAB_FLOOR, np.float32))
+    coarse = rng.normal(0.0, 1.0, (rows // 40 + 2, cols // 40 + 2)).astype(np.float32)
+    mottle = cv2.resize(coarse, (cols, rows), interpolation=cv2.INTER_CUBIC)
+    grain = rng.standard_normal((rows, cols), dtype=np.float32)
+    shade = 3.0 * mottle + 3.0 * cv2.GaussianBlur(grain, (0, 0), 1.0)
+    texture = cv2.convertScaleAbs(base + shade[..., None])  # all positive: round, saturate
+    to_floor = np.array(
+        [
+            [FLOOR_TEXEL_M, 0.0, x_min + 0.5 * FLOOR_TEXEL_M],
+            [0.0, -FLOOR_TEXEL_M, y_max - 0.5 * FLOOR_TEXEL_M],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    return texture, to_floor
+
+
+def walls(lab: Lab) -> list[Prism]:
+    w, h, d = lab.arena.width_m, lab.arena.height_m, WALL_THICKNESS_M
+    boards = [
+        rectangle(-d, -d, w + d, 0.0),
+        rectangle(-d, h, w + d, h + d),
+        rectangle(-d, 0.0, 0.0, h),
+        rectangle(w, 0.0, w + d, h),
+    ]
+    return [Prism(b, 0.0, WALL_HEIGHT_M, WALL_TOP, WALL_SIDE) for b in boards]
+
+
+def obstacles(lab: Lab) -> list[Prism]:
+    return [
+        Prism(circle(o.x, o.y, o.radius_m), 0.0, OBSTACLE_HEIGHT_M, OBSTACLE_TOP, OBSTACLE_SIDE)
+        for o in lab.arena.obstacles
+        if o.radius_m > 0
+    ]
