@@ -30,7 +30,7 @@ import numpy as np
 from nsblab.config import load_config
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.world import World, random_start_poses
-from nsblab.vision.calibration import calibrate_virtual
+from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import Frame
 

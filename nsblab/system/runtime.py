@@ -109,9 +109,10 @@ def _build(kind: str, lab: Lab, bus: Bus, config_dir: Path, args: argparse.Names
 
         return ControllerNode(lab, bus, autostart=args.autostart, mission_state=args.mission_state)
     if kind == "vision":
+        from nsblab.system.virtual import calibrate_virtual
         from nsblab.vision.node import VisionNode
 
-        return VisionNode(lab, bus, config_dir)
+        return VisionNode(lab, bus, config_dir, fit_virtual=calibrate_virtual)
     from nsblab.sim_backend.node import EmulatorNode
 
     return EmulatorNode(

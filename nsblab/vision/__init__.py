@@ -1,23 +1,24 @@
 """The two-camera localizer: camera sources, ArUco detection, target blob, calibration, fusion.
 
-``Localizer(lab, calibrations).locate(frames)`` → ``PoseSet``; ``open_source(camera)`` opens a
-camera by its config string; ``CameraCalibration.load(path)`` reads what ``nsblab calibrate``
+``Localizer(lab, calibrations).locate(frames)`` → ``Localization``; ``open_source(camera)`` opens
+a camera by its config string; ``CameraCalibration.load(path)`` reads what ``nsblab calibrate``
 wrote.
 """
 
-from nsblab.vision.calibration import CameraCalibration, ReferenceMarker, calibrate_virtual
-from nsblab.vision.localizer import Localizer, PoseSet, RobotPose, TargetPose
-from nsblab.vision.sources import Frame, FrameSetReader, open_source
+from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.localizer import Localization, Localizer, LocatedRobot, LocatedTarget
+from nsblab.vision.pairing import FrameSetReader
+from nsblab.vision.reference import ReferenceMarker
+from nsblab.vision.sources import Frame, open_source
 
 __all__ = [
     "CameraCalibration",
     "Frame",
     "FrameSetReader",
+    "Localization",
     "Localizer",
-    "PoseSet",
+    "LocatedRobot",
+    "LocatedTarget",
     "ReferenceMarker",
-    "RobotPose",
-    "TargetPose",
-    "calibrate_virtual",
     "open_source",
 ]

@@ -26,13 +26,11 @@ from pathlib import Path
 from nsblab.config.loader import load_config, resolve_config_path
 from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
-from nsblab.vision.calibration import (
-    CameraCalibration,
-    calibrate_image,
-    intrinsics_from_charuco,
-    load_reference,
-)
+from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.charuco import intrinsics_from_charuco
+from nsblab.vision.fitting import calibrate_image
 from nsblab.vision.localizer import Localizer
+from nsblab.vision.reference import load_reference
 from nsblab.vision.sources import Frame, read_image
 
 

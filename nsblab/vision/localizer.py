@@ -11,7 +11,7 @@
 
 Everything that goes wrong with the input — a frame missing, blank, unreadable or of the wrong
 size, a duplicate or unknown marker, cameras that disagree — becomes a line in
-``PoseSet.warnings`` and never an exception, so the vision node keeps running.
+``Localization.warnings`` and never an exception, so the vision node keeps running.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ COARSE_MIN_SIDE_PX = 24.0  # markers must stay this big in the coarse detection 
 
 
 @dataclass(frozen=True)
-class RobotPose:
+class LocatedRobot:
     """A robot's axle centre (m), heading (rad), the cameras that saw it and a 0..1 quality."""
 
     id: int
@@ -57,7 +57,7 @@ class RobotPose:
 
 
 @dataclass(frozen=True)
-class TargetPose:
+class LocatedTarget:
     """The target's centre (m) and estimated velocity (m/s)."""
 
     x: float
@@ -68,7 +68,7 @@ class TargetPose:
 
 
 @dataclass
-class PoseSet:
+class Localization:
     """One localisation: capture stamp (s), robots seen, target, missing robots, warnings, timings.
 
     ``unseen`` counts, for robots not in ``robots``, the frame sets they have gone unseen;
@@ -76,14 +76,14 @@ class PoseSet:
     """
 
     stamp: float
-    robots: list[RobotPose]
-    target: TargetPose | None
+    robots: list[LocatedRobot]
+    target: LocatedTarget | None
     missing: list[int]
     unseen: dict[int, int]
     warnings: list[str]
     timings_ms: dict[str, float]
 
-    def robot(self, robot_id: int) -> RobotPose | None:
+    def robot(self, robot_id: int) -> LocatedRobot | None:
         return next((r for r in self.robots if r.id == robot_id), None)
 
     def to_dict(self) -> dict:
@@ -110,7 +110,7 @@ class _CameraResult:
 
 
 class Localizer:
-    """Turns frame sets from the lab's cameras into ``PoseSet``s (see the module docstring).
+    """Turns frame sets from the lab's cameras into ``Localization``s (see the module docstring).
 
     ``calibrations``: one ``CameraCalibration`` per configured camera (a mapping by camera id or
     a sequence). ``coarse_scale``: the detection's coarse pass (``MarkerDetector``); by default
@@ -178,7 +178,7 @@ class Localizer:
 
     # --- one frame set ----------------------------------------------------------------------
 
-    def locate(self, frames: Sequence[object]) -> PoseSet:
+    def locate(self, frames: Sequence[object]) -> Localization:
         """Poses from one frame set: objects with ``camera_id``, ``stamp`` and ``image``."""
         started = time.perf_counter()
         warnings: list[str] = []
@@ -206,7 +206,7 @@ class Localizer:
             "fusion": 1000 * (t3 - t2),
             "total": 1000 * (t3 - started),
         }
-        return PoseSet(stamp, robots, target, missing, unseen, warnings, timings)
+        return Localization(stamp, robots, target, missing, unseen, warnings, timings)
 
     @staticmethod
     def _stamp(frames: list[object]) -> float:
@@ -289,7 +289,7 @@ class Localizer:
 
     # --- fusion -----------------------------------------------------------------------------
 
-    def _fuse_robots(self, results: list[_CameraResult], warnings: list[str]) -> list[RobotPose]:
+    def _fuse_robots(self, results: list[_CameraResult], warnings: list[str]) -> list[LocatedRobot]:
         views: dict[int, list[MarkerView]] = {}
         banned: set[int] = set()
         for result in results:
@@ -334,7 +334,7 @@ class Localizer:
                     "calibration drift? re-run nsblab calibrate"
                 )
             poses.append(
-                RobotPose(
+                LocatedRobot(
                     id=robot.id,
                     x=fused.x,
                     y=fused.y,
@@ -348,7 +348,7 @@ class Localizer:
 
     def _fuse_target(
         self, results: list[_CameraResult], stamp: float, warnings: list[str]
-    ) -> TargetPose | None:
+    ) -> LocatedTarget | None:
         height = self.lab.target.height_m
         views = []
         for result in results:
@@ -370,10 +370,10 @@ class Localizer:
                 "apart (something else yellow in view?)"
             )
         vx, vy = self.track.update(stamp, float(centre[0]), float(centre[1]))
-        return TargetPose(float(centre[0]), float(centre[1]), vx, vy, cameras)
+        return LocatedTarget(float(centre[0]), float(centre[1]), vx, vy, cameras)
 
     def _presence(
-        self, robots: list[RobotPose], warnings: list[str]
+        self, robots: list[LocatedRobot], warnings: list[str]
     ) -> tuple[list[int], dict[int, int]]:
         now_missing, found = self.presence.update(r.id for r in robots)
         limit = self.lab.vision.missing_after_frames

@@ -2,8 +2,9 @@
 
 Real cameras are read by their sources; a ``sim://`` camera's frames arrive over Zenoh on
 ``sim/camera/{cam}`` from the emulator node and are pushed into its source, so the localizer
-runs the same code on both. Cameras without a calibration file are calibrated at start from
-their rendered reference-marker image when they are virtual (never from the renderer's truth).
+runs the same code on both. A virtual camera without a calibration file is calibrated at start
+by the ``fit_virtual`` the node is given (an emulated lab's: ``system.virtual.calibrate_virtual``,
+a fit to the camera's rendered reference-marker image, never the renderer's truth).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import re
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -32,16 +34,21 @@ from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.logs import event
-from nsblab.vision.calibration import CameraCalibration, calibrate_virtual
-from nsblab.vision.localizer import Localizer
-from nsblab.vision.localizer import PoseSet as Localization
-from nsblab.vision.sources import FrameSetReader, SimSource, open_source
+from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.localizer import Localization, Localizer
+from nsblab.vision.pairing import FrameSetReader
+from nsblab.vision.sources import SimSource, open_source
 
 log = logging.getLogger("nsblab.vision")
 
+VirtualFit = Callable[[Lab], dict[str, CameraCalibration]]  # the lab → its virtual cameras' fits
 
-def load_calibrations(lab: Lab, config_dir: Path | None) -> dict[str, CameraCalibration]:
-    """Each camera's calibration file (relative to the config), or a fit of a virtual camera."""
+
+def load_calibrations(
+    lab: Lab, config_dir: Path | None, fit_virtual: VirtualFit | None = None
+) -> dict[str, CameraCalibration]:
+    """Each camera's calibration file (relative to the config), or ``fit_virtual``'s fit of a
+    virtual camera; without ``fit_virtual`` every camera needs its file."""
     calibrations: dict[str, CameraCalibration] = {}
     uncalibrated_virtual = False
     for camera in lab.cameras:
@@ -51,11 +58,16 @@ def load_calibrations(lab: Lab, config_dir: Path | None) -> dict[str, CameraCali
                 path = config_dir / path
             calibrations[camera.id] = CameraCalibration.load(path)
         elif camera.source.startswith("sim://") and camera.mount is not None:
+            if fit_virtual is None:
+                raise UserError(
+                    f"cameras[{camera.id}].calibration: required (this vision node is given "
+                    "no fit for virtual cameras)"
+                )
             uncalibrated_virtual = True
         else:
             raise UserError(f"cameras[{camera.id}].calibration: required for a real camera")
-    if uncalibrated_virtual:
-        fitted = calibrate_virtual(lab)
+    if fit_virtual is not None and uncalibrated_virtual:
+        fitted = fit_virtual(lab)
         for camera_id, calibration in fitted.items():
             calibrations.setdefault(camera_id, calibration)
             event(
@@ -85,11 +97,17 @@ def frame_image(frame: CameraFrame) -> np.ndarray | None:
 
 
 class VisionNode:
-    def __init__(self, lab: Lab, bus: Bus, config_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        lab: Lab,
+        bus: Bus,
+        config_dir: Path | None = None,
+        fit_virtual: VirtualFit | None = None,
+    ) -> None:
         self.lab = lab
         self.bus = bus
         self.sources = [open_source(camera, config_dir) for camera in lab.cameras]
-        self.localizer = Localizer(lab, load_calibrations(lab, config_dir))
+        self.localizer = Localizer(lab, load_calibrations(lab, config_dir, fit_virtual))
         self.reader = FrameSetReader(self.sources, lab.vision.pair_tolerance_s)
         self._poses = bus.publisher(bus.keys.poses, PoseSet)
         self._status = bus.publisher(bus.keys.vision_status, VisionStatus)

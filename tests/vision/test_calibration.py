@@ -14,15 +14,10 @@ from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
-from nsblab.vision.calibration import (
-    CalibrationError,
-    CameraCalibration,
-    ReferenceMarker,
-    calibrate_image,
-    load_reference,
-    save_reference,
-)
+from nsblab.vision.calibration import CalibrationError, CameraCalibration
 from nsblab.vision.detect import MarkerDetector, offset_edges
+from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,8 @@ from nsblab.config.schema import Intrinsics
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.world import World
-from nsblab.vision.calibration import CalibrationError, intrinsics_from_charuco
+from nsblab.vision.calibration import CalibrationError
+from nsblab.vision.charuco import intrinsics_from_charuco
 
 SQUARES, SQUARE_M, MARKER_M = (7, 5), 0.04, 0.03
 TEXTURE_PX_PER_M = 4000

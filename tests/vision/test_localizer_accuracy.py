@@ -18,7 +18,8 @@ from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.world import World, random_start_poses
-from nsblab.vision.calibration import CameraCalibration, calibrate_virtual
+from nsblab.system.virtual import calibrate_virtual
+from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import Frame
 

@@ -10,7 +10,8 @@ from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.world import World
-from nsblab.vision.calibration import CameraCalibration, calibrate_virtual
+from nsblab.system.virtual import calibrate_virtual
+from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import FileSource, Frame
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections import deque
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -12,18 +14,62 @@ import pytest
 
 from nsblab.config.schema import Camera
 from nsblab.errors import UserError
+from nsblab.vision.pairing import FramePairer, FrameSetReader
 from nsblab.vision.sources import (
     CaptureSource,
     FileSource,
     Frame,
-    FramePairer,
-    FrameSetReader,
     SimSource,
-    deliver,
     open_source,
     read_image,
-    rig_sources,
 )
+
+
+def rig_sources(rig: object, world: object, lock: threading.Lock | None = None) -> list[SimSource]:
+    """Pull sources for a ``VirtualCameraRig`` watching ``world``, one per virtual camera.
+
+    A read polls ``rig.frames(world)`` — the rig captures each camera when its period has come
+    by ``world.t`` — and hands out this camera's next capture; captures of the other cameras
+    wait for their sources. ``lock`` guards the world: hold it too while stepping the world in
+    another thread, so a frame never shows a half-updated world.
+    """
+    lock = lock or threading.Lock()
+    pending: dict[str, deque[Frame]] = {}
+
+    def provider_for(camera_id: str) -> Callable[[], Frame | None]:
+        def provide() -> Frame | None:
+            with lock:
+                for frame in rig.frames(world):  # type: ignore[attr-defined]
+                    dropped = None if frame.image is not None else "frame dropped"
+                    pending.setdefault(frame.camera_id, deque()).append(
+                        Frame(frame.camera_id, float(frame.stamp), frame.image, error=dropped)
+                    )
+                mine = pending.get(camera_id)
+                return mine.popleft() if mine else None
+
+        return provide
+
+    ids = [c.camera.id for c in rig.cameras]  # type: ignore[attr-defined]
+    return [SimSource(cid, provider=provider_for(cid)) for cid in ids]
+
+
+def deliver(sources: Sequence[SimSource], frames: Sequence[object]) -> int:
+    """Push each frame (e.g. ``VirtualCameraRig.frames(world)``) into its camera's source.
+
+    Frames are matched by ``camera_id``; frames of other cameras are skipped. Returns how many
+    were delivered.
+    """
+    by_id = {s.camera_id: s for s in sources}
+    delivered = 0
+    for frame in frames:
+        source = by_id.get(str(frame.camera_id))  # type: ignore[attr-defined]
+        if source is None:
+            continue
+        image = getattr(frame, "image", None)
+        error = getattr(frame, "error", None) or (None if image is not None else "frame dropped")
+        source.push(float(frame.stamp), image, error=error)  # type: ignore[attr-defined]
+        delivered += 1
+    return delivered
 
 
 def _image(value: int, shape: tuple[int, int] = (24, 32)) -> np.ndarray:

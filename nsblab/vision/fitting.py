@@ -1,0 +1,285 @@
+"""Fitting a camera's projection P to reference markers seen in one image.
+
+The method (DLT + LO-RANSAC over markers + LM without intrinsics, PnP + LM with them) and the
+errors reported are described in ``nsblab.vision.calibration``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from nsblab.camera_model import camera_matrix
+from nsblab.config.schema import Intrinsics, Vision
+from nsblab.vision.calibration import CalibrationError, CameraCalibration
+from nsblab.vision.detect import MarkerDetection, MarkerDetector
+from nsblab.vision.reference import ReferenceMarker
+
+LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
+
+
+def fit_calibration(
+    camera_id: str,
+    image_size: tuple[int, int],
+    detections: list[MarkerDetection],
+    reference: list[ReferenceMarker],
+    intrinsics: Intrinsics | None = None,
+    inlier_px: float = 2.0,
+    seed: int = 0,
+) -> CameraCalibration:
+    """P from detected reference markers (corners already undistorted if intrinsics are given)."""
+    by_id = {m.id: m for m in reference}
+    seen: dict[int, MarkerDetection] = {}
+    for d in detections:
+        if d.marker_id in by_id:
+            if d.marker_id in seen:
+                raise CalibrationError(f"reference marker {d.marker_id} seen twice in the image")
+            seen[d.marker_id] = d
+    ids = sorted(seen)
+    not_seen = sorted(set(by_id) - set(ids))
+    if len(ids) < (2 if intrinsics else 3):
+        raise CalibrationError(
+            f"camera {camera_id}: only {len(ids)} reference marker(s) seen {ids}; need at least "
+            f"{2 if intrinsics else 3} (not seen: {not_seen})"
+        )
+    world = {i: by_id[i].corners() for i in ids}
+    image = {i: seen[i].corners for i in ids}
+    if intrinsics is None:
+        _require_heights(camera_id, [by_id[i].z for i in ids])
+        projection, inliers = _fit_dlt(ids, world, image, inlier_px, seed)
+        method = "dlt-ransac+lm"
+    else:
+        projection, inliers = _fit_pnp(ids, world, image, intrinsics, inlier_px)
+        method = "pnp-ransac+lm"
+    calibration = CameraCalibration(
+        camera_id=camera_id,
+        image_size=image_size,
+        projection=projection,
+        intrinsics=intrinsics,
+        method=method,
+        markers_used=inliers,
+        outliers=sorted(set(ids) - set(inliers)),
+        not_seen=not_seen,
+    )
+    _measure_errors(calibration, inliers, world, image)
+    return calibration
+
+
+def _require_heights(camera_id: str, heights: list[float]) -> None:
+    if max(heights) - min(heights) < 0.005:
+        raise CalibrationError(
+            f"camera {camera_id}: every reference marker seen is at z = {heights[0]:.3f} m; "
+            "without intrinsics the mapping for other heights is unknown. Put some reference "
+            "markers at a second height (e.g. the robots' marker height) or give the camera's "
+            "intrinsics"
+        )
+
+
+def _fit_dlt(
+    ids: list[int],
+    world: dict[int, np.ndarray],
+    image: dict[int, np.ndarray],
+    inlier_px: float,
+    seed: int,
+) -> tuple[np.ndarray, list[int]]:
+    """LO-RANSAC over markers around the DLT, then LM on the inliers.
+
+    A 3-marker DLT is poorly conditioned (its depth comes from a few pixels of parallax), so
+    each sample's model only *proposes* inliers within a loose ``LOOSE × inlier_px``; the DLT
+    of all those proposed inliers is then scored with the strict threshold (the local
+    optimisation step of LO-RANSAC, Chum et al. 2003).
+    """
+
+    xyz_all = np.stack([world[i] for i in ids])  # (n, 4, 3)
+    uv_all = np.stack([image[i] for i in ids])  # (n, 4, 2)
+
+    def fit(markers: list[int]) -> np.ndarray | None:
+        return dlt(np.vstack([world[i] for i in markers]), np.vstack([image[i] for i in markers]))
+
+    def errors(p: np.ndarray) -> np.ndarray:
+        """Largest corner reprojection error of every marker (px)."""
+        uv = project(p, xyz_all.reshape(-1, 3)).reshape(uv_all.shape)
+        return np.linalg.norm(uv - uv_all, axis=2).max(axis=1)
+
+    def inliers_of(p: np.ndarray, threshold: float) -> list[int]:
+        return [i for i, e in zip(ids, errors(p), strict=True) if e <= threshold]
+
+    best: tuple[int, float, list[int]] | None = None
+    tried: set[tuple[int, ...]] = set()
+    for sample in _samples(ids, 3, seed):
+        if len({round(float(world[i][0, 2]), 4) for i in sample}) < 2:
+            continue  # three coplanar markers cannot fix P
+        p = fit(list(sample))
+        proposed = [] if p is None else inliers_of(p, LOOSE * inlier_px)
+        if len(proposed) < 3 or tuple(proposed) in tried:
+            continue
+        tried.add(tuple(proposed))
+        p = fit(proposed)
+        if p is None:
+            continue
+        e = errors(p)
+        inliers = [i for i, err in zip(ids, e, strict=True) if err <= inlier_px]
+        score = (len(inliers), -float(e[e <= inlier_px].sum()))
+        if best is None or score > best[:2]:
+            best = (*score, inliers)
+    if best is None or len(best[2]) < 3:
+        raise CalibrationError(
+            "reference markers disagree: no three fit one camera within "
+            f"{inlier_px} px (check their positions, heights and sizes in REF)"
+        )
+    inliers = best[2]
+    for _ in range(5):  # refine, then re-decide the inliers with the refined P, until stable
+        xyz = np.vstack([world[i] for i in inliers])
+        uv = np.vstack([image[i] for i in inliers])
+        p = refine_projection(dlt(xyz, uv), xyz, uv)
+        updated = inliers_of(p, inlier_px)
+        if updated == inliers or len(updated) < 3:
+            break
+        inliers = updated
+    _require_heights("(inliers)", [float(world[i][0, 2]) for i in inliers])
+    return p, inliers
+
+
+def _samples(ids: list[int], k: int, seed: int, limit: int = 600) -> list[tuple[int, ...]]:
+    if math.comb(len(ids), k) <= limit:
+        return list(itertools.combinations(ids, k))
+    rng = np.random.default_rng(seed)
+    return [tuple(rng.choice(ids, size=k, replace=False)) for _ in range(limit)]
+
+
+def _max_error(p: np.ndarray, xyz: np.ndarray, uv: np.ndarray) -> float:
+    return float(np.linalg.norm(project(p, xyz) - uv, axis=1).max())
+
+
+def project(p: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    h = np.column_stack([xyz, np.ones(len(xyz))]) @ p.T
+    return h[:, :2] / h[:, 2:]
+
+
+def dlt(xyz: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    """Direct linear transform for P (3×4) from ≥ 6 non-coplanar points, Hartley-normalised."""
+    t_img = _normaliser(uv)
+    t_obj = _normaliser(xyz)
+    xn = _apply(t_obj, xyz)
+    un = _apply(t_img, uv)
+    n = len(xyz)
+    xh = np.column_stack([xn, np.ones(n)])
+    a = np.zeros((2 * n, 12))
+    a[0::2, 0:4] = xh
+    a[0::2, 8:12] = -un[:, :1] * xh
+    a[1::2, 4:8] = xh
+    a[1::2, 8:12] = -un[:, 1:] * xh
+    _, s, vt = np.linalg.svd(a)
+    if s[-2] < 1e-9 * s[0]:
+        return None  # the points do not fix P (coplanar or too few)
+    p = np.linalg.inv(t_img) @ vt[-1].reshape(3, 4) @ t_obj
+    return p / np.linalg.norm(p)
+
+
+def _normaliser(points: np.ndarray) -> np.ndarray:
+    """Similarity taking points to zero mean and RMS distance √d (Hartley)."""
+    d = points.shape[1]
+    mean = points.mean(axis=0)
+    rms = np.sqrt(((points - mean) ** 2).sum(axis=1).mean()) or 1.0
+    s = math.sqrt(d) / rms
+    t = np.eye(d + 1)
+    t[:d, :d] *= s
+    t[:d, d] = -s * mean
+    return t
+
+
+def _apply(t: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points * t[0, 0] + t[:-1, -1]
+
+
+def refine_projection(p0: np.ndarray | None, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """P minimising the corner reprojection error (LM), with ‖P‖ = 1 fixing the scale."""
+    if p0 is None:
+        raise CalibrationError("reference markers do not determine the camera (degenerate layout)")
+
+    def residuals(v: np.ndarray) -> np.ndarray:
+        p = v.reshape(3, 4)
+        return np.concatenate([(project(p, xyz) - uv).ravel(), [np.linalg.norm(v) - 1.0]])
+
+    result = least_squares(residuals, p0.ravel(), method="lm", xtol=1e-12, ftol=1e-12)
+    p = result.x.reshape(3, 4)
+    return p / np.linalg.norm(p)
+
+
+def _fit_pnp(
+    ids: list[int],
+    world: dict[int, np.ndarray],
+    image: dict[int, np.ndarray],
+    intrinsics: Intrinsics,
+    inlier_px: float,
+) -> tuple[np.ndarray, list[int]]:
+    """P = K [R | t] by PnP with RANSAC on undistorted corners, then LM."""
+    k, _ = camera_matrix(intrinsics)
+    xyz = np.vstack([world[i] for i in ids])
+    uv = np.vstack([image[i] for i in ids])
+    ok, rvec, tvec, _ = cv2.solvePnPRansac(
+        xyz, uv, k, None, reprojectionError=inlier_px, iterationsCount=500, confidence=0.999
+    )
+    if not ok:
+        raise CalibrationError("PnP found no camera pose that fits the reference markers")
+    p = _kRt(k, rvec, tvec)
+    inliers = [i for i in ids if _max_error(p, world[i], image[i]) <= inlier_px]
+    if len(inliers) < 2:
+        raise CalibrationError(
+            f"only {len(inliers)} reference marker(s) fit the camera within {inlier_px} px"
+        )
+    xyz = np.vstack([world[i] for i in inliers])
+    uv = np.vstack([image[i] for i in inliers])
+    rvec, tvec = cv2.solvePnPRefineLM(xyz, uv, k, None, rvec, tvec)
+    p = _kRt(k, rvec, tvec)
+    inliers = [i for i in ids if _max_error(p, world[i], image[i]) <= inlier_px]
+    return p / np.linalg.norm(p), inliers
+
+
+def _kRt(k: np.ndarray, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    r, _ = cv2.Rodrigues(rvec)
+    return k @ np.column_stack([r, np.asarray(tvec, dtype=float).reshape(3)])
+
+
+def _measure_errors(
+    calibration: CameraCalibration,
+    inliers: list[int],
+    world: dict[int, np.ndarray],
+    image: dict[int, np.ndarray],
+) -> None:
+    px = np.concatenate(
+        [np.linalg.norm(calibration.project(world[i]) - image[i], axis=1) for i in inliers]
+    )
+    mm = np.concatenate(
+        [
+            1000
+            * np.linalg.norm(
+                calibration.to_plane(image[i], float(world[i][0, 2])) - world[i][:, :2], axis=1
+            )
+            for i in inliers
+        ]
+    )
+    calibration.rms_px = float(np.sqrt(np.mean(px**2)))
+    calibration.max_px = float(px.max())
+    calibration.rms_mm = float(np.sqrt(np.mean(mm**2)))
+    calibration.max_mm = float(mm.max())
+
+
+def calibrate_image(
+    image: np.ndarray,
+    reference: list[ReferenceMarker],
+    vision: Vision,
+    camera_id: str,
+    intrinsics: Intrinsics | None = None,
+    inlier_px: float = 2.0,
+) -> CameraCalibration:
+    """Detect the reference markers in one image and fit the camera."""
+    detections = MarkerDetector(vision, intrinsics).detect(image)
+    height, width = image.shape[:2]
+    return fit_calibration(
+        camera_id, (width, height), detections, reference, intrinsics, inlier_px=inlier_px
+    )
