@@ -17,6 +17,7 @@ from nsblab.sim_backend.layout import reference_layout
 from nsblab.vision.calibration import CalibrationError, CameraCalibration
 from nsblab.vision.detect import MarkerDetector, offset_edges
 from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
 
 
@@ -222,3 +223,8 @@ def test_reference_files(tmp_path):
             load_reference(path, default_size=0.04)
     with pytest.raises(UserError, match="no marker size"):
         load_reference(good)
+
+
+def test_a_virtual_camera_without_a_file_needs_a_fit(lab):
+    with pytest.raises(UserError, match=r"cameras\[left\]\.calibration: required \(.*no fit"):
+        load_calibrations(lab, None)
