@@ -1,48 +1,8 @@
 """Virtual overhead cameras: what the lab's cameras would see of the emulated world.
 
-Camera model (pinhole, optionally with lens distortion)
--------------------------------------------------------
-A floor point X = (x, y, z) (metres, floor frame: x right, y up, z up) maps to the pixel
-
-    u ~ K (R X + t),   K = [[f, 0, c_x], [0, f, c_y], [0, 0, 1]],   f = (W / 2) / tan(fov / 2),
-
-with c = ((W − 1) / 2, (H − 1) / 2): pixel centres sit at integer coordinates, as in OpenCV and
-``cv2.aruco`` corner output. If the camera config gives ``intrinsics``, K is theirs (fx, fy, cx,
-cy; ``fov_deg`` is then unused) and a non-zero ``intrinsics.dist`` bends the view through
-OpenCV's lens model (as ``cv2.projectPoints``), so a localizer's undistortion can be tested; the
-built-in labs have no distortion. The rows of R are the camera axes in the floor frame (OpenCV
-camera frame: x right in the image, y down, z along the optical axis):
-
-    z_c = (look_at − position) / ‖·‖            look_at is a point on the floor (z = 0)
-    x_0 = z_c × e_y / ‖·‖,   y_0 = z_c × x_0     roll 0: image right = floor +x, image up = floor +y
-    x_c = cos ρ x_0 + sin ρ y_0,   y_c = −sin ρ x_0 + cos ρ y_0      (roll ρ about the optical axis)
-
-and t = −R · position. So with roll 0 a camera looking straight down shows the floor as a map
-(x right, y up); with roll +90° image right is floor −y and image up is floor +x. A horizontal
-plane z = h maps to the image by the homography H_h = K [r_1, r_2, h r_3 + t] (``homography``).
-
-Scene and conventions (the localizer must use the same ones)
-------------------------------------------------------------
-- A robot is a dark grey cylinder of ``body_radius_m`` and height ``BODY_HEIGHT_M`` (3 cm, a
-  Khepera II) centred on its wheel-axle centre C, with a red dot at the front rim of its top as a
-  heading cue for people.
-- It wears its ArUco marker (``vision.aruco_dictionary``, id ``marker_id``, black square of side
-  ``marker_size_m``) printed on a white card with a quiet zone of one marker cell (a sixth of
-  the side for 4×4 markers) all round (reference cards: two cells). The card is horizontal with
-  its face at height ``marker_height_m`` and the **marker centre exactly above C** (no offset).
-- Orientation: the marker's "up" — from its bottom edge to its top edge, where the top edge runs
-  from corner 0 to corner 1 in OpenCV's corner order — points along the floor direction
-  φ = θ + yaw_offset_rad. So the localizer recovers θ = atan2(up) − yaw_offset_rad, with
-  up = (c0 + c1 − c2 − c3) / 2 in floor coordinates. Corners in floor coordinates are given by
-  ``marker_corners``: c0 = C + s/2 (u − r), c1 = C + s/2 (u + r), c2 = C + s/2 (r − u),
-  c3 = C − s/2 (u + r) with u = (cos φ, sin φ), r = (sin φ, −cos φ) (r: the marker's right).
-- The target is a yellow disc of ``target.radius_m`` with its top at ``target.height_m``.
-- The arena is a light mat of ``arena.width_m × arena.height_m`` from the origin, fenced by white
-  boards (``WALL_HEIGHT_M`` high, ``WALL_THICKNESS_M`` thick) just outside it; obstacles are
-  cylinders ``OBSTACLE_HEIGHT_M`` high.
-- Reference markers for calibration (``render_reference``) are cards like the robots' (default
-  side: the first robot's ``marker_size_m``), face at height z, marker centre above (x, y), up
-  along floor +y (φ = 90°); a card above the floor stands on a grey block.
+The camera model (pinhole, optional lens distortion) and the marker convention are
+``nsblab.camera_model``'s, shared with the localizer; what is drawn (robots, cards, target,
+arena, reference cards) is ``nsblab.sim_backend.scene``.
 
 Rendering
 ---------
@@ -62,204 +22,37 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from functools import lru_cache
 
 import cv2
 import numpy as np
 
+from nsblab.camera_model import CameraGeometry, aruco_dictionary
 from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
+from nsblab.sim_backend.scene import (
+    BLOCK_SIDE,
+    BODY_HEIGHT_M,
+    BODY_SIDE,
+    BODY_TOP,
+    HEADING_CUE,
+    LAB_FLOOR,
+    QUIET_ZONE_CELLS,
+    REFERENCE_QUIET_ZONE_CELLS,
+    TARGET_SIDE,
+    TARGET_TOP,
+    Card,
+    Prism,
+    card_side,
+    card_texture,
+    circle,
+    floor_texture,
+    nonempty,
+    obstacles,
+    walls,
+)
 from nsblab.sim_backend.world import World
 
-BODY_HEIGHT_M = 0.03  # top of a Khepera II's body
-WALL_HEIGHT_M = 0.05
-WALL_THICKNESS_M = 0.02
-OBSTACLE_HEIGHT_M = 0.08
-QUIET_ZONE_CELLS = 1  # white margin round a robot's marker, in marker cells
-REFERENCE_QUIET_ZONE_CELLS = 2  # printed reference cards have room for a wider margin
-TEXELS_PER_CELL = 8  # card texture resolution: coarser than the supersampled canvas on purpose
 SUPERSAMPLE = 4
-FLOOR_TEXEL_M = 0.002
-FLOOR_MARGIN_M = 0.8  # floor drawn beyond the arena on every side
-REFERENCE_IDS = tuple(range(20, 40))
-CIRCLE_VERTICES = 96
-
-# Colours (BGR).
-MAT = (172, 176, 178)
-LAB_FLOOR = (96, 100, 104)
-WALL_TOP = (222, 224, 222)
-WALL_SIDE = (150, 152, 150)
-BODY_SIDE = (38, 38, 40)
-BODY_TOP = (78, 78, 80)
-HEADING_CUE = (40, 40, 200)
-CARD_WHITE = 236
-MARKER_BLACK = 22
-TARGET_TOP = (24, 205, 232)  # HSV ≈ (27, 229, 232): inside the default target range
-TARGET_SIDE = (16, 150, 170)
-OBSTACLE_TOP = (70, 70, 150)
-OBSTACLE_SIDE = (45, 45, 100)
-BLOCK_SIDE = (128, 128, 128)
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One captured frame: ``image`` is None if the frame was dropped; ``stamp`` is capture time."""
-
-    camera_id: str
-    stamp: float
-    image: np.ndarray | None
-    seq: int = 0
-    late: bool = False
-
-
-# --- conventions shared with the localizer --------------------------------------------------
-
-
-def marker_corners(x: float, y: float, z: float, phi: float, size_m: float) -> np.ndarray:
-    """Floor coordinates (4, 3) of a marker's corners in OpenCV order (see module docstring)."""
-    up = np.array([math.cos(phi), math.sin(phi)])
-    right = np.array([math.sin(phi), -math.cos(phi)])
-    half = size_m / 2
-    centre = np.array([x, y])
-    corners = [
-        centre + half * (up - right),
-        centre + half * (up + right),
-        centre + half * (right - up),
-        centre - half * (up + right),
-    ]
-    return np.array([[c[0], c[1], z] for c in corners])
-
-
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    """The predefined ArUco dictionary of that name (``vision.aruco_dictionary``)."""
-    if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
-        raise UserError(f"vision.aruco_dictionary: unknown ArUco dictionary {name!r}")
-    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-
-
-@lru_cache(maxsize=256)
-def _card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarray:
-    """A white card with the marker and a quiet zone, BGR, TEXELS_PER_CELL texels per cell."""
-    aruco = aruco_dictionary(dictionary)
-    cells = aruco.markerSize + 2
-    marker = cv2.aruco.generateImageMarker(aruco, marker_id, cells * TEXELS_PER_CELL)
-    marker = np.where(marker > 127, CARD_WHITE, MARKER_BLACK).astype(np.uint8)
-    quiet = quiet_cells * TEXELS_PER_CELL
-    card = cv2.copyMakeBorder(
-        marker, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=CARD_WHITE
-    )
-    return cv2.cvtColor(card, cv2.COLOR_GRAY2BGR)
-
-
-def _card_side(dictionary: str, marker_size_m: float, quiet_cells: int) -> float:
-    cells = aruco_dictionary(dictionary).markerSize + 2
-    return marker_size_m * (cells + 2 * quiet_cells) / cells
-
-
-def _circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
-    angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    return np.stack([x + radius * np.cos(angles), y + radius * np.sin(angles)], axis=1)
-
-
-def _rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
-    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
-
-
-def _at_height(xy: np.ndarray, z: float) -> np.ndarray:
-    return np.column_stack([xy, np.full(len(xy), z)])
-
-
-# --- drawable items -------------------------------------------------------------------------
-
-
-class _Prism:
-    """A vertical prism over a floor polygon, from z0 to z1: its sides, then its top face."""
-
-    def __init__(
-        self,
-        footprint: np.ndarray,
-        z0: float,
-        z1: float,
-        top: tuple[int, int, int],
-        side: tuple[int, int, int] | None = None,
-    ) -> None:
-        self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
-        self.height = z1
-
-    def points(self) -> np.ndarray:
-        return np.vstack([_at_height(self.footprint, self.z0), _at_height(self.footprint, self.z1)])
-
-    def draw(self, canvas: np.ndarray, to_canvas: _Projector) -> None:
-        top = to_canvas(_at_height(self.footprint, self.z1))
-        if self.side is not None and self.z1 > self.z0:
-            bottom = to_canvas(_at_height(self.footprint, self.z0))
-            hull = cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
-            _fill(canvas, hull, self.side)
-        _fill(canvas, top, self.top)
-
-
-class _Card:
-    """A horizontal textured square of side ``side_m`` centred at (x, y), face at z, up along φ."""
-
-    def __init__(
-        self, texture: np.ndarray, x: float, y: float, z: float, phi: float, side_m: float
-    ) -> None:
-        self.texture, self.x, self.y, self.z, self.phi, self.side_m = texture, x, y, z, phi, side_m
-        self.height = z
-
-    def points(self) -> np.ndarray:
-        return marker_corners(self.x, self.y, self.z, self.phi, self.side_m)
-
-    def texture_to_floor(self) -> np.ndarray:
-        """3×3 map from texture pixel coordinates (col, row, 1) to floor (x, y, 1) on the card."""
-        rows, cols = self.texture.shape[:2]
-        up = np.array([math.cos(self.phi), math.sin(self.phi)])
-        right = np.array([math.sin(self.phi), -math.cos(self.phi)])
-        step_a, step_b = self.side_m / cols, self.side_m / rows
-        a0 = 0.5 * step_a - self.side_m / 2  # texel centres: (j + ½) / N of the side
-        b0 = self.side_m / 2 - 0.5 * step_b
-        origin = np.array([self.x, self.y]) + a0 * right + b0 * up
-        return np.array(
-            [
-                [right[0] * step_a, -up[0] * step_b, origin[0]],
-                [right[1] * step_a, -up[1] * step_b, origin[1]],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-
-    def draw(self, canvas: np.ndarray, to_canvas: _Projector) -> None:
-        corners = to_canvas(self.points())
-        x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int) - 2, 0)
-        x1, y1 = np.minimum(
-            np.ceil(corners.max(axis=0)).astype(int) + 3, [canvas.shape[1], canvas.shape[0]]
-        )
-        if x1 <= x0 or y1 <= y0:
-            return
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-        warp = shift @ to_canvas.homography(self.z) @ self.texture_to_floor()
-        patch = canvas[y0:y1, x0:x1].copy()
-        cv2.warpPerspective(
-            self.texture,
-            warp,
-            (x1 - x0, y1 - y0),
-            dst=patch,
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_TRANSPARENT,
-        )
-        canvas[y0:y1, x0:x1] = patch
-
-
-def _nonempty(box: tuple[int, int, int, int]) -> bool:
-    x0, y0, x1, y1 = box
-    return x1 > x0 and y1 > y0
-
-
-def _fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) -> None:
-    """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
-    shift = 4
-    pts = np.round(points * (1 << shift)).astype(np.int32)
-    cv2.fillConvexPoly(canvas, pts, colour, lineType=cv2.LINE_AA, shift=shift)
 
 
 class _Projector:
@@ -277,129 +70,6 @@ class _Projector:
 
     def homography(self, z: float) -> np.ndarray:
         return self.affine @ self.camera.canvas_homography(z)
-
-
-# --- the floor ------------------------------------------------------------------------------
-
-
-@lru_cache(maxsize=4)
-def _floor_texture(width_m: float, height_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """The lab floor as a map (rows go down = −y): a mottled mat on a darker floor.
-
-    Returns the texture and its 3×3 map from texel coordinates (col, row, 1) to floor (x, y, 1).
-    The floor is the same for every camera (a fixed seed), as it is one physical floor.
-    """
-    rng = np.random.default_rng(20240607)
-    x_min, y_max = -FLOOR_MARGIN_M, height_m + FLOOR_MARGIN_M
-    cols = math.ceil((width_m + 2 * FLOOR_MARGIN_M) / FLOOR_TEXEL_M)
-    rows = math.ceil((height_m + 2 * FLOOR_MARGIN_M) / FLOOR_TEXEL_M)
-    xs = x_min + (np.arange(cols) + 0.5) * FLOOR_TEXEL_M
-    ys = y_max - (np.arange(rows) + 0.5) * FLOOR_TEXEL_M
-    inside = ((xs >= 0) & (xs <= width_m))[None, :] & ((ys >= 0) & (ys <= height_m))[:, None]
-    base = np.where(inside[..., None], np.array(MAT, np.float32), np.array(LAB_FLOOR, np.float32))
-    coarse = rng.normal(0.0, 1.0, (rows // 40 + 2, cols // 40 + 2)).astype(np.float32)
-    mottle = cv2.resize(coarse, (cols, rows), interpolation=cv2.INTER_CUBIC)
-    grain = rng.standard_normal((rows, cols), dtype=np.float32)
-    shade = 3.0 * mottle + 3.0 * cv2.GaussianBlur(grain, (0, 0), 1.0)
-    texture = cv2.convertScaleAbs(base + shade[..., None])  # all positive: round, saturate
-    to_floor = np.array(
-        [
-            [FLOOR_TEXEL_M, 0.0, x_min + 0.5 * FLOOR_TEXEL_M],
-            [0.0, -FLOOR_TEXEL_M, y_max - 0.5 * FLOOR_TEXEL_M],
-            [0.0, 0.0, 1.0],
-        ]
-    )
-    return texture, to_floor
-
-
-def _walls(lab: Lab) -> list[_Prism]:
-    w, h, d = lab.arena.width_m, lab.arena.height_m, WALL_THICKNESS_M
-    boards = [
-        _rectangle(-d, -d, w + d, 0.0),
-        _rectangle(-d, h, w + d, h + d),
-        _rectangle(-d, 0.0, 0.0, h),
-        _rectangle(w, 0.0, w + d, h),
-    ]
-    return [_Prism(b, 0.0, WALL_HEIGHT_M, WALL_TOP, WALL_SIDE) for b in boards]
-
-
-def _obstacles(lab: Lab) -> list[_Prism]:
-    return [
-        _Prism(_circle(o.x, o.y, o.radius_m), 0.0, OBSTACLE_HEIGHT_M, OBSTACLE_TOP, OBSTACLE_SIDE)
-        for o in lab.arena.obstacles
-        if o.radius_m > 0
-    ]
-
-
-# --- the camera -----------------------------------------------------------------------------
-
-
-class CameraGeometry:
-    """The true pinhole model of a mounted camera: ``K``, ``R``, ``t``, ``position`` (floor frame).
-
-    Ground truth for tests and layouts; a localizer must calibrate from images instead.
-    """
-
-    def __init__(self, camera: Camera) -> None:
-        if camera.mount is None:
-            raise UserError(f"cameras[{camera.id}].mount: a virtual camera needs a mount")
-        self.camera = camera
-        self.width, self.height = camera.width, camera.height
-        self.K, self.R, self.t, self.position = _camera_model(camera)
-        self.dist = _distortion(camera)
-
-    def project(self, xyz: np.ndarray) -> np.ndarray:
-        """Floor points (N, 3) → pixels (N, 2), lens distortion included (as cv2.projectPoints)."""
-        ideal = self.project_ideal(xyz)
-        return ideal if self.dist is None else self.distort(ideal)
-
-    def project_ideal(self, xyz: np.ndarray) -> np.ndarray:
-        """Floor points (N, 3) → undistorted pixels (N, 2): the pinhole K (R X + t)."""
-        cam = np.asarray(xyz, dtype=float) @ self.R.T + self.t
-        uvw = cam @ self.K.T
-        return uvw[:, :2] / uvw[:, 2:3]
-
-    def homography(self, z: float) -> np.ndarray:
-        """Floor (x, y, 1) on the plane at height z → undistorted pixels: K [r1, r2, z r3 + t].
-
-        Undistorted pixels are the pixels of a camera without lens distortion (the default).
-        """
-        m = np.column_stack([self.R[:, 0], self.R[:, 1], z * self.R[:, 2] + self.t])
-        return self.K @ m
-
-    def pixel_to_floor(self, uv: np.ndarray, z: float = 0.0) -> np.ndarray:
-        """Pixels (N, 2) → floor points (N, 2) on the plane at height z."""
-        ideal = np.asarray(uv, dtype=float) if self.dist is None else self.undistort(uv)
-        pts = np.column_stack([ideal, np.ones(len(ideal))])
-        xyw = pts @ np.linalg.inv(self.homography(z)).T
-        return xyw[:, :2] / xyw[:, 2:3]
-
-    def distort(self, uv: np.ndarray) -> np.ndarray:
-        """Undistorted pixels (N, 2) → pixels, through OpenCV's lens model (``intrinsics.dist``)."""
-        uv = np.asarray(uv, dtype=float)
-        rays = np.column_stack([(uv - self.K[:2, 2]) / np.diag(self.K)[:2], np.ones(len(uv))])
-        out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.K, self.dist)
-        return out.reshape(-1, 2)
-
-    def undistort(self, uv: np.ndarray) -> np.ndarray:
-        """Pixels (N, 2) → undistorted pixels, iterated to 1e-9 px."""
-        pts = np.asarray(uv, dtype=float).reshape(-1, 1, 2)
-        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
-        out = cv2.undistortPoints(pts, self.K, self.dist, R=np.eye(3), P=self.K, criteria=criteria)
-        return out.reshape(-1, 2)
-
-    def in_view(self, xyz: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
-        """Whether each floor point projects inside the image, ``margin_px`` from its border."""
-        uv = self.project(xyz)
-        lo, hi = margin_px - 0.5, np.array([self.width, self.height]) - 0.5 - margin_px
-        return np.all((uv >= lo) & (uv <= hi), axis=1)
-
-    def pixels_per_metre(self, x: float, y: float, z: float) -> float:
-        """Local image scale (px/m) of the horizontal plane at height z around (x, y)."""
-        d = 0.005
-        uv = self.project(np.array([[x - d, y, z], [x + d, y, z], [x, y - d, z], [x, y + d, z]]))
-        a, b = uv[1] - uv[0], uv[3] - uv[2]
-        return float(math.sqrt(abs(a[0] * b[1] - a[1] * b[0])) / (2 * d))
 
 
 class VirtualCamera(CameraGeometry):
@@ -504,14 +174,14 @@ class VirtualCamera(CameraGeometry):
     ) -> np.ndarray:
         """The bare floor with reference markers (id, x, y, z of the face), up along floor +y."""
         size = self.lab.robots[0].marker_size_m if size_m is None else size_m
-        side = _card_side(self.dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
+        side = card_side(self.dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
         groups = []
         for marker_id, x, y, z in markers:
-            texture = _card_texture(self.dictionary, int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
-            card = _Card(texture, x, y, z, math.pi / 2, side)
+            texture = card_texture(self.dictionary, int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
+            card = Card(texture, x, y, z, math.pi / 2, side)
             items: list = [card]
             if z > 0:
-                items.insert(0, _Prism(card.points()[:, :2], 0.0, z, BLOCK_SIDE, BLOCK_SIDE))
+                items.insert(0, Prism(card.points()[:, :2], 0.0, z, BLOCK_SIDE, BLOCK_SIDE))
             groups.append(items)
         return self._compose(groups, t)
 
@@ -520,7 +190,7 @@ class VirtualCamera(CameraGeometry):
         groups: list[list] = []
         for robot, (x, y, theta) in zip(world.robots, world.poses, strict=True):
             top = min(BODY_HEIGHT_M, robot.marker_height_m)
-            cue = _circle(
+            cue = circle(
                 x + 0.82 * robot.body_radius_m * math.cos(theta),
                 y + 0.82 * robot.body_radius_m * math.sin(theta),
                 0.14 * robot.body_radius_m,
@@ -528,23 +198,23 @@ class VirtualCamera(CameraGeometry):
             )
             groups.append(
                 [
-                    _Prism(_circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
-                    _Prism(cue, top, top, HEADING_CUE),
-                    _Card(
-                        _card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
+                    Prism(circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
+                    Prism(cue, top, top, HEADING_CUE),
+                    Card(
+                        card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
                         x,
                         y,
                         robot.marker_height_m,
                         theta + robot.yaw_offset_rad,
-                        _card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
+                        card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
                     ),
                 ]
             )
         tx, ty = world.target.position
         groups.append(
             [
-                _Prism(
-                    _circle(tx, ty, world.target.radius_m),
+                Prism(
+                    circle(tx, ty, world.target.radius_m),
                     0.0,
                     self.lab.target.height_m,
                     TARGET_TOP,
@@ -558,18 +228,18 @@ class VirtualCamera(CameraGeometry):
         """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
         frame = self._static.copy()
         canvas = frame if self._maps is None else self._static_canvas.copy()
-        obstacles = _obstacles(self.lab)
+        fixed = obstacles(self.lab)
         redrawn = []
         for (x0, y0, x1, y1), inner, items in self._clusters(groups):
-            if not _nonempty(inner):
+            if not nonempty(inner):
                 continue  # the items' blur margin reaches into the image, the items do not
-            items += [o for o in obstacles if self._overlaps(o, (x0, y0, x1, y1))]
+            items += [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
             region = self._draw_region(items, x0, y0, x1, y1)
             ix0, iy0, ix1, iy1 = inner
             canvas[iy0:iy1, ix0:ix1] = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             redrawn.append(inner)
         if self._maps is not None:  # through the lens, once the canvas is complete
-            for bx0, by0, bx1, by1 in filter(_nonempty, map(self._image_box, redrawn)):
+            for bx0, by0, bx1, by1 in filter(nonempty, map(self._image_box, redrawn)):
                 frame[by0:by1, bx0:bx1] = self._to_image(canvas, (bx0, by0, bx1, by1))
         self._add_noise(frame, t)
         return frame
@@ -632,7 +302,7 @@ class VirtualCamera(CameraGeometry):
         width, height = self._canvas_size
         return (max(x0, 0), max(y0, 0), min(x1, width), min(y1, height))
 
-    def _overlaps(self, item: _Prism, box: tuple[int, int, int, int]) -> bool:
+    def _overlaps(self, item: Prism, box: tuple[int, int, int, int]) -> bool:
         uv = self.canvas_project(item.points())
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         return bool(lo[0] < box[2] and hi[0] > box[0] and lo[1] < box[3] and hi[1] > box[1])
@@ -641,7 +311,7 @@ class VirtualCamera(CameraGeometry):
 
     def _static_scene(self) -> np.ndarray:
         """Floor, walls and obstacles without optics (drawn once)."""
-        texture, to_floor = _floor_texture(self.lab.arena.width_m, self.lab.arena.height_m)
+        texture, to_floor = floor_texture(self.lab.arena.width_m, self.lab.arena.height_m)
         image = cv2.warpPerspective(
             texture,
             self.canvas_homography(0.0) @ to_floor,
@@ -651,7 +321,7 @@ class VirtualCamera(CameraGeometry):
             borderValue=LAB_FLOOR,
         )
         identity = _Projector(self, 0, 0, 1)
-        for item in sorted(_walls(self.lab) + _obstacles(self.lab), key=lambda i: i.height):
+        for item in sorted(walls(self.lab) + obstacles(self.lab), key=lambda i: i.height):
             item.draw(image, identity)
         return image
 
@@ -703,163 +373,3 @@ class VirtualCamera(CameraGeometry):
                     f"robots[{robot.id}].marker_id: {robot.marker_id} is not in "
                     f"{self.dictionary} (ids 0..{size - 1})"
                 )
-
-
-class VirtualCameraRig:
-    """All virtual cameras of a lab (those with a mount), capturing at their periods.
-
-    ``frames(world)`` is called as the world advances. A camera captures when its next capture
-    time has come — once per call, showing the world as it is, stamped with ``world.t`` (periods
-    skipped by a caller that steps too coarsely are lost, as on a busy camera). With probability
-    ``drop_frame`` a capture is lost (a Frame with image None, so the loss is visible) and with
-    probability ``late_frame`` it is held back and delivered on a later call, between ½ and 1½
-    periods after its capture, still with its true capture stamp.
-    """
-
-    def __init__(self, lab: Lab, seed: int | None = None) -> None:
-        mounted = [c for c in lab.cameras if c.mount is not None]
-        if not mounted:
-            raise UserError("cameras: no camera has a mount, so there is nothing to simulate")
-        streams = np.random.SeedSequence(seed).spawn(len(mounted) + 1)
-        self.cameras = [
-            VirtualCamera(c, lab, seed=int(s.generate_state(1)[0]))
-            for c, s in zip(mounted, streams, strict=False)
-        ]
-        self._rng = np.random.default_rng(streams[-1])
-        self._next: list[float | None] = [None] * len(mounted)
-        self._seq = [0] * len(mounted)
-        self._late: list[tuple[float, Frame]] = []  # (delivery time, frame)
-
-    def camera(self, camera_id: str) -> VirtualCamera:
-        for cam in self.cameras:
-            if cam.camera.id == camera_id:
-                return cam
-        raise KeyError(f"no virtual camera {camera_id!r}")
-
-    def frames(self, world: World) -> list[Frame]:
-        """Frames captured or delivered by now, in capture order."""
-        now = world.t
-        out = [frame for due, frame in self._late if due <= now + 1e-9]
-        self._late = [(due, frame) for due, frame in self._late if due > now + 1e-9]
-        for k, cam in enumerate(self.cameras):
-            if not self._due(k, now):
-                continue
-            config = cam.camera
-            self._seq[k] += 1
-            if self._rng.random() < config.drop_frame:
-                out.append(Frame(config.id, now, None, self._seq[k]))
-                continue
-            late = self._rng.random() < config.late_frame
-            frame = Frame(config.id, now, cam.render(world, now), self._seq[k], late)
-            if late:
-                self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
-            else:
-                out.append(frame)
-        return sorted(out, key=lambda f: (f.stamp, f.camera_id))
-
-    def _due(self, k: int, now: float) -> bool:
-        """Whether camera k captures at ``now``; advances its capture clock if so."""
-        period = self.cameras[k].camera.period_s
-        if self._next[k] is None:
-            self._next[k] = now
-        if now + 1e-9 < self._next[k]:
-            return False
-        skipped = math.floor((now - self._next[k]) / period + 1e-9)
-        self._next[k] += (skipped + 1) * period
-        return True
-
-
-def _camera_model(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """K, R, t and the position of a mounted camera (see module docstring)."""
-    mount = camera.mount
-    position = np.array([mount.x, mount.y, mount.z])
-    forward = np.array([mount.look_at.x, mount.look_at.y, 0.0]) - position
-    forward /= np.linalg.norm(forward)
-    right0 = np.cross(forward, [0.0, 1.0, 0.0])
-    if np.linalg.norm(right0) < 1e-9:  # looking along ±y: keep x as the image's right
-        right0 = np.array([1.0, 0.0, 0.0])
-    right0 /= np.linalg.norm(right0)
-    down0 = np.cross(forward, right0)
-    c, s = math.cos(mount.roll_rad), math.sin(mount.roll_rad)
-    R = np.stack([c * right0 + s * down0, -s * right0 + c * down0, forward])
-    if camera.intrinsics is not None:
-        i = camera.intrinsics
-        K = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
-    else:
-        f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
-        K = np.array(
-            [[f, 0.0, (camera.width - 1) / 2], [0.0, f, (camera.height - 1) / 2], [0.0, 0.0, 1.0]]
-        )
-    return K, R, -R @ position, position
-
-
-def _distortion(camera: Camera) -> np.ndarray | None:
-    """The lens's OpenCV distortion coefficients (``intrinsics.dist``), None if there are none."""
-    dist = [] if camera.intrinsics is None else list(camera.intrinsics.dist)
-    if not any(dist):
-        return None
-    if len(dist) not in (4, 5, 8, 12, 14):
-        raise UserError(
-            f"cameras[{camera.id}].intrinsics.dist: OpenCV takes 4, 5, 8, 12 or 14 "
-            f"coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [τx τy]]]]), got {len(dist)}"
-        )
-    return np.array(dist, dtype=float)
-
-
-# --- calibration layout ---------------------------------------------------------------------
-
-
-def reference_layout(
-    lab: Lab,
-    camera: Camera,
-    ids: Sequence[int] = REFERENCE_IDS,
-    heights: Sequence[float] | None = None,
-    size_m: float | None = None,
-    margin_px: float = 12.0,
-    wall_gap_m: float = 0.06,
-) -> list[tuple[int, float, float, float]]:
-    """Reference markers for calibrating one camera: (id, x, y, z) on a grid over its view.
-
-    The grid covers the part of the arena the camera sees fully (every card inside the image
-    by ``margin_px``; centres ``wall_gap_m`` from the walls, whose edges would pull the corner
-    refinement), with about square cells, one marker per id. Heights alternate in a
-    checkerboard between the values of ``heights`` (default: the floor and the first robot's
-    marker height), so both a per-plane homography and a full projective fit are possible.
-    """
-    cam = CameraGeometry(camera)
-    robot = lab.robots[0]
-    heights = (0.0, robot.marker_height_m) if heights is None else tuple(heights)
-    size = robot.marker_size_m if size_m is None else size_m
-    side = _card_side(lab.vision.aruco_dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
-    half = side / 2 + 0.005  # the card and a little room
-
-    def fits(xy: np.ndarray) -> np.ndarray:
-        """Whether a card centred at each (x, y) is fully in view at every height."""
-        corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
-        pts = (xy[:, None, None, :] + corners[None, None, :, :]).repeat(len(heights), axis=1)
-        z = np.broadcast_to(np.array(heights)[None, :, None, None], (*pts.shape[:-1], 1))
-        ok = cam.in_view(np.concatenate([pts, z], axis=-1).reshape(-1, 3), margin_px)
-        return ok.reshape(len(xy), -1).all(axis=1)
-
-    grid = np.stack(
-        np.meshgrid(
-            np.arange(wall_gap_m, lab.arena.width_m - wall_gap_m + 1e-9, 0.01),
-            np.arange(wall_gap_m, lab.arena.height_m - wall_gap_m + 1e-9, 0.01),
-        ),
-        axis=-1,
-    ).reshape(-1, 2)
-    ok = grid[fits(grid)]
-    if len(ok) == 0:
-        raise UserError(f"cameras[{camera.id}]: no room for a reference marker in its view")
-    (x0, y0), (x1, y1) = np.min(ok, axis=0), np.max(ok, axis=0)
-    n = len(ids)
-    aspect = max(x1 - x0, 1e-6) / max(y1 - y0, 1e-6)
-    cols = max(1, min(n, round(math.sqrt(n * aspect))))
-    rows = max(1, n // cols)
-    layout = []
-    for j, y in enumerate(np.linspace(y0, y1, rows) if rows > 1 else [(y0 + y1) / 2]):
-        for i, x in enumerate(np.linspace(x0, x1, cols) if cols > 1 else [(x0 + x1) / 2]):
-            if fits(np.array([[x, y]]))[0]:
-                z = heights[(i + j) % len(heights)]
-                layout.append((int(ids[len(layout)]), float(x), float(y), float(z)))
-    return layout

@@ -8,20 +8,17 @@ import numpy as np
 import pytest
 import yaml
 
+from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import VirtualCamera, reference_layout
-from nsblab.vision.calibration import (
-    CalibrationError,
-    CameraCalibration,
-    ReferenceMarker,
-    calibrate_image,
-    load_reference,
-    marker_corners,
-    save_reference,
-)
+from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
+from nsblab.vision.calibration import CalibrationError, CameraCalibration
 from nsblab.vision.detect import MarkerDetector, offset_edges
+from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.node import load_calibrations
+from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +65,7 @@ def _in_image(camera, uv: np.ndarray) -> np.ndarray:
 
 def test_reference_corners_follow_the_shared_convention():
     # direction 90°: up along +y, the marker reads upright in a top view
-    corners = marker_corners(np.array([1.0, 2.0]), 0.04, math.pi / 2)
+    corners = marker_corners(1.0, 2.0, 0.0, math.pi / 2, 0.04)[:, :2]
     assert np.allclose(corners, [[0.98, 2.02], [1.02, 2.02], [1.02, 1.98], [0.98, 1.98]])
 
 
@@ -226,3 +223,8 @@ def test_reference_files(tmp_path):
             load_reference(path, default_size=0.04)
     with pytest.raises(UserError, match="no marker size"):
         load_reference(good)
+
+
+def test_a_virtual_camera_without_a_file_needs_a_fit(lab):
+    with pytest.raises(UserError, match=r"cameras\[left\]\.calibration: required \(.*no fit"):
+        load_calibrations(lab, None)
