@@ -43,13 +43,16 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.probe
+
 from nsblab.bus.address import lookup
 from nsblab.bus.connection import BusError
 from nsblab.bus.messages import EStop, MissionCommand, MissionState, SimFault
 from nsblab.bus.session import Bus
 from nsblab.config import load_config
 from nsblab.controller.node import STALE_POSES_S
-from nsblab.system.probe import (
+from nsblab.system.supervisor import nsblab_command
+from tests.support.probe import (
     LISTEN_ANY,
     DaemonLab,
     Observer,
@@ -57,7 +60,6 @@ from nsblab.system.probe import (
     lab_processes,
     wait_until,
 )
-from nsblab.system.supervisor import nsblab_command
 
 NODES = "emulator,vision,controller,driver"
 GOALS = ({"x": 0.80, "y": 0.95}, {"x": 0.80, "y": 1.10})  # the target sent back and forth

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -39,10 +40,12 @@ import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.probe
+
 from nsblab.bus.messages import FRAME_HEADER, PoseSet, RobotState, SimTruth, WheelCommand
 from nsblab.config import load_config
 from nsblab.system.lab import EmulatedLab
-from nsblab.system.probe import SHORT_MISSION, child_pids, cmdline
+from tests.support.probe import SHORT_MISSION, child_pids, cmdline
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 GOALS = ({"x": 0.80, "y": 0.95}, {"x": 0.80, "y": 1.10})

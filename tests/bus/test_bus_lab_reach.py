@@ -30,6 +30,8 @@ from nsblab.controller.node import ControllerNode
 from nsblab.recording.fileformat import open_recording
 from nsblab.system.lab import free_port
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 NSBLAB = [sys.executable, "-P", "-m", "nsblab"]
 
 

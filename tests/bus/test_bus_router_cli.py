@@ -18,6 +18,8 @@ import yaml
 from nsblab.bus import Bus, BusError, EStop, PoseSet, open_session
 from nsblab.config import Lab, resolve_config_path
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 NOW = 1_700_000_000.0
 
 

@@ -19,13 +19,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nsblab.bus.messages import PoseSet
-from nsblab.config import resolve_config_path
+from nsblab.bus.messages import PoseSet, SimFault
 from nsblab.monitor.app import MonitorApp, RobotDetail
 from nsblab.monitor.client import MonitorClient
 from nsblab.system.lab import EmulatedLab
 
-DISCONNECT_AT_S = 35.0
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 DROPPED = 3
 IDS = (1, 2, 3, 4, 5, 6)
 RATE_RANGE = (6.0, 16.0)  # Hz: 1/0.07 = 14.3 on an idle machine, less on a loaded one
@@ -36,11 +36,7 @@ Scenario = Callable[[MonitorApp, object], Awaitable[None]]
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
-    robots = data["robots"]
-    faults = {"disconnect_at_s": DISCONNECT_AT_S, "disconnect_for_s": 600.0}
-    robots[IDS.index(DROPPED)]["emulation"] = {"faults": faults}
-    with EmulatedLab(tmp_path_factory.mktemp("monitor-lab"), overrides={"robots": robots}) as lab:
+    with EmulatedLab(tmp_path_factory.mktemp("monitor-lab")) as lab:
         assert lab.mission("start").accepted
         yield lab
 
@@ -236,13 +232,12 @@ def test_once_and_json_without_a_terminal(lab, tmp_path):
 
 def test_a_dropped_link_turns_to_an_alert(lab, client):
     async def scenario(app: MonitorApp, pilot) -> None:
-        assert lab.recorder.truth.t < DISCONNECT_AT_S, "the lab came up too slowly to test this"
-        remaining = DISCONNECT_AT_S - lab.recorder.truth.t
+        fault = SimFault(robot=DROPPED, disconnect_for_s=600.0, by="test")
+        lab.bus.request(lab.bus.keys.sim_fault, fault, SimFault)
         await until(
             pilot,
             lambda: cell(app, DROPPED, "link") == "down",
             f"robot {DROPPED}'s link shown down",
-            timeout_s=remaining + WAIT_S,
         )
         await until(
             pilot,

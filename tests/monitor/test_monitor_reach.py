@@ -25,6 +25,8 @@ from nsblab.bus.address import claim, release
 from nsblab.config import load_config, resolve_config_path
 from nsblab.system.lab import free_port
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 
 def monitor(config: Path, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(

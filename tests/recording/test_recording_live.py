@@ -41,6 +41,8 @@ from nsblab.recording.record import Recorder
 from nsblab.recording.replay import COMMAND_KINDS, Replayer
 from nsblab.system.lab import EmulatedLab, free_port
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 RECORD_S = 7.0
 FRAMES_S = 1.5
 JUNK_KEY = "nsblab/paper/test/junk"  # no node listens here

@@ -10,7 +10,9 @@ from collections.abc import Iterator
 import pytest
 
 from nsblab.system.lab import EmulatedLab
-from nsblab.system.probe import SHORT_MISSION, Observer, child_pids, cmdline, kill, wait_until
+from tests.support.probe import SHORT_MISSION, Observer, child_pids, cmdline, kill, wait_until
+
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,9 @@ from nsblab.bus.messages import (
     WheelCommand,
 )
 from nsblab.system.lab import EmulatedLab
-from nsblab.system.probe import SHORT_MISSION, Observer, kill, wait_until
+from tests.support.probe import SHORT_MISSION, Observer, kill, wait_until
+
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 LOST = 6  # the robot whose link is cut
 

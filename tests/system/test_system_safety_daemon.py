@@ -21,8 +21,10 @@ from collections.abc import Iterator
 import pytest
 
 from nsblab.bus.address import address_file, lookup
-from nsblab.system.probe import DaemonLab, first_still, lab_processes, wait_until
 from nsblab.system.supervisor import nsblab_command
+from tests.support.probe import DaemonLab, first_still, lab_processes, wait_until
+
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 NODES = "emulator,vision,controller,driver"
 ESTOP = "stopped (e-stop)"

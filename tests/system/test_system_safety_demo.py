@@ -16,8 +16,10 @@ import pytest
 from nsblab.bus.address import lookup
 from nsblab.bus.session import Bus
 from nsblab.config import load_config
-from nsblab.system.probe import Observer, Terminal, first_still, lab_processes, wait_until
 from nsblab.system.supervisor import nsblab_command
+from tests.support.probe import Observer, Terminal, first_still, lab_processes, wait_until
+
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 
 def _demo(run_dir: Path, *extra: str) -> list[str]:

@@ -14,7 +14,9 @@ import pytest
 from nsblab.bus.connection import BusError, open_session
 from nsblab.bus.messages import WheelCommand
 from nsblab.system.lab import EmulatedLab
-from nsblab.system.probe import SHORT_MISSION, Observer, wait_until
+from tests.support.probe import SHORT_MISSION, Observer, wait_until
+
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 NODES = ("emulator", "vision", "controller", "driver")
 USERS = {kind: f"pw-{kind}" for kind in (*NODES, "monitor")}
@@ -70,9 +72,9 @@ def lab(tmp_path_factory: pytest.TempPathFactory, pki: dict[str, str]) -> Iterat
         "auth": {"dictionary_file": str(users)},
         "acl": lab_acl("paper"),
         "tls": {
-            "root_ca_certificate": pki["ca"],
-            "listen_certificate": pki["server"],
-            "listen_private_key": pki["key"],
+            "root_ca_certificate": pki["lab"]["ca"],
+            "listen_certificate": pki["lab"]["server"],
+            "listen_private_key": pki["lab"]["server_key"],
         },
     }
     env = {k: {"NSBLAB_ZENOH_USER": k, "NSBLAB_ZENOH_PASSWORD": pw} for k, pw in USERS.items()}

@@ -20,6 +20,8 @@ from nsblab.sim_backend.world import World
 from nsblab.vision.calibration import CalibrationError
 from nsblab.vision.charuco import intrinsics_from_charuco
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 SQUARES, SQUARE_M, MARKER_M = (7, 5), 0.04, 0.03
 TEXTURE_PX_PER_M = 4000
 

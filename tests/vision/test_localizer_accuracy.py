@@ -193,6 +193,7 @@ def test_target_velocity_follows_the_moving_disc(lab, cameras, calibrations):
     assert abs(vy) < 0.004
 
 
+@pytest.mark.slow
 def test_a_distorting_lens_is_undistorted_with_the_configured_intrinsics(lab):
     """Barrel distortion that bends straight edges by pixels at the image corners."""
     lens = lab.model_copy(deep=True)

@@ -16,6 +16,8 @@ import pytest
 from nsblab.driver.client import CommandFailedError, Khepera
 from nsblab.khepera.protocol import REPLY_END
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 COMMANDS_PER_ROBOT = 1000
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}
 

@@ -35,6 +35,7 @@ def compare_run(tmp_path_factory):
     return out, summaries
 
 
+@pytest.mark.slow
 def test_compare_writes_a_table_with_every_method_and_a_figure(compare_run):
     out, summaries = compare_run
     table = (out / "compare.md").read_text(encoding="utf-8").splitlines()
@@ -161,6 +162,7 @@ def test_bad_input_is_one_line_naming_the_problem_and_exit_2(tmp_path, capsys, a
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_bad_input_through_the_real_command(tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "nsblab", "sim", "--saturation", "clip", "--out", "x"],

@@ -42,6 +42,7 @@ def test_each_camera_captures_once_per_period_with_its_capture_stamp():
     assert all(delivered == f.stamp for delivered, f in got)  # on time
 
 
+@pytest.mark.slow
 def test_frames_are_dropped_at_the_configured_rate():
     lab = small_lab(drop_frame=0.25)
     world = World(lab)

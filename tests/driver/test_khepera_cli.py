@@ -19,6 +19,8 @@ import pytest
 
 from nsblab.cli import main
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 PYTHON = sys.executable
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 

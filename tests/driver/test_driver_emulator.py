@@ -56,6 +56,7 @@ def test_every_client_method_round_trips(emulator, transport):
     assert applied[0] == ("B", ()) and applied[-1] == ("D", (0, 0))
 
 
+@pytest.mark.slow
 def test_six_robots_driven_at_once_from_one_process(emulator):
     emu = emulator(QUIET, "tcp", robots=6)
     team = Team(emu.lab, urls=emu.urls, timeout_s=1.0)

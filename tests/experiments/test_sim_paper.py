@@ -17,6 +17,8 @@ from nsblab.experiments import figures
 from nsblab.experiments.trace import load_trace
 from nsblab.khepera.kinematics import control_points
 
+pytestmark = pytest.mark.slow  # real processes or wall-clock waits
+
 DESTINATION = np.array([0.76, 0.70])
 DIAMETER = 0.07  # one Khepera body
 

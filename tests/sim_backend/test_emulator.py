@@ -99,6 +99,7 @@ def test_d_10_10_for_two_seconds_moves_2000_pulses_and_16_cm(emulator, serial_li
     assert theta1 == pytest.approx(theta0)
 
 
+@pytest.mark.slow
 def test_speed_held_on_the_wall_clock_moves_the_counters_at_1000_pulses_per_second(
     emulator, serial_link
 ):
@@ -132,6 +133,7 @@ def test_a_spin_in_place_turns_at_the_rate_the_wheel_base_predicts(emulator, ser
     assert math.hypot(x1 - x0, y1 - y0) < 1e-9
 
 
+@pytest.mark.slow
 def test_proximity_rises_as_a_robot_approaches_another(emulator, serial_link):
     # Robot 1 at (0.50, 0.60) faces robot 2 at (0.65, 0.60), which faces +y (its left is −x).
     poses = np.array([[0.50, 0.60, 0.0], [0.65, 0.60, math.pi / 2]])
@@ -270,6 +272,7 @@ def test_a_new_tcp_connection_replaces_the_old_one(emulator, serial_link):
         assert first.read_until(b"\n") == b""
 
 
+@pytest.mark.slow
 def test_a_pty_disconnect_goes_silent_keeps_driving_and_comes_back(emulator, serial_link):
     emu = emulator(QUIET, robots=1)
     port = serial_link(emu.urls[1], timeout=0.3)
@@ -286,6 +289,7 @@ def test_a_pty_disconnect_goes_silent_keeps_driving_and_comes_back(emulator, ser
     assert ask(port, "D", 0, 0) == ()
 
 
+@pytest.mark.slow
 def test_a_tcp_disconnect_closes_and_refuses_then_serves_again(emulator, serial_link):
     emu = emulator(QUIET, "tcp", robots=1)
     url = emu.urls[1]
