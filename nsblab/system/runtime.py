@@ -17,7 +17,7 @@ from nsblab.lifecycle import Node, stop_on_signals, watch_supervisor
 from nsblab.logs import event, setup_logging
 from nsblab.system.nodes import NODE_KINDS, build_node, parse_robot_ids
 
-DRIVERS_GONE_WAIT_S = 0.5  # an orphaned node outlives the drivers this long at most
+DRIVERS_GONE_WAIT_S = 0.3  # an orphaned node outlives the drivers this long at most
 
 
 def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -72,7 +72,7 @@ def _wait_for_drivers_to_leave(bus: Bus) -> None:
 
 
 def _a_driver_is_alive(bus: Bus) -> bool:
-    replies = bus.session.liveliness().get(bus.keys.alive_all, timeout=0.1)
+    replies = bus.session.liveliness().get(bus.keys.alive_all, timeout=0.05)
     nodes = [bus.keys.node(str(r.ok.key_expr)) for r in replies if r.ok is not None]
     return any(node.startswith("driver") for node in nodes)
 
