@@ -57,6 +57,15 @@ def test_mission_commands_reach_the_daemon_by_its_lab_file_alone(lab: DaemonLab)
     assert again.returncode == 1  # not accepted: the mission runs already
 
 
+def test_the_monitor_reaches_the_daemon_by_its_lab_file_alone(lab: DaemonLab) -> None:
+    result = lab.nsblab("monitor", "--once", "--json")
+    assert result.returncode == 0, result.stderr
+    snapshot = json.loads(result.stdout)
+    robots = {r["id"]: r for r in snapshot["robots"]}
+    assert set(robots) == set(lab.seen.ids)
+    assert all(r["link"] == "up" for r in robots.values()), robots
+
+
 def test_estop_reaches_the_daemon_reads_as_such_and_resets_to_the_phase(lab: DaemonLab) -> None:
     seen = lab.seen
     phase = lab.mission_state()["state"]
