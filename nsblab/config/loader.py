@@ -12,7 +12,6 @@ from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 
 BUILTIN_DIR = Path(__file__).parent / "builtin"
-_TASK_TAGS = {"obstacle_avoidance", "circumference", "centroid", "polygon"}
 
 
 class ConfigError(UserError, ValueError):
@@ -53,13 +52,18 @@ def load_config(name_or_path: str | Path = "paper", overrides: dict[str, Any] | 
         raise ConfigError(f"{path.name}: the top level must be a mapping of sections")
     if overrides:
         data = deep_merge(data, overrides)
-    return validate_config(data, source=path.name)
+    return validate_config(data, source=path.name, base_dir=path.parent)
 
 
-def validate_config(data: dict[str, Any], source: str = "<config>") -> Lab:
-    """Validate a mapping against the schema; the first error becomes one clear line."""
+def validate_config(
+    data: dict[str, Any], source: str = "<config>", base_dir: Path | None = None
+) -> Lab:
+    """Validate a mapping against the schema; the first error becomes one clear line.
+
+    ``base_dir``: where a task's ``path/file.py:Class`` is looked for (the lab file's folder;
+    None: the working directory)."""
     try:
-        return Lab.model_validate(data)
+        return Lab.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
         raise ConfigError(_first_error(exc, source)) from exc
 
@@ -76,20 +80,21 @@ def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 
 def field_path(loc: tuple[str | int, ...]) -> str:
-    """``('controller', 'tasks', 2, 'polygon', 'gain')`` → ``controller.tasks[2].gain``."""
+    """``('controller', 'tasks', 2, 'gain')`` → ``controller.tasks[2].gain``.
+
+    Pydantic also names the union member it tried (``goal.XY.y``, ``list[XY]``,
+    ``literal['target']``); the user never wrote those parts, so they are dropped."""
     out = ""
-    previous_was_index = False
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-            previous_was_index = True
-            continue
-        if previous_was_index and part in _TASK_TAGS:
-            previous_was_index = False
-            continue  # pydantic names the union member of a tagged task; the user never wrote it
-        out += f".{part}" if out else part
-        previous_was_index = False
+        elif not _union_member(part):
+            out += f".{part}" if out else part
     return out or "(top level)"
+
+
+def _union_member(part: str) -> bool:
+    return part[:1].isupper() or "[" in part or part.startswith("literal")
 
 
 def _first_error(exc: ValidationError, source: str) -> str:

@@ -12,6 +12,14 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from nsblab.config.tasks import (
+    CentroidParams,
+    CircumferenceParams,
+    ObstacleAvoidanceParams,
+    PolygonParams,
+    TaskConfig,
+)
+
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
 Probability = Annotated[float, Field(ge=0, le=1)]
@@ -224,36 +232,11 @@ class Vision(Strict):
 # --- controller -----------------------------------------------------------------------------
 
 
-class ObstacleAvoidanceTask(Strict):
-    type: Literal["obstacle_avoidance"] = "obstacle_avoidance"
-    gain: PositiveFloat = 1.0
-    safety_distance_m: PositiveFloat = 0.20
-    # distance: a robot's row is active whenever σ < d (the paper's literal rule, which can pin σ
-    # just below d); set_based: and only while the lower-priority tasks alone would not open the
-    # distance at the task's own rate Λ(d − σ) (inequality task, after Moe et al. 2016).
-    activation: Literal["set_based", "distance"] = "set_based"
-
-
-class CircumferenceTask(Strict):
-    type: Literal["circumference"] = "circumference"
-    gain: PositiveFloat = 0.5
-
-
-class CentroidTask(Strict):
-    type: Literal["centroid"] = "centroid"
-    gain: PositiveFloat = 2.0
-    feed_forward: bool = True
-
-
-class PolygonTask(Strict):
-    type: Literal["polygon"] = "polygon"
-    gain: PositiveFloat = 3.0
-
-
-TaskConfig = Annotated[
-    ObstacleAvoidanceTask | CircumferenceTask | CentroidTask | PolygonTask,
-    Field(discriminator="type"),
-]
+# Task entries, built-in types and plug-ins: their models and resolution in config/tasks.py.
+ObstacleAvoidanceTask = ObstacleAvoidanceParams
+CircumferenceTask = CircumferenceParams
+CentroidTask = CentroidParams
+PolygonTask = PolygonParams
 
 SaturationMethod = Literal["none", "uniform", "worst_case", "sequential", "sequential_norm"]
 SaturationSpace = Literal["operational", "actuator"]
@@ -287,7 +270,7 @@ class Controller(Strict):
     @field_validator("tasks")
     @classmethod
     def _each_task_once(cls, tasks: list) -> list:
-        kinds = [t.type for t in tasks]
+        kinds = [t.label for t in tasks]  # two entries of one type may differ by name
         duplicated = sorted({k for k in kinds if kinds.count(k) > 1})
         if duplicated:
             raise ValueError(f"task listed twice: {', '.join(duplicated)}")

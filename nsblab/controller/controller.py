@@ -19,12 +19,16 @@ One ``Controller.step`` (paper §II–IV):
 Everything per robot comes from arrays precomputed in ``__init__``, so the hot path touches no
 configuration objects; its cost is linear in the team size (the obstacle search and the
 polygon's angular sort are O(l log l)).
+
+A mission of phases may give each phase its own task hierarchy: one task list is built per
+distinct hierarchy, and ``step(..., phase=k)`` runs phase k's (``phase=None``: controller.tasks).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +41,7 @@ from nsblab.controller.saturation import (
     operational_beta,
     sequential_norm_scaling,
 )
-from nsblab.controller.tasks import Formation, TaskStep, build_tasks
+from nsblab.controller.tasks import Formation, Task, TaskStep, build_tasks
 from nsblab.controller.unicycle import quantise_wheels
 from nsblab.errors import UserError
 from nsblab.khepera.kinematics import to_wheels
@@ -77,6 +81,7 @@ class _Team:
     """Per-robot parameters of the robots present, in step order."""
 
     ids: list[int]
+    id_array: np.ndarray  # the same ids as an array, for Formation.ids
     delta_p: np.ndarray  # Δ_P (m)
     ratio: np.ndarray  # b/Δ_P
     v_max: np.ndarray  # (m/s)
@@ -89,7 +94,12 @@ class _Team:
 
 
 class Controller:
-    """NSB controller of a lab's team; ``step`` maps measured poses to wheel commands."""
+    """NSB controller of a lab's team; ``step`` maps measured poses to wheel commands.
+
+    ``mission``: an object with ``phases``, each with ``tasks`` (a list of task entries, or
+    None for controller.tasks); default ``lab.mission``. ``task_names`` is the union of the
+    phases' task labels in order of first appearance; ``phase_task_names(k)`` is phase k's.
+    """
 
     def __init__(
         self,
@@ -97,6 +107,7 @@ class Controller:
         method: str | None = None,
         space: str | None = None,
         projection: str | None = None,
+        mission: Any = None,
     ) -> None:
         cfg = lab.controller
         self.method = check_method(method if method is not None else cfg.saturation.method)
@@ -109,8 +120,7 @@ class Controller:
         if cfg.damping <= 0:
             raise UserError("controller.damping must be > 0 for the singularity-robust inverse")
         self.damping = cfg.damping
-        self.tasks = self._build_tasks(lab)
-        self.task_names = [t.name for t in self.tasks]
+        self._build_hierarchies(lab, mission if mission is not None else lab.mission)
         self._obstacles = np.array(
             [[o.x, o.y, o.radius_m] for o in lab.arena.obstacles], dtype=float
         ).reshape(-1, 3)
@@ -122,8 +132,46 @@ class Controller:
             self.space == "operational" or self.method == "sequential_norm"
         )
 
-    def _build_tasks(self, lab: Lab) -> list:
-        return build_tasks(lab.controller)
+    def _build_tasks(self, lab: Lab, specs: Sequence[Any] | None = None) -> list[Task]:
+        arena = (lab.arena.width_m, lab.arena.height_m)
+        robot_ids = [r.id for r in lab.robots]
+        return build_tasks(lab.controller, arena=arena, specs=specs, robot_ids=robot_ids)
+
+    # --- task hierarchies per phase ---------------------------------------------------------
+
+    def _build_hierarchies(self, lab: Lab, mission: Any) -> None:
+        """Hierarchy 0 is controller.tasks; each phase maps onto a distinct hierarchy."""
+        self._hierarchies: list[list[Task]] = [self._build_tasks(lab)]
+        keys: list[Any] = [None]
+        self._phase_hierarchy: list[int] = []
+        for phase in getattr(mission, "phases", None) or []:
+            specs = getattr(phase, "tasks", None)
+            key = None if specs is None else [s.model_dump() for s in specs]
+            if key not in keys:
+                keys.append(key)
+                self._hierarchies.append(self._build_tasks(lab, specs))
+            self._phase_hierarchy.append(keys.index(key))
+        self.tasks = self._hierarchies[0]
+        used = sorted(set(self._phase_hierarchy)) or [0]
+        names = [t.name for k in used for t in self._hierarchies[k]]
+        self.task_names = list(dict.fromkeys(names))
+
+    @property
+    def phase_count(self) -> int:
+        """How many phases the mission has (0: no phases, one hierarchy)."""
+        return len(self._phase_hierarchy)
+
+    def tasks_of(self, phase: int | None) -> list[Task]:
+        """Phase ``phase``'s tasks in priority order (None: controller.tasks)."""
+        if phase is None:
+            return self._hierarchies[0]
+        if not 0 <= phase < len(self._phase_hierarchy):
+            raise ValueError(f"no phase {phase}; the mission has {len(self._phase_hierarchy)}")
+        return self._hierarchies[self._phase_hierarchy[phase]]
+
+    def phase_task_names(self, phase: int | None) -> list[str]:
+        """The task labels of one phase, in priority order (None: controller.tasks)."""
+        return [t.name for t in self.tasks_of(phase)]
 
     # --- per-robot parameters ---------------------------------------------------------------
 
@@ -149,6 +197,7 @@ class Controller:
         v_max = np.array([r.v_max_m_s for r in robots])
         return _Team(
             ids=list(ids),
+            id_array=np.array(ids, dtype=int),
             delta_p=np.array([r.delta_p_m for r in robots]),
             ratio=np.array([r.half_axle_m / r.delta_p_m for r in robots]),
             v_max=v_max,
@@ -168,10 +217,13 @@ class Controller:
         target: np.ndarray,
         target_velocity: np.ndarray | None = None,
         robot_ids: Sequence[int] | None = None,
+        phase: int | None = None,
     ) -> ControlOutput:
         """One control period: poses (l, 3) of the axle centres (x, y, θ) in m and rad, target
         (2,) in m, its velocity (2,) in m/s (None: at rest), robot_ids of the rows (None: every
-        robot of the lab in config order)."""
+        robot of the lab in config order), the mission phase whose tasks run (None:
+        controller.tasks)."""
+        tasks = self.tasks_of(phase)
         team = self._team(robot_ids)
         poses = np.asarray(poses, dtype=float)
         size = len(team.ids)
@@ -190,14 +242,16 @@ class Controller:
         ):
             raise ValueError("poses, target and target velocity must be finite")
         if size == 0:
-            return self._empty_output()
+            return self._empty_output(tasks)
         cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         centres = poses[:, :2]
         points = np.empty((size, 2))
         points[:, 0] = centres[:, 0] + team.delta_p * cos
         points[:, 1] = centres[:, 1] + team.delta_p * sin
-        formation = Formation(points, centres, target, velocity, self._obstacles)
-        steps = [task.linearize(formation) for task in self.tasks]
+        formation = Formation(
+            points, centres, target, velocity, self._obstacles, team.id_array, poses[:, 2]
+        )
+        steps = [task.linearize(formation) for task in tasks]
         v_bar = self._compose(steps)
         alpha, beta, v_final = self._saturate(v_bar, cos, sin, team)
         wheels = self._wheels(v_final, cos, sin, team)
@@ -213,12 +267,12 @@ class Controller:
             robot_ids=team.ids,
             wheel_speeds=quantised,
             p_velocity=v_final,
-            task_names=self.task_names,
+            task_names=[t.name for t in tasks],
             task_velocities=v_bar,
             alpha=alpha,
             beta=beta,
-            errors={t.name: s.error_norm() for t, s in zip(self.tasks, steps, strict=True)},
-            sigma_errors={t.name: s.robot_error() for t, s in zip(self.tasks, steps, strict=True)},
+            errors={t.name: s.error_norm() for t, s in zip(tasks, steps, strict=True)},
+            sigma_errors={t.name: s.robot_error() for t, s in zip(tasks, steps, strict=True)},
         )
 
     def _compose(self, steps: list[TaskStep]) -> np.ndarray:
@@ -256,18 +310,17 @@ class Controller:
             alpha = BOX_STRATEGIES[self.method](q, team.wheel_lower, team.wheel_upper)
         return alpha, 1.0, (alpha @ v_bar.reshape(n_tasks, 2 * size)).reshape(size, 2)
 
-    def _empty_output(self) -> ControlOutput:
-        n = len(self.tasks)
+    def _empty_output(self, tasks: list[Task]) -> ControlOutput:
+        n = len(tasks)
+        names = [t.name for t in tasks]
         return ControlOutput(
             robot_ids=[],
             wheel_speeds=np.zeros((0, 2)),
             p_velocity=np.zeros((0, 2)),
-            task_names=self.task_names,
+            task_names=names,
             task_velocities=np.zeros((n, 0, 2)),
             alpha=np.ones(n),
             beta=1.0,
-            errors={name: 0.0 for name in self.task_names},
-            sigma_errors={
-                name: np.zeros(2 if name == "centroid" else 0) for name in self.task_names
-            },
+            errors={t.name: 0.0 for t in tasks},
+            sigma_errors={t.name: np.zeros(2 if t.type_name == "centroid" else 0) for t in tasks},
         )

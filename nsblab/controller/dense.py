@@ -11,6 +11,7 @@ and the saturation rules, so agreement of the two validates the O(l) operators.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from scipy.linalg import block_diag
@@ -50,11 +51,15 @@ def dense_compose(steps: Sequence[TaskStep], projection: str, damping: float) ->
 class DenseController(Controller):
     """The same controller with the dense reference composition and unicycle map."""
 
-    def __init__(self, lab: Lab, **overrides: str | None) -> None:
+    def __init__(self, lab: Lab, **overrides: Any) -> None:
         super().__init__(lab, **overrides)
 
-    def _build_tasks(self, lab: Lab) -> list[Task]:
-        return build_tasks(lab.controller, brute_force=True)
+    def _build_tasks(self, lab: Lab, specs: Sequence[Any] | None = None) -> list[Task]:
+        arena = (lab.arena.width_m, lab.arena.height_m)
+        robot_ids = [r.id for r in lab.robots]
+        return build_tasks(
+            lab.controller, brute_force=True, arena=arena, specs=specs, robot_ids=robot_ids
+        )
 
     def _compose(self, steps: list[TaskStep]) -> np.ndarray:
         return nsb.compose(steps, lambda s: dense_compose(s, self.projection, self.damping))

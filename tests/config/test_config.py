@@ -70,8 +70,8 @@ def test_the_paper_config_has_the_paper_parameters():
             "lab.yaml: controller.saturation.method: must be one of",
         ),
         (
-            lambda d: d["controller"]["tasks"].append({"type": "formation"}),
-            "lab.yaml: controller.tasks[4]: unknown task type 'formation'",
+            lambda d: d["controller"]["tasks"].append({"type": "no_such_task"}),
+            "lab.yaml: controller.tasks[4].type: unknown task type 'no_such_task'",
         ),
         (lambda d: d["robots"][0].pop("link"), "lab.yaml: robots[0].link: required field"),
         (lambda d: d["robots"][1].update(id=1), "robots[].id must be unique, repeated: [1]"),

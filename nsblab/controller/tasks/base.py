@@ -17,15 +17,24 @@ not be needed and ``refine`` keeps those the lower-priority velocity makes neces
 
 ``entries()`` lists J's non-zeros; ``jacobian()`` (dense, for tests and the dense reference) and
 the augmented projector's sparse stack are built from them.
+
+A task written on the dense default path (``Task.value``/``jacobian``, see ``Task``) gets a
+``MatrixStep``: J as an (m, 2l) array and the m×m Gram J Jᵀ + λ² I factorised by Cholesky once
+per step, O(m² l + m³), fine up to about a hundred robots. Structured tasks override
+``linearize`` with their own O(l) step; ``value``/``jacobian`` stay their specification.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
-from typing import ClassVar
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from nsblab.config.tasks import TaskParams
 
 
 @dataclass(frozen=True)
@@ -34,7 +43,9 @@ class Formation:
 
     points: (l, 2) control points P_i (m); centres: (l, 2) axle centres C_i (m);
     target: (2,) target position c (m); target_velocity: (2,) its velocity ċ (m/s);
-    obstacles: (n_o, 3) static obstacles as rows (x, y, radius) (m).
+    obstacles: (n_o, 3) static obstacles as rows (x, y, radius) (m);
+    ids: (l,) the robots' ids in row order (None: 0 … l−1); headings: (l,) measured θ_i (rad,
+    None: unknown).
     """
 
     points: np.ndarray
@@ -42,6 +53,16 @@ class Formation:
     target: np.ndarray
     target_velocity: np.ndarray
     obstacles: np.ndarray
+    ids: np.ndarray | None = None
+    headings: np.ndarray | None = None
+
+    def rows_of(self, robot_ids: Sequence[int] | None) -> np.ndarray:
+        """Rows of the given robots that are present, in the given order (None: every row)."""
+        if robot_ids is None:
+            return np.arange(self.size)
+        ids = np.arange(self.size) if self.ids is None else self.ids
+        where = {int(i): k for k, i in enumerate(ids)}
+        return np.array([where[i] for i in robot_ids if i in where], dtype=int)
 
     @property
     def size(self) -> int:
@@ -139,26 +160,202 @@ class TaskStep(ABC):
         return dense
 
 
-class Task(ABC):
-    """A configured task (gain and parameters); ``linearize`` evaluates it at a formation."""
+@dataclass(frozen=True)
+class TaskContext:
+    """What a task may know of its lab besides its own parameters (SI units)."""
 
-    name: ClassVar[str]
+    damping: float = 1e-3  # λ of the damped inverse
+    singular_threshold: float = 1e-6
+    radius_m: float = 0.30  # controller.radius_m
+    arena: tuple[float, float] = (1.6, 1.5)  # width, height (m)
+    robot_ids: tuple[int, ...] = ()  # the lab's robots, config order
+    brute_force: bool | None = None  # the obstacle search (None: by team size)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Task:
+    """A configured task: parameters, gain Λ and the damping λ of its inverse.
+
+    Write a task by giving, at a formation f (``Formation``, rows of p = [p_1; …; p_l]):
+
+        value(f)         σ(p), shape (m,)
+        jacobian(f)      J = ∂σ/∂p, shape (m, 2l), robot row i in columns 2i (x) and 2i+1 (y)
+        desired(f)       σ_d, shape (m,) or a scalar (default 0)
+        desired_rate(f)  σ̇_d, shape (m,), or None for 0 (default)
+        error(f)         σ̃ = σ_d − σ (override to wrap angles)
+
+    and ``Params`` (a ``TaskParams`` subclass) for its lab-file fields. The controller then
+    uses J as a matrix (``MatrixStep``). A task with structure may instead override
+    ``linearize`` and return its own ``TaskStep`` with O(l) products (the built-in tasks do);
+    ``value``/``jacobian`` then stay the specification the fast path is tested against.
+    ``inequality = True`` makes every row a lower bound σ ≥ σ_d, active only while violated and
+    released set-based (as obstacle avoidance is).
+    """
+
+    name: str  # the label in telemetry and traces: the entry's name, else its type
+    type_name: ClassVar[str] = ""  # a built-in's ``type:`` in the lab file
+    Params: ClassVar[type[TaskParams]] = TaskParams
+    inequality: ClassVar[bool] = False
+    error_unit: ClassVar[str] = ""  # unit of ‖σ̃‖ (figures' y-label)
+    title: ClassVar[str] = ""  # a short title for figures
 
     def __init__(self, gain: float, damping: float) -> None:
         self.gain = float(gain)
         self.damping = float(damping)
+        self.name = type(self).type_name or type(self).__name__
+        self.params: TaskParams | None = None
+        self.context = TaskContext(damping=self.damping)
 
-    @abstractmethod
-    def linearize(self, formation: Formation) -> TaskStep:
-        """The task at this formation: error, Jacobian products and telemetry."""
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        dense = cls.value is not Task.value and cls.jacobian is not Task.jacobian
+        if cls.linearize is Task.linearize and not dense:
+            raise TypeError(f"{cls.__name__}: define value() and jacobian(), or linearize()")
+
+    @classmethod
+    def from_params(cls, params: TaskParams, context: TaskContext) -> Task:
+        """The task of a lab-file entry; built-in tasks map it onto their constructor."""
+        task = cls.__new__(cls)
+        Task.__init__(task, params.gain, context.damping)
+        task.params, task.context, task.name = params, context, params.label
+        task.setup()
+        return task
+
+    def _configured(self, params: TaskParams, context: TaskContext) -> Task:
+        """Self with the entry and context attached (for built-ins' ``from_params``)."""
+        self.params, self.context, self.name = params, context, params.label
+        return self
+
+    def setup(self) -> None:
+        """Called once by ``from_params``: precompute from ``self.params``/``self.context``."""
+
+    def members(self, formation: Formation) -> np.ndarray:
+        """Rows of the robots this task acts on (``robots:`` of a local task, else all)."""
+        robots = None if self.params is None else self.params.robots
+        return formation.rows_of(robots)
+
+    # --- the dense default path ---------------------------------------------------------------
+
+    def value(self, formation: Formation) -> np.ndarray:
+        """σ at the formation, shape (m,)."""
+        raise NotImplementedError(f"{type(self).__name__} defines linearize() only")
+
+    def desired(self, formation: Formation) -> np.ndarray | float:
+        """σ_d, shape (m,) or a scalar."""
+        return 0.0
+
+    def desired_rate(self, formation: Formation) -> np.ndarray | None:
+        """σ̇_d, shape (m,), or None for 0."""
+        return None
 
     def error(self, formation: Formation) -> np.ndarray:
-        """σ_d − σ at the formation, shape (m,)."""
-        return self.linearize(formation).error
+        """σ̃ = σ_d − σ at the formation, shape (m,)."""
+        if type(self).linearize is not Task.linearize:
+            return self.linearize(formation).error
+        value = np.asarray(self.value(formation), dtype=float).reshape(-1)
+        return np.asarray(self.desired(formation), dtype=float) - value
 
     def jacobian(self, formation: Formation) -> np.ndarray:
-        """Dense ∂σ/∂p at the formation, shape (m, 2l)."""
+        """J = ∂σ/∂p at the formation, shape (m, 2l)."""
         return self.linearize(formation).jacobian()
+
+    def robot_errors(self, formation: Formation, error: np.ndarray) -> np.ndarray:
+        """The error for telemetry, from σ̃ of every row (default: σ̃ itself)."""
+        return error
+
+    def linearize(self, formation: Formation) -> TaskStep:
+        """The task at this formation; by default J as a matrix (``MatrixStep``)."""
+        error = np.asarray(self.error(formation), dtype=float).reshape(-1)
+        jac = np.asarray(self.jacobian(formation), dtype=float).reshape(error.size, -1)
+        rate = self.desired_rate(formation)
+        rate = None if rate is None else np.asarray(rate, dtype=float).reshape(-1)
+        if not self.inequality:
+            step = MatrixStep(formation.size, error, jac, self.gain, self.damping, rate)
+            step.telemetry = self.robot_errors(formation, error)
+            return step
+        # σ ≥ σ_d: a row is a candidate only while violated (σ̃ > 0), released set-based.
+        active = error > 0
+        step = MatrixStep(
+            formation.size,
+            error[active],
+            jac[active],
+            self.gain,
+            self.damping,
+            None if rate is None else rate[active],
+            set_based=True,
+        )
+        step.telemetry = self.robot_errors(formation, np.maximum(error, 0.0))
+        return step
+
+
+class MatrixStep(TaskStep):
+    """A task given by its Jacobian as a matrix: the default path of a written task.
+
+    J^# y = Jᵀ (J Jᵀ + λ² I)^{-1} y, the m×m Gram factorised once per step (Cholesky). With
+    ``set_based`` (an inequality task) row j is released when (J v_rest)_j ≥ Λ σ̃_j, the lower
+    tasks already opening it at the task's own rate (the obstacle rule, made generic).
+    """
+
+    def __init__(
+        self,
+        size: int,
+        error: np.ndarray,
+        jac: np.ndarray,
+        gain: float,
+        damping: float,
+        sigma_dot_d: np.ndarray | None = None,
+        set_based: bool = False,
+    ) -> None:
+        super().__init__(size, error, gain, damping, sigma_dot_d)
+        self.jac = jac
+        self.set_based = set_based  # rows still to be settled by ``refine``
+        self.bound = set_based  # the rows are lower bounds (kept by the subsets)
+        self.telemetry: np.ndarray = error
+        self._factor: Any = None
+
+    @property
+    def conditional(self) -> bool:
+        return self.set_based and self.rows > 0
+
+    def _subset(self, keep: np.ndarray) -> MatrixStep:
+        rate = None if self.sigma_dot_d is None else self.sigma_dot_d[keep]
+        out = MatrixStep(self.size, self.error[keep], self.jac[keep], self.gain, self.damping, rate)
+        out.telemetry, out.bound = self.telemetry, self.bound
+        return out
+
+    def released(self) -> MatrixStep:
+        return self._subset(np.zeros(self.rows, dtype=bool))
+
+    def refine(self, rest: np.ndarray) -> MatrixStep:
+        return self._subset(self.apply(rest) < self.gain * self.error)
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        return self.jac @ v.reshape(-1)
+
+    def apply_transpose(self, y: np.ndarray) -> np.ndarray:
+        return (self.jac.T @ y).reshape(self.size, 2)
+
+    def solve_gram(self, y: np.ndarray) -> np.ndarray:
+        if self._factor is None:
+            gram = self.jac @ self.jac.T + self.damping**2 * np.eye(self.rows)
+            self._factor = cho_factor(gram)
+        return cho_solve(self._factor, y)
+
+    def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows, cols = np.nonzero(self.jac)
+        return rows, cols, self.jac[rows, cols]
+
+    def jacobian(self) -> np.ndarray:
+        return self.jac
+
+    def robot_error(self) -> np.ndarray:
+        return self.telemetry
+
+    def error_norm(self) -> float:
+        """‖σ̃‖; for an inequality task its largest violation (0 when none)."""
+        if self.bound:
+            return float(self.error.max()) if self.rows else 0.0
+        return super().error_norm()
 
 
 def robot_columns(robots: np.ndarray) -> np.ndarray:

@@ -11,17 +11,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from nsblab.controller.tasks.base import Formation, Task, TaskStep
+from nsblab.config.tasks import CentroidParams
+from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep
 
 
 class CentroidTask(Task):
     """σ = mean p_i driven to the target c, with ċ fed forward."""
 
-    name = "centroid"
+    type_name = "centroid"
+    Params = CentroidParams
+    error_unit = "m"
+    title = "centroid on the target"
 
     def __init__(self, gain: float, damping: float, feed_forward: bool = True) -> None:
         super().__init__(gain, damping)
         self.feed_forward = bool(feed_forward)
+
+    @classmethod
+    def from_params(cls, params: CentroidParams, context: TaskContext) -> CentroidTask:
+        return cls(params.gain, context.damping, params.feed_forward)._configured(params, context)
 
     def linearize(self, formation: Formation) -> CentroidStep:
         error = formation.target - formation.points.sum(axis=0) / formation.size

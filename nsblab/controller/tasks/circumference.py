@@ -11,17 +11,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
+from nsblab.config.tasks import CircumferenceParams
+from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep, robot_columns
 
 
 class CircumferenceTask(Task):
     """σ_i = ½‖p_i − c‖² driven to r²/2 (one row per robot)."""
 
-    name = "circumference"
+    type_name = "circumference"
+    Params = CircumferenceParams
+    error_unit = "m²"
+    title = "distribution on a circumference"
 
     def __init__(self, gain: float, radius_m: float, damping: float) -> None:
         super().__init__(gain, damping)
         self.radius = float(radius_m)
+
+    @classmethod
+    def from_params(cls, params: CircumferenceParams, context: TaskContext) -> CircumferenceTask:
+        task = cls(params.gain, context.radius_m, context.damping)
+        return task._configured(params, context)
 
     def linearize(self, formation: Formation) -> CircumferenceStep:
         diff = formation.points - formation.target

@@ -28,7 +28,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
+from nsblab.config.tasks import ObstacleAvoidanceParams
+from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep, robot_columns
 
 BRUTE_FORCE_MAX = 200  # above this a k-d tree is faster than all pairs
 
@@ -78,7 +79,10 @@ def _nearest_robot_tree(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray,
 class ObstacleAvoidanceTask(Task):
     """σ_i = distance from P_i to its nearest obstacle, held at ≥ d (one row per active robot)."""
 
-    name = "obstacle_avoidance"
+    type_name = "obstacle_avoidance"
+    Params = ObstacleAvoidanceParams
+    error_unit = "m"
+    title = "obstacle avoidance"
 
     def __init__(
         self,
@@ -96,6 +100,20 @@ class ObstacleAvoidanceTask(Task):
         self.threshold = float(threshold)
         self.set_based = activation == "set_based"
         self.brute_force = brute_force  # None: choose by team size
+
+    @classmethod
+    def from_params(
+        cls, params: ObstacleAvoidanceParams, context: TaskContext
+    ) -> ObstacleAvoidanceTask:
+        task = cls(
+            params.gain,
+            params.safety_distance_m,
+            context.damping,
+            context.singular_threshold,
+            params.activation,
+            context.brute_force,
+        )
+        return task._configured(params, context)
 
     def linearize(self, formation: Formation) -> ObstacleStep:
         obstacle, rim, clearance = nearest_obstacles(formation, self.brute_force)

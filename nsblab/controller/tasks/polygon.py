@@ -20,8 +20,9 @@ import math
 
 import numpy as np
 
+from nsblab.config.tasks import PolygonParams
 from nsblab.controller.pinv import solve_cyclic_spd
-from nsblab.controller.tasks.base import Formation, Task, TaskStep, robot_columns
+from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep, robot_columns
 
 SMALL_TEAM = 12  # up to this many robots the l×l Gram is inverted once per step
 
@@ -35,7 +36,10 @@ def angular_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
 class PolygonTask(Task):
     """σ_j = length of edge j of the angular polygon, driven to 2 r sin(π/l)."""
 
-    name = "polygon"
+    type_name = "polygon"
+    Params = PolygonParams
+    error_unit = "m"
+    title = "polygon with equal edges"
 
     def __init__(
         self, gain: float, radius_m: float, damping: float, threshold: float = 1e-6
@@ -47,6 +51,11 @@ class PolygonTask(Task):
     def edge_length(self, size: int) -> float:
         """Desired edge 2 r sin(π/l) (m) for a team of l = size robots."""
         return 2.0 * self.radius * math.sin(math.pi / size)
+
+    @classmethod
+    def from_params(cls, params: PolygonParams, context: TaskContext) -> PolygonTask:
+        task = cls(params.gain, context.radius_m, context.damping, context.singular_threshold)
+        return task._configured(params, context)
 
     def linearize(self, formation: Formation) -> PolygonStep:
         size = formation.size
