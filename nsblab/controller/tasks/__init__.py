@@ -12,19 +12,29 @@ from collections.abc import Sequence
 from nsblab.config.schema import Controller as ControllerConfig
 from nsblab.config.tasks import TaskParams, load_task_class
 from nsblab.controller.tasks.base import Formation, MatrixStep, Task, TaskContext, TaskStep
+from nsblab.controller.tasks.boundary import BoundaryTask
 from nsblab.controller.tasks.centroid import CentroidTask
 from nsblab.controller.tasks.circumference import CircumferenceTask
+from nsblab.controller.tasks.flocking import FlockingTask
+from nsblab.controller.tasks.formation import FormationTask
+from nsblab.controller.tasks.go_to_point import GoToPointTask
 from nsblab.controller.tasks.obstacle_avoidance import ObstacleAvoidanceTask
 from nsblab.controller.tasks.polygon import PolygonTask
+from nsblab.controller.tasks.rendezvous import RendezvousTask
 
 __all__ = [
     "BUILTIN_TASKS",
+    "BoundaryTask",
     "CentroidTask",
     "CircumferenceTask",
+    "FlockingTask",
     "Formation",
+    "FormationTask",
+    "GoToPointTask",
     "MatrixStep",
     "ObstacleAvoidanceTask",
     "PolygonTask",
+    "RendezvousTask",
     "Task",
     "TaskContext",
     "TaskStep",
@@ -39,6 +49,11 @@ BUILTIN_TASKS: dict[str, type[Task]] = {
         CircumferenceTask,
         CentroidTask,
         PolygonTask,
+        GoToPointTask,
+        BoundaryTask,
+        FormationTask,
+        RendezvousTask,
+        FlockingTask,
     )
 }
 

@@ -252,6 +252,11 @@ class Task:
         """σ̃ = σ_d − σ at the formation, shape (m,)."""
         if type(self).linearize is not Task.linearize:
             return self.linearize(formation).error
+        return self._dense_error(formation)
+
+    def _dense_error(self, formation: Formation) -> np.ndarray:
+        if type(self).error is not Task.error:  # the task wraps its own error
+            return np.asarray(self.error(formation), dtype=float).reshape(-1)
         value = np.asarray(self.value(formation), dtype=float).reshape(-1)
         return np.asarray(self.desired(formation), dtype=float) - value
 
@@ -265,8 +270,10 @@ class Task:
 
     def linearize(self, formation: Formation) -> TaskStep:
         """The task at this formation; by default J as a matrix (``MatrixStep``)."""
-        error = np.asarray(self.error(formation), dtype=float).reshape(-1)
-        jac = np.asarray(self.jacobian(formation), dtype=float).reshape(error.size, -1)
+        error = self._dense_error(formation)
+        jac = np.asarray(self.jacobian(formation), dtype=float).reshape(
+            error.size, 2 * formation.size
+        )
         rate = self.desired_rate(formation)
         rate = None if rate is None else np.asarray(rate, dtype=float).reshape(-1)
         if not self.inequality:
