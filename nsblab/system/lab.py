@@ -80,7 +80,11 @@ def emulated_lab_file(
     }
     data.pop("zenoh", None)
     merged = deep_merge(data, local)
-    lab = validate_config(merged, source=source.name)
+    lab = validate_config(merged, source=source.name, base_dir=source.parent)
+    if "tasks" in merged.get("controller", {}):
+        # Resolved entries: a plug-in's file path made absolute, as the copy lives elsewhere.
+        tasks = [t.model_dump(mode="json", exclude_none=True) for t in lab.controller.tasks]
+        merged["controller"] = {**merged["controller"], "tasks": tasks}
     path = run_dir / "lab.yaml"
     path.write_text(yaml.safe_dump(merged, sort_keys=False), encoding="utf-8")
     return lab, path
