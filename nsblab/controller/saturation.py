@@ -13,7 +13,9 @@ may be asymmetric); the units are those of q (m/s).
 * ``worst_case`` — the earlier rule of [12]/[8], as we read it: one symmetric capacity
   κ_1 = min_j min(−lower_j, upper_j) for all actuators; ᾱ_k = min(1, κ_k / ‖q*_k‖_∞) and
   κ_{k+1} = κ_k − ᾱ_k ‖q*_k‖_∞, i.e. each task is assumed to use its infinity norm on every
-  actuator. Always feasible, often over-conservative (the paper's shortcomings 1–3).
+  actuator. Always feasible, often over-conservative (the paper's shortcomings 1–3). In a mixed
+  team κ_1 is the smallest capacity of any robot's wheels, as the paper defines it; the other
+  methods bound every component by its own robot's limit.
 * ``none`` — ᾱ_k = 1; the hardware then clips every wheel on its own.
 * ``sequential_norm`` — the sequential rule on each robot's exact Euclidean speed bound
   ‖r_i + α q*_{k,i}‖ ≤ v_i,max (r_i the command already granted to robot i): a quadratic in α
