@@ -69,8 +69,8 @@ class FormationTask(Task):
     def _layout(self, f: Formation) -> tuple[np.ndarray, np.ndarray, int | None, bool]:
         """Rows of the followers (n,), their desired offsets from the anchor R(φ)(s_j − s_0)
         (n, 2), the anchor's row (None: no member present) and whether it is a fixed leader."""
-        ids = np.arange(f.size) if f.ids is None else f.ids
-        present = [k for k, i in enumerate(self._ids) if i in set(ids.tolist())]
+        seen = set(range(f.size) if f.ids is None else f.ids.tolist())
+        present = [k for k, i in enumerate(self._ids) if i in seen]
         if not present:
             return np.zeros(0, dtype=int), np.zeros((0, 2)), None, False
         rows = f.rows_of([self._ids[k] for k in present])
