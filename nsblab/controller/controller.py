@@ -104,10 +104,11 @@ class Controller:
     def __init__(
         self,
         lab: Lab,
+        mission: Any = None,
+        *,
         method: str | None = None,
         space: str | None = None,
         projection: str | None = None,
-        mission: Any = None,
     ) -> None:
         cfg = lab.controller
         self.method = check_method(method if method is not None else cfg.saturation.method)
