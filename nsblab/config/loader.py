@@ -51,9 +51,38 @@ def load_config(name_or_path: str | Path = "paper", overrides: dict[str, Any] | 
         ) from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{path.name}: the top level must be a mapping of sections")
+    data = inline_mission_file(data, path.parent, path.name)
     if overrides:
         data = deep_merge(data, overrides)
     return validate_config(data, source=path.name)
+
+
+def inline_mission_file(data: dict[str, Any], base_dir: Path, source: str) -> dict[str, Any]:
+    """``mission: {file: PATH}`` replaced by that file's mission (PATH relative to base_dir, else
+    to the built-in configs' folder, as ``missions/paper-escort.yaml``).
+
+    The mission file is a mapping of mission fields, or of a ``mission:`` section; fields
+    written beside ``file`` override it.
+    """
+    mission = data.get("mission")
+    if not isinstance(mission, dict) or "file" not in mission:
+        return data
+    name = mission["file"]
+    path = base_dir / str(name)
+    if not path.is_file():  # a copy of a built-in lab still finds the built-in mission
+        path = BUILTIN_DIR / str(name) if (BUILTIN_DIR / str(name)).is_file() else path
+    if not isinstance(name, str) or not path.is_file():
+        raise ConfigError(f"{source}: mission.file: no such mission file {str(path)!r}")
+    try:
+        spec = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path.name}: cannot read the mission file: {exc}") from exc
+    if isinstance(spec, dict) and isinstance(spec.get("mission"), dict):
+        spec = spec["mission"]
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{path.name}: a mission file is a mapping of mission fields")
+    rest = {k: v for k, v in mission.items() if k != "file"}
+    return {**data, "mission": deep_merge(spec, rest)}
 
 
 def validate_config(data: dict[str, Any], source: str = "<config>") -> Lab:

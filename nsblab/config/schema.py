@@ -10,7 +10,18 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    field_validator,
+    model_validator,
+)
+
+from nsblab.config.mission import Condition as ConditionSpec
+from nsblab.config.mission import parse_condition
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
@@ -297,8 +308,50 @@ class Controller(Strict):
 # --- mission --------------------------------------------------------------------------------
 
 
+# A phase's name is a trace state and a bus phase: short, and none of the machine's own states.
+PhaseName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_-]{0,31}$")]
+RESERVED_PHASES = ("waiting", "paused", "stopped")
+Until = Annotated[
+    ConditionSpec,
+    PlainValidator(lambda v: parse_condition(v)),
+    PlainSerializer(lambda c: c.to_data()),
+]
+
+
+class PhaseRoute(Strict):
+    """A route of the phase's own (replacing the mission's), at its own speed if given."""
+
+    waypoints: list[Point] = Field(min_length=1)
+    speed_m_s: PositiveFloat | None = None
+
+
+class Phase(Strict):
+    """One phase of a mission: its task hierarchy, the target's motion and what ends it.
+
+    ``target``: ``still`` (not moved), ``route`` (along the mission's waypoints), a route of
+    its own, or ``free`` (not commanded: moved by hand in a lab, still offline). ``then``: the
+    phase entered when ``until`` holds (default the next one; the last phase stays), or ``stop``.
+    """
+
+    name: PhaseName
+    tasks: list[TaskConfig] | None = Field(default=None, min_length=1)  # None: controller.tasks
+    target: Literal["still", "route", "free"] | PhaseRoute = "still"
+    until: Until = Field(default_factory=lambda: parse_condition("never"))
+    then: str | None = None
+
+    @property
+    def moves(self) -> bool:
+        """Whether the target is driven along a route in this phase."""
+        return self.target == "route" or isinstance(self.target, PhaseRoute)
+
+
 class Mission(Strict):
-    """The escort mission: where the target starts, where it goes and when it sets off."""
+    """The mission: where the target starts and goes, and its phases.
+
+    Without ``phases`` it is the paper's escort, compiled by ``phase_list`` to the phases
+    entrapping (until the start rule), escorting (the route, until arrived and entrapped) and
+    done; a lab file may also write ``mission: {file: PATH}`` (read by the loader).
+    """
 
     target_start: Point = Point(x=0.80, y=1.10)
     waypoints: list[Point] = [Point(x=0.76, y=0.70)]
@@ -308,6 +361,48 @@ class Mission(Strict):
     entrapment_tolerance_m: PositiveFloat = 0.01
     arrival_tolerance_m: PositiveFloat = 0.01
     duration_s: PositiveFloat = 60.0
+    phases: list[Phase] | None = Field(default=None, min_length=1)
+    on_move: str | None = None  # where a move_target in the last phase goes (None: re-route only)
+
+    def phase_list(self) -> list[Phase]:
+        """The phases to run: ``phases``, or the escort the legacy fields describe."""
+        if self.phases is not None:
+            return list(self.phases)
+        start = {"entrapped": "entrapped", "immediately": "always"}.get(
+            self.start_moving, {"timeout_s": self.start_after_s}
+        )
+        if start == {"timeout_s": 0.0}:
+            start = "always"
+        return [
+            Phase(name="entrapping", target="still", until=start),
+            Phase(name="escorting", target="route", until={"all": ["arrived", "entrapped"]}),
+            Phase(name="done", target="still", until="never"),
+        ]
+
+    def move_phase(self) -> str | None:
+        """The phase a move request in the last phase enters (the escort: entrapping anew)."""
+        return "entrapping" if self.phases is None else self.on_move
+
+    @model_validator(mode="after")
+    def _phases_consistent(self) -> Mission:
+        legacy = sorted({"start_moving", "start_after_s"} & self.model_fields_set)
+        if self.phases is not None and legacy:
+            raise ValueError(
+                f"{legacy[0]}: only for a mission without phases (with phases, the first "
+                "phase's until says when the target sets off; phases: null keeps the escort)"
+            )
+        names = [p.name for p in self.phase_list()]
+        for i, name in enumerate(names):
+            if name in RESERVED_PHASES:
+                raise ValueError(f"phases[{i}].name: {name!r} is one of the machine's own states")
+            if names.index(name) != i:
+                raise ValueError(f"phases[{i}].name: phase {name!r} listed twice")
+        for i, phase in enumerate(self.phase_list()):
+            if phase.then not in (None, "stop", *names):
+                raise ValueError(f"phases[{i}].then: no phase {phase.then!r} (phases: {names})")
+        if self.on_move is not None and self.on_move not in names:
+            raise ValueError(f"on_move: no phase {self.on_move!r} (phases: {names})")
+        return self
 
 
 # --- zenoh ----------------------------------------------------------------------------------
@@ -420,7 +515,24 @@ class Lab(Strict):
                 return r
         raise KeyError(f"no robot with id {robot_id} in lab {self.lab!r}")
 
+    @model_validator(mode="after")
+    def _phase_errors_name_their_tasks(self) -> Lab:
+        for i, phase in enumerate(self.mission.phase_list()):
+            labels = task_labels(phase.tasks or self.controller.tasks)
+            for label in phase.until.task_labels():
+                if label not in labels:
+                    raise ValueError(
+                        f"mission.phases[{i}].until.errors_below.{label}: no task {label!r} in "
+                        f"this phase (tasks: {', '.join(labels)})"
+                    )
+        return self
+
     @property
     def polygon_edge_m(self) -> float:
         """Desired edge of the regular polygon inscribed in the escort circle: 2 r sin(π/l)."""
         return 2 * self.controller.radius_m * math.sin(math.pi / len(self.robots))
+
+
+def task_labels(tasks: list) -> list[str]:
+    """The labels a hierarchy's tasks carry in telemetry and traces (a name, else the type)."""
+    return [getattr(t, "name", None) or t.type for t in tasks]

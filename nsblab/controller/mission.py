@@ -1,13 +1,18 @@
-"""The escort mission: a small state machine shared by the offline simulation and the live node.
+"""A mission as data: a state machine over the lab's phases, shared by the offline simulation
+and the live node.
 
 States::
 
-    waiting ──start()──▶ entrapping ──start rule──▶ escorting ──arrived and entrapped──▶ done
-       ▲                      │  ▲                       │                              │
+    waiting ──start()──▶ phase 1 ──until──▶ phase 2 ──until──▶ … ──▶ last phase
+       ▲                      │                                          │
        └──── stop() from any state goes to ``stopped``; start() from there begins anew ─┘
 
-``pause()``/``resume()`` freeze the machine without leaving its state: while paused the robots
-are held still (``drive`` is False) and the target is not told to move.
+The phases are ``lab.mission.phase_list()`` (config/schema.py): each names its task hierarchy,
+the target's motion (still, the route, a route of its own, free) and the condition ``until``
+(config/mission.py) that ends it, and ``then`` where to go. The paper's escort is the three
+phases entrapping (until ``entrapped``, the start rule), escorting (the route, until arrived and
+entrapped) and done. ``pause()``/``resume()`` freeze the machine without leaving its phase:
+while paused the robots are held still (``drive`` is False) and the target is not told to move.
 
 **Entrapment** is measured on the control points P (the points the controller steers, Δ_P ahead
 of the axle centre C along the heading), never on C, so the criterion and the tasks agree. With
@@ -20,26 +25,30 @@ l robots, target c, circle radius r = ``controller.radius_m`` and tolerance
 
 the edges joining robots consecutive in polar angle around c (as the polygon task orders them).
 
-**Start rule** (``mission.start_moving``): the target sets off when the team is first entrapped
-(``entrapped``), at once (``immediately``) or ``start_after_s`` seconds after start
-(``after``, counted on the mission clock, pauses included).
+**Phase clock**: a phase entered by ``start()`` or a move request starts its clock at the next
+``update``; one entered because the previous phase's condition held starts it then. Within one
+update the machine enters phases for as long as their conditions hold (at most once each), so
+the escort goes entrapping → escorting → done in the update where all three hold.
 
-**Arrival**: the target has *arrived* when it has come within ``mission.arrival_tolerance_m`` of
-each waypoint in turn (so a route that returns to its start is not over at the start; a target
-moving at 2 cm/s spends ~14 samples of 70 ms inside a 1 cm tolerance); the time of that is
-``target_arrived_at`` (the summary's ``destination_reached_time_s``). The mission is **done** at
-the first instant after arrival at which the team is entrapped around the target again
-(``done_at``).
+**Arrival**: in a phase whose target moves, the target has *arrived* when it has come within
+``mission.arrival_tolerance_m`` of each waypoint in turn (so a route that returns to its start
+is not over at the start; a target moving at 2 cm/s spends ~14 samples of 70 ms inside a 1 cm
+tolerance); the time of that is ``target_arrived_at`` (the summary's
+``destination_reached_time_s``). ``target_started_at`` is the first entry into a moving phase and
+``done_at`` the entry into the last phase.
 
 **Snapshot**: ``snapshot()`` is the machine as a JSON-able dict (state, pause, route, the next
-waypoint's index, the event times and the clock ``t``, all on the mission clock);
-``restore(data)`` takes one back, or raises ValueError naming what makes it impossible (an
-unknown state, a waypoint index past the route, an event time after ``t``, …) and leaves the
-mission unchanged.
+waypoint's index, the event times, the phase clock, what the conditions have held since, and a
+fingerprint of the mission, all on the mission clock); ``restore(data)`` takes one back, or
+raises ValueError naming what makes it impossible (an unknown state, a waypoint index past the
+route, an event time after ``t``, another mission's snapshot, …) and leaves the mission
+unchanged. A snapshot without the phase fields (older nodes) takes the phase from its state.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -47,15 +56,16 @@ from enum import Enum
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
 
-from nsblab.config.schema import Lab
+from nsblab.config.mission import Condition
+from nsblab.config.schema import Lab, Phase, PhaseRoute
 from nsblab.khepera.kinematics import control_points
 
 
 class MachineState(str, Enum):
-    """The escort machine's own states (the bus reports them, plus paused and e-stop, as the
-    mission phase)."""
+    """The escort's states: the machine's own (waiting, stopped) and the paper escort's phases
+    (equal to the phase names as strings; the bus reports them, plus paused and e-stop)."""
 
     WAITING = "waiting"
     ENTRAPPING = "entrapping"
@@ -64,9 +74,9 @@ class MachineState(str, Enum):
     STOPPED = "stopped"
 
 
-#: Integer codes of the states, for traces (index into this tuple).
+#: Integer codes of the escort's states, for traces (index into this tuple); a mission's own
+#: are ``Mission.state_names``.
 STATE_NAMES: tuple[str, ...] = tuple(s.value for s in MachineState)
-_ACTIVE = (MachineState.ENTRAPPING, MachineState.ESCORTING, MachineState.DONE)
 
 
 def polar_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -119,16 +129,17 @@ def entrapment(
 
 @dataclass
 class Mission:
-    """The escort mission of one lab: call ``start()``, then ``update`` at every pose sample.
+    """The mission of one lab: call ``start()``, then ``update`` at every pose sample.
 
-    ``update(t, poses, target_position)`` takes the mission clock t (s), the measured axle-centre
-    poses (l, 3) and the measured target position (2,), and returns the new state. ``drive`` says
-    whether the controller should drive the robots; ``target_should_move`` whether the target
-    should be travelling along ``waypoints``.
+    ``update(t, poses, target_position, robot_ids, errors)`` takes the mission clock t (s), the
+    measured axle-centre poses (l, 3), the measured target position (2,) and the task errors of
+    the last control cycle (by label), and returns the new state: ``waiting``, a phase name or
+    ``stopped``. ``drive`` says whether the controller should drive the robots;
+    ``target_should_move`` whether the target should be travelling along ``waypoints``.
     """
 
     lab: Lab
-    state: MachineState = MachineState.WAITING
+    state: str = MachineState.WAITING.value
     paused: bool = False
     waypoints: list[np.ndarray] = field(default_factory=list)
     started_at: float | None = None
@@ -140,31 +151,53 @@ class Mission:
     last: Entrapment | None = None
     t: float | None = None  # mission clock at the last update (s)
     events: list[tuple[float | None, str]] = field(default_factory=list)  # (t or None, what)
-    _leg_t: float | None = None  # start of the current leg (start() or a move request)
-    _leg_pending: bool = False
+    phase_index: int | None = None  # into ``phases``; None while waiting or stopped
+    phase_t0: float | None = None  # the phase clock's start (s)
+    held_since: dict[str, float] = field(default_factory=dict)  # condition path → since (s)
+    next_requested: bool = False  # an operator's ``next`` in this phase
+    route_version: int = 0  # counts route changes, so a simulated target can follow them
+    _leg_pending: bool = False  # the phase clock starts at the next update
     _next_waypoint: int = 0
+    _errors: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.phases = self.lab.mission.phase_list()
+        self.names = [p.name for p in self.phases]
         if not self.waypoints:
-            self.waypoints = [np.array([w.x, w.y], dtype=float) for w in self.lab.mission.waypoints]
+            self.waypoints = _route(self.lab.mission.waypoints)
         self._delta_p = {r.id: r.delta_p_m for r in self.lab.robots}
         self._ids = [r.id for r in self.lab.robots]
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Integer codes of the states, for traces: waiting, the phases, stopped."""
+        return (MachineState.WAITING.value, *self.names, MachineState.STOPPED.value)
+
+    @property
+    def phase(self) -> Phase | None:
+        return None if self.phase_index is None else self.phases[self.phase_index]
+
+    @property
+    def speed_m_s(self) -> float:
+        """The target's speed along the current route (m/s)."""
+        own = self.phase.target if self.phase is not None else None
+        speed = own.speed_m_s if isinstance(own, PhaseRoute) else None
+        return speed or self.lab.mission.target_speed_m_s
 
     # --- commands ---------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Begin the mission (from ``waiting``, or anew from ``stopped``); the leg clock starts at
-        the next ``update``."""
-        if self.state not in (MachineState.WAITING, MachineState.STOPPED):
+        """Begin the mission (from ``waiting``, or anew from ``stopped``); the phase clock starts
+        at the next ``update``."""
+        if self.active:
             return
         self._reset_times()
-        self.state = MachineState.ENTRAPPING
         self.paused = False
-        self._leg_pending = True
+        self._enter(0, None)
         self._log("start")
 
     def pause(self) -> None:
-        if self.state in _ACTIVE and not self.paused:
+        if self.active and not self.paused:
             self.paused = True
             self._log("pause")
 
@@ -175,25 +208,39 @@ class Mission:
 
     def stop(self) -> None:
         """End the mission: robots stopped, target not moved, until ``start()`` again."""
-        if self.state is not MachineState.STOPPED:
-            self.state = MachineState.STOPPED
+        if self.state != MachineState.STOPPED:
+            self.state, self.phase_index = MachineState.STOPPED.value, None
             self.paused = False
             self._log("stop")
 
+    def next_phase(self) -> str:
+        """An operator's ``next``: '' if the current phase's condition counts it, else why not.
+
+        The phase ends at the next ``update`` (its condition then holds, ``operator`` in it)."""
+        phase = self.phase
+        if phase is None:
+            return f"no phase to end in {self.state}"
+        if not phase.until.uses("operator"):
+            return f"phase {phase.name!r} does not end on the operator (until {phase.until.text()})"
+        self.next_requested = True
+        self._log("next")
+        return ""
+
     def request_move(self, waypoints: Sequence[Sequence[float]]) -> None:
-        """Send the target to new waypoints (m). While escorting it just re-routes; after
-        ``done`` a new leg begins: the team entraps again and the start rule applies anew."""
+        """Send the target to new waypoints (m). In a phase it re-routes; in the last phase of a
+        mission with ``on_move`` (the escort: entrapping) a new leg begins there."""
         route = [np.asarray(w, dtype=float).reshape(2) for w in waypoints]
         if not route or not all(np.all(np.isfinite(w)) for w in route):
             raise ValueError("a move request needs at least one finite (x, y) waypoint")
         self.waypoints = route
         self._next_waypoint = 0
+        self.route_version += 1
         self.target_arrived_at = None
         self.done_at = None
-        if self.state is MachineState.DONE:
-            self.state = MachineState.ENTRAPPING
+        again = self.lab.mission.move_phase()
+        if self.phase_index == len(self.phases) - 1 and again is not None:
+            self._enter(self.names.index(again), None)
             self.target_started_at = None
-            self._leg_pending = True
         self._log(f"move to {[tuple(np.round(w, 3)) for w in route]}")
 
     # --- the machine ------------------------------------------------------------------------
@@ -201,16 +248,17 @@ class Mission:
     @property
     def drive(self) -> bool:
         """Whether the controller should drive the robots now (else they are held still)."""
-        return self.state in _ACTIVE and not self.paused
+        return self.active and not self.paused
 
     @property
     def active(self) -> bool:
-        """Entrapping, escorting or done, paused or not."""
-        return self.state in _ACTIVE
+        """In a phase, paused or not."""
+        return self.phase_index is not None
 
     @property
     def target_should_move(self) -> bool:
-        return self.state is MachineState.ESCORTING and not self.paused and not self.arrived
+        phase = self.phase
+        return phase is not None and phase.moves and not self.paused and not self.arrived
 
     @property
     def arrived(self) -> bool:
@@ -223,17 +271,19 @@ class Mission:
         poses: np.ndarray,
         target_position: np.ndarray,
         robot_ids: Sequence[int] | None = None,
-    ) -> MachineState:
+        errors: Mapping[str, float] | None = None,
+    ) -> str:
         """Advance the machine with one pose sample taken at mission time t (s).
 
         ``robot_ids`` names the robots of ``poses`` (default: all the lab's robots, in order); a
-        team that lost robots is judged on the robots it still has.
+        team that lost robots is judged on the robots it still has. ``errors`` are the task
+        errors of the last control cycle, by label (for ``errors_below``).
         """
         self.t = t
-        if self.state not in _ACTIVE:
+        if not self.active:
             return self.state
         if self._leg_pending:
-            self._leg_t, self._leg_pending = t, False
+            self.phase_t0, self._leg_pending = t, False
             if self.started_at is None:
                 self.started_at = t
         ids = self._ids if robot_ids is None else list(robot_ids)
@@ -250,25 +300,80 @@ class Mission:
             self._log("entrapped")
         if self.paused:
             return self.state
-        if self.state is MachineState.ENTRAPPING and self._start_rule(t):
-            self.state = MachineState.ESCORTING
-            self.target_started_at = t
-            self._log("target sets off")
-        if self.state is MachineState.ESCORTING:
-            self._track_arrival(t, target)
-            if self.arrived and self.entrapped:
-                self.state = MachineState.DONE
-                self.done_at = t
-                self._log("done")
+        self._errors = dict(errors or {})
+        for _ in range(len(self.phases)):
+            phase = self.phase
+            assert phase is not None and self.phase_index is not None
+            if phase.moves:
+                self._track_arrival(t, target)
+            if not self._holds(phase.until, t):
+                break
+            then = phase.then
+            if then == "stop":
+                self.stop()
+                break
+            following = self.phase_index + 1 if then is None else self.names.index(then)
+            if following >= len(self.phases):
+                break  # the last phase stays
+            self._enter(following, t)
         return self.state
 
-    def _start_rule(self, t: float) -> bool:
-        rule = self.lab.mission.start_moving
-        if rule == "immediately":
-            return True
-        if rule == "after":
-            return self._leg_t is not None and t - self._leg_t >= self.lab.mission.start_after_s
-        return self.entrapped
+    def _enter(self, index: int, t: float | None) -> None:
+        """Enter phase ``index`` at t (None: its clock starts at the next update)."""
+        self.phase_index, self.state = index, self.names[index]
+        self.phase_t0, self._leg_pending = t, t is None
+        self.held_since, self.next_requested, self._errors = {}, False, {}
+        phase = self.phases[index]
+        if isinstance(phase.target, PhaseRoute):
+            self.waypoints = _route(phase.target.waypoints)
+            self._next_waypoint, self.target_arrived_at = 0, None
+            self.route_version += 1
+        if t is None:
+            return  # entered by a command, which logs itself
+        last = index == len(self.phases) - 1
+        if phase.moves and self.target_started_at is None:
+            self.target_started_at = t
+            self._log("target sets off")
+        if last:
+            self.done_at = t
+            self._log("done")
+        if not last and not (phase.moves and self.target_started_at == t):
+            self._log(f"phase {phase.name}")
+
+    def _holds(self, condition: Condition, t: float) -> bool:
+        """Whether ``condition`` holds now, and has for its ``for_s``."""
+        if condition.kind in ("all", "any"):
+            parts = [self._holds(p, t) for p in condition.parts]  # every clock kept up
+            now = all(parts) if condition.kind == "all" else any(parts)
+        else:
+            now = self._leaf(condition, t)
+        if not condition.for_s:
+            return now
+        if not now:
+            self.held_since.pop(condition.path, None)
+            return False
+        since = self.held_since.setdefault(condition.path, t)
+        return t - since >= condition.for_s
+
+    def _leaf(self, condition: Condition, t: float) -> bool:
+        kind = condition.kind
+        if kind == "entrapped":
+            tolerance = condition.tolerance_m
+            if tolerance is None or self.last is None:
+                return self.entrapped
+            return self.last.worst <= tolerance
+        if kind == "arrived":
+            return self.arrived
+        if kind == "errors_below":
+            return all(
+                self._errors.get(name, math.inf) < bound for name, bound in condition.thresholds
+            )
+        if kind == "timeout_s":
+            assert condition.timeout_s is not None
+            return self.phase_t0 is not None and t - self.phase_t0 >= condition.timeout_s
+        if kind == "operator":
+            return self.next_requested
+        return kind == "always"
 
     def _track_arrival(self, t: float, target: np.ndarray) -> None:
         tolerance = self.lab.mission.arrival_tolerance_m
@@ -288,6 +393,46 @@ class Mission:
     def _log(self, what: str) -> None:
         self.events.append((self.t, what))
 
+    # --- for operators ----------------------------------------------------------------------
+
+    def until_text(self) -> str:
+        """What ends the current phase, in words ('' outside a phase)."""
+        phase = self.phase
+        if phase is None:
+            return ""
+        then = phase.then or (
+            self.names[self.phase_index + 1]
+            if self.phase_index is not None and self.phase_index + 1 < len(self.names)
+            else ""
+        )
+        return f"until {phase.until.text()}" + (f", then {then}" if then else "")
+
+    def progress_text(self) -> str:
+        """How far the current phase's condition is: ``arrived ✓, entrapped ✗ (0.018 m)``."""
+        phase = self.phase
+        if phase is None:
+            return ""
+        parts = []
+        for node in phase.until.nodes():
+            if node.kind in ("all", "any", "never", "always"):
+                continue
+            ok = self._leaf(node, self.t if self.t is not None else 0.0)
+            parts.append(f"{node.kind.removesuffix('_s')} {'✓' if ok else '✗'}{self._how(node)}")
+        return ", ".join(parts)
+
+    def _how(self, node: Condition) -> str:
+        if node.kind == "entrapped" and self.last is not None:
+            return f" ({self.last.worst:.3f} m)"
+        if node.kind == "errors_below":
+            return (
+                " ("
+                + ", ".join(f"{n} {self._errors.get(n, math.nan):.3g}" for n, _ in node.thresholds)
+                + ")"
+            )
+        if node.kind == "timeout_s" and self.phase_t0 is not None and self.t is not None:
+            return f" ({self.t - self.phase_t0:.1f} s)"
+        return ""
+
     # --- snapshot ---------------------------------------------------------------------------
 
     @property
@@ -295,37 +440,56 @@ class Mission:
         """Index in ``waypoints`` of the next one the target has to reach."""
         return self._next_waypoint
 
+    @property
+    def fingerprint(self) -> str:
+        """A hash of the phases and route settings: a snapshot belongs to this mission."""
+        spec = self.lab.mission.model_dump(mode="json", exclude={"duration_s"})
+        spec["phases"] = [p.model_dump(mode="json") for p in self.phases]
+        return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
     def snapshot(self) -> dict[str, Any]:
         """The machine's state, JSON-able; ``restore`` takes it back."""
         return {
-            "state": self.state.value,
+            "state": self.state,
             "paused": self.paused,
             "waypoints": [[float(x), float(y)] for x, y in self.waypoints],
             "next_waypoint": self._next_waypoint,
             "t": self.t,
             **{name: getattr(self, name) for name in _EVENT_TIMES},
-            "leg_t": self._leg_t,
+            "leg_t": self.phase_t0,
             "leg_pending": self._leg_pending,
+            "phase": self.phase_index,
+            "held_since": dict(self.held_since),
+            "next_requested": self.next_requested,
+            "fingerprint": self.fingerprint,
         }
 
     def restore(self, data: Mapping[str, Any]) -> None:
         """Take back a ``snapshot()``; ValueError (the mission unchanged) if it is impossible."""
         try:
-            snap = _Snapshot.model_validate(dict(data))
+            snap = _Snapshot.model_validate(dict(data), context={"mission": self})
         except ValidationError as exc:
             err = exc.errors(include_url=False, include_input=False)[0]
             where = ".".join(map(str, err["loc"])) or "snapshot"
             raise ValueError(f"{where}: {str(err['msg']).removeprefix('Value error, ')}") from None
-        self.state = MachineState(snap.state)
+        self.state = snap.state
+        self.phase_index = self.names.index(snap.state) if snap.state in self.names else None
         self.paused = snap.paused
         self.waypoints = [np.array(w, dtype=float) for w in snap.waypoints]
         self._next_waypoint = snap.next_waypoint
         self.t = snap.t
         for name in _EVENT_TIMES:
             setattr(self, name, getattr(snap, name))
-        self._leg_t, self._leg_pending = snap.leg_t, snap.leg_pending
+        self.phase_t0, self._leg_pending = snap.leg_t, snap.leg_pending
+        self.held_since = dict(snap.held_since)
+        self.next_requested = snap.next_requested
         self.entrapped, self.last = False, None  # judged anew at the next update
+        self.route_version += 1
         self._log("restored")
+
+
+def _route(points: Sequence[Any]) -> list[np.ndarray]:
+    return [np.array([w.x, w.y], dtype=float) for w in points]
 
 
 _EVENT_TIMES = ("started_at", "entrapped_at", "target_started_at", "target_arrived_at", "done_at")
@@ -333,11 +497,12 @@ _Time = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 
 class _Snapshot(BaseModel):
-    """A mission snapshot as ``restore`` accepts it: every field present and consistent."""
+    """A mission snapshot as ``restore`` accepts it: every field present and consistent, and
+    of this mission (the phase fields may be missing in an older node's snapshot)."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    state: MachineState = Field(strict=False)  # its value, as the JSON file holds it
+    state: str
     paused: bool
     waypoints: list[
         Annotated[
@@ -353,29 +518,39 @@ class _Snapshot(BaseModel):
     done_at: _Time | None
     leg_t: _Time | None
     leg_pending: bool
+    phase: Annotated[int, Field(ge=0)] | None = None
+    held_since: dict[str, _Time] = {}
+    next_requested: bool = False
+    fingerprint: str | None = None
 
     @model_validator(mode="after")
-    def _possible(self) -> _Snapshot:
-        active = self.state in _ACTIVE
+    def _possible(self, info: ValidationInfo) -> _Snapshot:
+        mission: Mission = info.context["mission"]
+        names = mission.names
+        if self.fingerprint is not None and self.fingerprint != mission.fingerprint:
+            raise ValueError("mission changed since the snapshot")
+        if self.state not in (MachineState.WAITING, MachineState.STOPPED, *names):
+            raise ValueError(f"unknown state {self.state!r} (phases: {', '.join(names)})")
+        active = self.state in names
+        if self.phase is not None and (not active or names.index(self.state) != self.phase):
+            raise ValueError(f"phase {self.phase} is not the state {self.state!r}")
+        phase = mission.phases[names.index(self.state)] if active else None
         if self.next_waypoint > len(self.waypoints):
             raise ValueError(
                 f"next waypoint {self.next_waypoint} past a route of {len(self.waypoints)}"
             )
-        if active and not self.waypoints:
-            raise ValueError(f"{self.state.value} without a route")
+        if phase is not None and phase.moves and not self.waypoints:
+            raise ValueError(f"{self.state} without a route")
         if self.paused and not active:
-            raise ValueError(f"paused in {self.state.value}")
-        if self.state in (MachineState.ESCORTING, MachineState.DONE) and (
-            self.target_started_at is None
-        ):
-            raise ValueError(f"{self.state.value} but the target never set off")
-        if self.state is MachineState.DONE and (
-            self.done_at is None or self.next_waypoint < len(self.waypoints)
-        ):
-            raise ValueError("done before the target arrived")
+            raise ValueError(f"paused in {self.state}")
+        if phase is not None and phase.moves and self.target_started_at is None:
+            raise ValueError(f"{self.state} but the target never set off")
+        if active and names.index(self.state) == len(names) - 1 and self.done_at is None:
+            raise ValueError(f"{self.state} (the last phase) without a time it was entered")
         if active and not self.leg_pending and self.started_at is None:
-            raise ValueError(f"{self.state.value} without a start time")
+            raise ValueError(f"{self.state} without a start time")
         times = {name: getattr(self, name) for name in (*_EVENT_TIMES, "leg_t")}
+        times.update({f"held_since.{k}": v for k, v in self.held_since.items()})
         late = [
             name
             for name, value in times.items()

@@ -50,7 +50,7 @@ def _lab(start_moving: str) -> Lab:
         overrides={
             "lab": f"t{uuid.uuid4().hex[:10]}",
             "zenoh": {},
-            "mission": {"start_moving": start_moving, "waypoints": ROUTE},
+            "mission": {"phases": None, "start_moving": start_moving, "waypoints": ROUTE},
         },
     )
 

@@ -30,6 +30,9 @@ def ring_poses(
 
 
 def lab_with(**mission):
+    """The paper lab; legacy start rules replace its phases by the escort they compile to."""
+    if {"start_moving", "start_after_s"} & set(mission):
+        mission = {"phases": None, **mission}
     return load_config("paper", overrides={"mission": mission} if mission else None)
 
 
@@ -75,20 +78,20 @@ def test_the_criterion_is_judged_on_P_not_on_the_axle_centre():
 
 def test_waiting_until_started_then_entrapping_escorting_done():
     mission = Mission(lab_with())
-    assert mission.state is MachineState.WAITING and not mission.drive
-    assert mission.update(0.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.WAITING
+    assert mission.state == MachineState.WAITING and not mission.drive
+    assert mission.update(0.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.WAITING
     mission.start()
-    assert mission.update(0.0, ring_poses(TARGET, 0.45), TARGET) is MachineState.ENTRAPPING
+    assert mission.update(0.0, ring_poses(TARGET, 0.45), TARGET) == MachineState.ENTRAPPING
     assert mission.drive and not mission.target_should_move
-    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.ESCORTING
+    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.ESCORTING
     assert mission.entrapped_at == 1.0 and mission.target_started_at == 1.0
     assert mission.target_should_move
     goal = np.array([0.76, 0.70])
     # The target arrives while the team lags behind: arrival is recorded, done waits.
-    assert mission.update(21.0, ring_poses(TARGET, 0.30), goal) is MachineState.ESCORTING
+    assert mission.update(21.0, ring_poses(TARGET, 0.30), goal) == MachineState.ESCORTING
     assert mission.target_arrived_at == 21.0 and mission.done_at is None
     assert not mission.target_should_move
-    assert mission.update(23.0, ring_poses(goal, 0.30), goal) is MachineState.DONE
+    assert mission.update(23.0, ring_poses(goal, 0.30), goal) == MachineState.DONE
     assert mission.done_at == 23.0
     assert mission.drive  # the team keeps holding the formation
 
@@ -96,12 +99,12 @@ def test_waiting_until_started_then_entrapping_escorting_done():
 def test_start_rule_immediately_and_after():
     now = Mission(lab_with(start_moving="immediately"))
     now.start()
-    assert now.update(0.0, ring_poses(TARGET, 0.5), TARGET) is MachineState.ESCORTING
+    assert now.update(0.0, ring_poses(TARGET, 0.5), TARGET) == MachineState.ESCORTING
     later = Mission(lab_with(start_moving="after", start_after_s=1.0))
     later.start()
-    assert later.update(2.0, ring_poses(TARGET, 0.5), TARGET) is MachineState.ENTRAPPING
-    assert later.update(2.9, ring_poses(TARGET, 0.5), TARGET) is MachineState.ENTRAPPING
-    assert later.update(3.0, ring_poses(TARGET, 0.5), TARGET) is MachineState.ESCORTING
+    assert later.update(2.0, ring_poses(TARGET, 0.5), TARGET) == MachineState.ENTRAPPING
+    assert later.update(2.9, ring_poses(TARGET, 0.5), TARGET) == MachineState.ENTRAPPING
+    assert later.update(3.0, ring_poses(TARGET, 0.5), TARGET) == MachineState.ESCORTING
 
 
 def test_pause_freezes_and_resume_continues():
@@ -110,11 +113,11 @@ def test_pause_freezes_and_resume_continues():
     mission.update(0.0, ring_poses(TARGET, 0.5), TARGET)
     mission.pause()
     assert not mission.drive
-    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.ENTRAPPING
+    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.ENTRAPPING
     assert mission.entrapped_at == 1.0  # still measured while paused
     assert not mission.target_should_move
     mission.resume()
-    assert mission.update(1.07, ring_poses(TARGET, 0.30), TARGET) is MachineState.ESCORTING
+    assert mission.update(1.07, ring_poses(TARGET, 0.30), TARGET) == MachineState.ESCORTING
 
 
 def test_stop_holds_the_robots_and_start_begins_anew():
@@ -122,12 +125,12 @@ def test_stop_holds_the_robots_and_start_begins_anew():
     mission.start()
     mission.update(0.0, ring_poses(TARGET, 0.30), TARGET)
     mission.stop()
-    assert mission.state is MachineState.STOPPED and not mission.drive
+    assert mission.state == MachineState.STOPPED and not mission.drive
     assert not mission.target_should_move
-    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.STOPPED
+    assert mission.update(1.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.STOPPED
     mission.start()
     assert mission.entrapped_at is None
-    assert mission.update(2.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.ESCORTING
+    assert mission.update(2.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.ESCORTING
     assert mission.started_at == 2.0
 
 
@@ -136,15 +139,15 @@ def test_a_move_request_after_done_starts_a_new_leg():
     mission = Mission(lab_with())
     mission.start()
     mission.update(0.0, ring_poses(TARGET, 0.30), TARGET)
-    assert mission.update(20.0, ring_poses(goal, 0.30), goal) is MachineState.DONE
+    assert mission.update(20.0, ring_poses(goal, 0.30), goal) == MachineState.DONE
     with pytest.raises(ValueError, match="waypoint"):
         mission.request_move([])
     mission.request_move([(0.5, 0.5)])
-    assert mission.state is MachineState.ENTRAPPING and mission.done_at is None
-    assert mission.update(20.07, ring_poses(goal, 0.30), goal) is MachineState.ESCORTING
+    assert mission.state == MachineState.ENTRAPPING and mission.done_at is None
+    assert mission.update(20.07, ring_poses(goal, 0.30), goal) == MachineState.ESCORTING
     assert (
         mission.update(30.0, ring_poses(np.array([0.5, 0.5]), 0.30), np.array([0.5, 0.5]))
-        is MachineState.DONE
+        == MachineState.DONE
     )
     assert mission.target_arrived_at == 30.0
 
@@ -152,11 +155,11 @@ def test_a_move_request_after_done_starts_a_new_leg():
 def test_a_route_back_to_the_start_is_not_arrived_at_the_start():
     mission = Mission(lab_with(waypoints=[{"x": 0.8, "y": 0.7}, {"x": 0.8, "y": 1.1}]))
     mission.start()
-    assert mission.update(0.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.ESCORTING
+    assert mission.update(0.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.ESCORTING
     assert not mission.arrived
     mission.update(10.0, ring_poses(TARGET, 0.5), np.array([0.8, 0.7]))
     assert not mission.arrived
-    assert mission.update(20.0, ring_poses(TARGET, 0.30), TARGET) is MachineState.DONE
+    assert mission.update(20.0, ring_poses(TARGET, 0.30), TARGET) == MachineState.DONE
 
 
 def test_a_team_that_lost_a_robot_is_judged_on_the_robots_left():

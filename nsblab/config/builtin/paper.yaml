@@ -69,12 +69,7 @@ controller:
   saturation: {method: sequential, space: operational}
   radius_m: 0.30
 
-mission:
-  target_start: {x: 0.80, y: 1.10}
-  waypoints: [{x: 0.76, y: 0.70}]
-  target_speed_m_s: 0.02
-  start_moving: entrapped
-  duration_s: 60
+mission: {file: missions/paper-escort.yaml}   # the escort's phases, as a mission file
 
 zenoh:
   mode: peer
