@@ -79,6 +79,12 @@ class MachineState(str, Enum):
 STATE_NAMES: tuple[str, ...] = tuple(s.value for s in MachineState)
 
 
+def mission_state_names(lab: Lab) -> tuple[str, ...]:
+    """A trace's state codes for the lab's mission: waiting, its phases, stopped."""
+    phases = [p.name for p in lab.mission.phase_list()]
+    return (MachineState.WAITING.value, *phases, MachineState.STOPPED.value)
+
+
 def polar_order(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """Indices of the points sorted by polar angle atan2(y − c_y, x − c_x) around the centre."""
     offset = np.asarray(points) - np.asarray(centre)
@@ -171,7 +177,7 @@ class Mission:
     @property
     def state_names(self) -> tuple[str, ...]:
         """Integer codes of the states, for traces: waiting, the phases, stopped."""
-        return (MachineState.WAITING.value, *self.names, MachineState.STOPPED.value)
+        return mission_state_names(self.lab)
 
     @property
     def phase(self) -> Phase | None:

@@ -7,7 +7,6 @@ from typing import Any
 
 import numpy as np
 
-from nsblab.controller.mission import STATE_NAMES, MachineState
 from nsblab.experiments.trace import Trace
 
 
@@ -19,6 +18,23 @@ def _first_time(t: np.ndarray, flags: np.ndarray) -> float | None:
 def _finite(value: float) -> float | None:
     """JSON has no infinity: a distance that does not exist (one robot) is null."""
     return value if math.isfinite(value) else None
+
+
+def _mean(values: np.ndarray) -> float:
+    """The mean over the steps a task ran (NaN where a phase did not have it; NaN if never)."""
+    ran = values[~np.isnan(values)]
+    return (
+        float(ran.mean())
+        if ran.size == values.size
+        else float(np.mean(ran))
+        if ran.size
+        else math.nan
+    )
+
+
+def _number(value: float) -> float | None:
+    """A task's metric, null for a task that did not run (JSON has no NaN)."""
+    return None if math.isnan(value) else float(value)
 
 
 def pair_distances_min(points: np.ndarray) -> np.ndarray:
@@ -39,7 +55,7 @@ def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
     t = trace["t"]
     names = [str(n) for n in trace["task_names"]]
     errors, alpha = trace["errors"], trace["alpha"]
-    done = trace["state"] == STATE_NAMES.index(MachineState.DONE.value)
+    done = trace["state"] == len(trace["state_names"]) - 2  # the last phase (escort: done)
     limits = trace["wheel_limits"]
     demand = trace["wheel_demand"]
     beyond = (demand < limits[None, :, 0:1] - 1e-9) | (demand > limits[None, :, 1:2] + 1e-9)
@@ -57,9 +73,9 @@ def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
         "saturated_fraction": float(beyond.any(axis=(1, 2)).mean()),
         "min_robot_distance_m": _finite(float(pair_distances_min(centres).min())),
         "min_target_distance_m": float(to_target.min()),
-        "final_errors": {n: float(errors[-1, k]) for k, n in enumerate(names)},
-        "rms_errors": {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
-        "alpha_mean": {n: float(alpha[:, k].mean()) for k, n in enumerate(names)},
+        "final_errors": {n: _number(errors[-1, k]) for k, n in enumerate(names)},
+        "rms_errors": {n: _number(np.sqrt(_mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
+        "alpha_mean": {n: _number(_mean(alpha[:, k])) for k, n in enumerate(names)},
         "scaled_fraction": {n: float((alpha[:, k] < 1 - 1e-9).mean()) for k, n in enumerate(names)},
         "beta_min": float(trace["beta"].min()),
         "controller_step_us": {

@@ -35,7 +35,7 @@ import numpy as np
 from nsblab.config.loader import validate_config
 from nsblab.config.schema import PROJECTIONS, SATURATION_METHODS, SATURATION_SPACES, Lab
 from nsblab.controller.controller import Controller
-from nsblab.controller.mission import STATE_NAMES, Mission
+from nsblab.controller.mission import Mission
 from nsblab.errors import UserError
 from nsblab.experiments.metrics import summarize
 from nsblab.experiments.trace import Trace, save_trace, trace_constants
@@ -212,25 +212,36 @@ def simulate(setup: SimSetup) -> SimResult:
     world = World(lab, setup.poses)
     mission = Mission(lab)
     controller = Controller(
-        lab, method=setup.method, space=setup.space, projection=setup.projection
+        lab, method=setup.method, space=setup.space, projection=setup.projection, mission=mission
     )
     period = lab.period_s
     steps = max(1, math.ceil(setup.duration_s / period - 1e-9))
-    recorder = _Recorder(lab)
+    recorder = _Recorder(lab, mission.state_names, controller.task_names)
     pending = np.zeros((len(lab.robots), 2))
     mission.start()
+    route, errors = mission.route_version, {}
     wall = time.perf_counter()
     for k in range(steps):
         t = k * period  # not the world's running sum, so times print as 8.26, not 8.2600…014
         measured = world.poses.copy()
         target = world.target.position.copy()
-        mission.update(t, measured, target)
+        mission.update(t, measured, target, errors=errors)
+        if mission.route_version != route:  # a phase with its own route, or a move request
+            route = mission.route_version
+            world.target.waypoints = [w.copy() for w in mission.waypoints[mission.next_waypoint :]]
+            world.target.speed_m_s = mission.speed_m_s
         if mission.target_should_move:
             world.target.moving = True
-        elif not mission.drive:
+        elif not mission.drive or _interrupted(mission):
             world.target.moving = False
         started = time.perf_counter_ns()
-        out = controller.step(measured, target, target_velocity=world.target.velocity.copy())
+        out = controller.step(
+            measured,
+            target,
+            target_velocity=world.target.velocity.copy(),
+            phase=mission.phase_index,
+        )
+        errors = out.errors
         step_us = (time.perf_counter_ns() - started) / 1e3
         command = out.wheel_speeds if mission.drive else np.zeros_like(out.wheel_speeds)
         applied, pending = (command, command) if setup.delay_periods == 0 else (pending, command)
@@ -239,7 +250,7 @@ def simulate(setup: SimSetup) -> SimResult:
         recorder.add(t, measured, target, world, out, command, mission, step_us)
         world.advance_to((k + 1) * period)
     wall = time.perf_counter() - wall
-    trace = recorder.arrays(out.task_names)
+    trace = recorder.arrays()
     summary = summarize(trace, setup.describe())
     summary["notes"] = formation_notes(lab)
     summary["wall_time_s"] = wall
@@ -247,11 +258,23 @@ def simulate(setup: SimSetup) -> SimResult:
     return SimResult(setup, trace, summary, list(mission.events))
 
 
-class _Recorder:
-    """Collects one row per step and stacks them into the trace arrays."""
+def _interrupted(mission: Mission) -> bool:
+    """A phase that does not move the target entered before the route was done: it stops.
 
-    def __init__(self, lab: Lab) -> None:
+    (After arrival the simulated target runs out its last centimetre, as it always has.)"""
+    return mission.phase is not None and not mission.phase.moves and not mission.arrived
+
+
+class _Recorder:
+    """Collects one row per step and stacks them into the trace arrays.
+
+    The trace's tasks are the union of the phases' (``task_names``); a task that is not in a
+    step's phase has error and α NaN and task velocity 0 in that row."""
+
+    def __init__(self, lab: Lab, state_names: tuple[str, ...], task_names: list[str]) -> None:
         self.lab = lab
+        self.state_names = state_names
+        self.task_names = list(task_names)
         self.rows: dict[str, list] = {}
         robots = lab.robots
         self.delta_p = np.array([r.delta_p_m for r in robots])
@@ -268,14 +291,15 @@ class _Recorder:
         mission: Mission,
         step_us: float,
     ) -> None:
+        velocities, alpha, errors = _on_union(out, self.task_names)
         row = {
             "t": t,
             "poses": poses,
             "p": control_points(poses, self.delta_p),
             "target": target,
             "target_velocity": world.target.velocity.copy(),
-            "task_velocities": np.asarray(out.task_velocities, dtype=float),
-            "alpha": np.asarray(out.alpha, dtype=float),
+            "task_velocities": velocities,
+            "alpha": alpha,
             "beta": float(out.beta),
             "p_velocity": np.asarray(out.p_velocity, dtype=float),
             # Eq. (12) of the final v_P before quantisation and clamping: what an unmanaged
@@ -289,8 +313,8 @@ class _Recorder:
             "wheel_cmd": np.asarray(command, dtype=float),
             "wheel_applied": world.wheel_speeds.copy(),
             "p_speed": world.control_point_speeds(),
-            "errors": np.array([out.errors[name] for name in out.task_names], dtype=float),
-            "state": STATE_NAMES.index(mission.state.value),
+            "errors": errors,
+            "state": self.state_names.index(mission.state),
             "entrapped": mission.entrapped,
             "entrapment_error": mission.last.worst if mission.last else math.nan,
             "target_arrived": mission.target_arrived_at is not None,
@@ -299,10 +323,24 @@ class _Recorder:
         for key, value in row.items():
             self.rows.setdefault(key, []).append(value)
 
-    def arrays(self, task_names: list[str]) -> Trace:
+    def arrays(self) -> Trace:
         trace = {key: np.asarray(values) for key, values in self.rows.items()}
-        trace.update(trace_constants(self.lab, task_names))
+        trace.update(trace_constants(self.lab, self.task_names))
         return trace
+
+
+def _on_union(out: Any, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(task velocities, α, errors) of one step on the trace's task list."""
+    velocities = np.asarray(out.task_velocities, dtype=float)
+    alpha = np.asarray(out.alpha, dtype=float)
+    errors = np.array([out.errors[name] for name in out.task_names], dtype=float)
+    if list(out.task_names) == names:
+        return velocities, alpha, errors
+    rows = [names.index(name) for name in out.task_names]
+    full_v = np.zeros((len(names), *velocities.shape[1:]))
+    full_a, full_e = np.full(len(names), math.nan), np.full(len(names), math.nan)
+    full_v[rows], full_a[rows], full_e[rows] = velocities, alpha, errors
+    return full_v, full_a, full_e
 
 
 # --- files ----------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ import numpy as np
 
 from nsblab.bus.messages import Message, PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.config import Lab
-from nsblab.controller.mission import STATE_NAMES
+from nsblab.controller.mission import mission_state_names
 from nsblab.khepera.kinematics import control_points, point_speed, to_wheels
 
 Source = Literal["truth", "vision"]
@@ -96,7 +96,7 @@ def trace_constants(lab: Lab, task_names: list[str]) -> dict[str, np.ndarray]:
     avoidance = tasks.get("obstacle_avoidance")
     return {
         "task_names": np.array(task_names),
-        "state_names": np.array(STATE_NAMES),
+        "state_names": np.array(mission_state_names(lab)),
         "robot_ids": np.array([r.id for r in robots]),
         "v_max": np.array([r.v_max_m_s for r in robots]),
         "wheel_limits": np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
@@ -129,6 +129,7 @@ class TraceBuilder:
         self._ratio = np.array([r.half_axle_m / r.delta_p_m for r in lab.robots])  # b / Δ_P
         self.rows: list[dict[str, Any]] = []
         self.task_names: list[str] = []
+        self.state_names = mission_state_names(lab)
         self.skipped: Counter[str] = Counter()
         self._truths: deque[SimTruth] = deque(maxlen=HISTORY)
         self._poses: dict[int, tuple[float, float, float]] = {}
@@ -166,7 +167,7 @@ class TraceBuilder:
         self.task_names = list(telemetry.tasks)
         if telemetry.mission == "waiting" or telemetry.robots != self.ids:
             return None  # not running, or not the whole team in the lab's order
-        if telemetry.mission not in STATE_NAMES:
+        if telemetry.mission not in self.state_names:
             self.skipped[f"mission {telemetry.mission}"] += 1
             return None
         if not (telemetry.p_velocity and telemetry.wheel_speeds and telemetry.task_velocities):
@@ -241,7 +242,7 @@ class TraceBuilder:
             "wheel_applied": wheels,
             "p_speed": p_speed,
             "errors": np.array(telemetry.task_errors),
-            "state": STATE_NAMES.index(telemetry.mission),
+            "state": self.state_names.index(telemetry.mission),
             "entrapped": telemetry.entrapped,
             "entrapment_error": math.nan,
             "target_arrived": telemetry.target_arrived,
