@@ -367,7 +367,11 @@ class Mission(Strict):
 
     @model_validator(mode="after")
     def _phases_consistent(self) -> Mission:
-        legacy = sorted({"start_moving", "start_after_s"} & self.model_fields_set)
+        legacy = [
+            name
+            for name, default in (("start_moving", "entrapped"), ("start_after_s", 0.0))
+            if getattr(self, name) != default
+        ]
         if self.phases is not None and legacy:
             raise ValueError(
                 f"{legacy[0]}: only for a mission without phases (with phases, the first "
