@@ -46,9 +46,9 @@ Wheels = Annotated[list[WheelSpeed], Field(min_length=2, max_length=2)]
 Pose3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
 ESTOP_PHASE = "stopped (e-stop)"  # the mission's phase while an e-stop is latched
-MissionPhase = Literal[
-    "waiting", "entrapping", "escorting", "paused", "done", "stopped", "stopped (e-stop)"
-]
+# waiting, a phase of the lab's mission (the escort: entrapping, escorting, done), paused,
+# stopped or stopped (e-stop); phase names are the lab file's, so any short name.
+MissionPhase = Annotated[str, Field(min_length=1, max_length=64)]
 
 
 class MessageError(ValueError):
@@ -253,6 +253,9 @@ class Telemetry(Message):
     excluded: list[HeldRobot] = Field(
         default_factory=list, description="robots held still this cycle, and why"
     )
+    target_moving: bool | None = Field(
+        default=None, description="the mission's phase moves the target (None: older node)"
+    )
 
     @model_validator(mode="after")
     def _aligned(self) -> Telemetry:
@@ -280,7 +283,7 @@ class MissionCommand(Message):
 
     KIND: ClassVar[str] = "mission_command"
     kind: Literal["mission_command"] = "mission_command"
-    action: Literal["start", "pause", "resume", "stop", "move_target", "state"]
+    action: Literal["start", "pause", "resume", "stop", "move_target", "state", "next"]
     target: Point2 | None = Field(default=None, description="new goal of move_target (m)")
     by: Name = "operator"
     stamp: Stamp = 0.0
@@ -303,6 +306,10 @@ class MissionState(Message):
     goal: Point2 | None = Field(default=None, description="where the target is being taken (m)")
     accepted: bool = True
     detail: Text = ""
+    phase_index: int | None = Field(default=None, description="index into phases, if in one")
+    phases: list[Name] = Field(default_factory=list, description="the mission's phases")
+    until: Text = Field(default="", description="what ends the current phase, in words")
+    progress: Text = Field(default="", description="how far that condition is")
 
 
 # --- safety -----------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""``nsblab mission``: start, pause, resume, stop or read the escort mission; move its target.
+"""``nsblab mission``: start, pause, resume, stop, advance or read the mission; move its target.
 
 Each action is one query on ``controller/mission`` (a :class:`MissionCommand`, answered with a
 :class:`MissionState`); ``target X Y`` is the ``move_target`` action, refused here already when
@@ -29,15 +29,17 @@ ACTIONS: dict[str, tuple[str, str]] = {
     "resume": ("carry on after a pause", "resumed"),
     "stop": ("end the mission and hold every robot still", "stopped"),
     "state": ("print the mission state as one JSON line", ""),
+    "next": ("end the current phase (one whose until has 'operator')", "advanced"),
 }
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     mission = subparsers.add_parser(
         "mission",
-        help="start, pause, resume, stop or read the mission; move its target",
-        description="Ask the lab's controller to start, pause, resume or stop the escort "
-        "mission, to take the target to a new goal, or for the mission state. Reaches the lab "
+        help="start, pause, resume, stop, advance or read the mission; move its target",
+        description="Ask the lab's controller to start, pause, resume or stop the mission, to "
+        "end its current phase (next, for a phase that ends on the operator), to take the target "
+        "to a new goal, or for the mission state (its phase and what ends it). Reaches the lab "
         "that 'nsblab run' or 'nsblab demo' runs on this machine with the same --config, else "
         "the lab file's endpoints. Exit 0 when the controller accepted (or for state), 1 when it "
         "refused (its reason is printed) or did not answer, 2 for bad input.",

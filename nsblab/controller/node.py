@@ -1,7 +1,8 @@
 """The controller node: answers every pose set with wheel commands and a telemetry message.
 
-It holds the escort mission (waiting, entrapping, escorting, done, stopped) and serves it on the
-``controller/mission`` queryable, so an operator can start, pause, resume, stop or move the
+It holds the lab's mission (waiting, its phases — the escort's entrapping, escorting, done —
+stopped), runs each phase's task hierarchy, and serves the mission on the ``controller/mission``
+queryable, so an operator can start, pause, resume, stop, end a phase (``next``) or move the
 target. Robots the cameras lost, that left the arena or whose link is down get a zero command at
 once and the team carries on without them; with no target in view every robot is held still.
 For a pose set that arrives stale every robot gets zeros. While an e-stop is latched every robot
@@ -68,8 +69,9 @@ class ControllerNode:
     ) -> None:
         self.lab = lab
         self.bus = bus
-        self.controller = Controller(lab)
         self.mission = Mission(lab)
+        self.controller = Controller(lab, mission=self.mission)  # a hierarchy per phase
+        self._errors: dict[str, float] = {}  # the last cycle's task errors, for errors_below
         self._lock = threading.Lock()
         self._t0 = time.monotonic()
         self._ids = [r.id for r in lab.robots]
@@ -157,8 +159,10 @@ class ControllerNode:
                 target = np.array([poses.target.x, poses.target.y])
                 velocity = np.array([poses.target.vx, poses.target.vy])
                 if not estop:  # the machine is frozen while the e-stop is latched
-                    self.mission.update(t, matrix, target, present)
-                out = self.controller.step(matrix, target, velocity, present)
+                    self.mission.update(t, matrix, target, present, errors=self._errors)
+                phase = self.mission.phase_index
+                out = self.controller.step(matrix, target, velocity, present, phase=phase)
+                self._errors = out.errors
             drive = out is not None and self.mission.drive and not estop
             speeds = dict(zip(present, out.wheel_speeds, strict=True)) if drive else {}
             self._command_every_robot(poses, speeds)
@@ -238,11 +242,18 @@ class ControllerNode:
             goal=Point2(x=float(goal[0]), y=float(goal[1])) if goal is not None else None,
             entrapped=self.mission.entrapped,
             target_arrived=self.mission.target_arrived_at is not None,
+            target_moving=self._target_moving(),
             task_velocities=out.task_velocities.tolist(),
             p_velocity=p_velocity.tolist(),
             wheel_speeds=wheel_speeds.tolist(),
             excluded=[HeldRobot(id=i, reason=r) for i, r in sorted(self._excluded.items())],
         )
+
+    def _target_moving(self) -> bool:
+        """The phase moves the target, and the mission is neither paused nor under an e-stop
+        (as 'escorting' said before phases: the target runs out its route's last centimetre)."""
+        phase = self.mission.phase
+        return phase is not None and phase.moves and self.phase() == self.mission.state
 
     # --- the mission queryable --------------------------------------------------------------
 
@@ -258,6 +269,10 @@ class ControllerNode:
             mission = self.mission
             if command.action == "state":
                 return True, ""
+            if command.action == "next":
+                refused = mission.next_phase()
+                self._save_if_due()
+                return not refused, refused
             before = (mission.state, mission.paused)
             if command.action == "start":
                 mission.start()
@@ -280,12 +295,12 @@ class ControllerNode:
                 "mission command",
                 action=command.action,
                 by=command.by,
-                state=mission.state.value,
+                state=mission.state,
                 paused=mission.paused,
             )
             return (
                 changed,
-                "" if changed else f"{command.action} has no effect in {before[0].value}",
+                "" if changed else f"{command.action} has no effect in {before[0]}",
             )
 
     def _refusal(self, command: MissionCommand) -> str:
@@ -306,7 +321,7 @@ class ControllerNode:
         latched, ``paused`` while paused."""
         if self.estop:
             return ESTOP_PHASE
-        return "paused" if self.mission.paused else self.mission.state.value
+        return "paused" if self.mission.paused else self.mission.state
 
     def _state(self, accepted: bool, detail: str) -> MissionState:
         mission = self.mission
@@ -322,6 +337,10 @@ class ControllerNode:
             goal=Point2(x=float(goal[0]), y=float(goal[1])) if goal is not None else None,
             accepted=accepted,
             detail=(detail or self.held)[:200],
+            phase_index=mission.phase_index,
+            phases=mission.names,
+            until=mission.until_text()[:200],
+            progress=mission.progress_text()[:200],
         )
 
     # --- the mission state file -------------------------------------------------------------
@@ -391,7 +410,7 @@ class ControllerNode:
         event(
             log,
             "mission resumed after restart",
-            state=mission.state.value,
+            state=mission.state,
             paused=mission.paused,
             target=None if goal is None else [float(goal[0]), float(goal[1])],
             waypoints_done=mission.next_waypoint,

@@ -197,7 +197,11 @@ class EmulatorNode:
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
         """Move the target as the mission asks: off towards its goal once the escort begins."""
         goal = (telemetry.goal.x, telemetry.goal.y) if telemetry.goal is not None else None
-        escorting = telemetry.mission == "escorting"
+        escorting = (  # an older controller's telemetry says only its phase
+            telemetry.target_moving
+            if telemetry.target_moving is not None
+            else telemetry.mission == "escorting"
+        )
 
         def steer(world: World) -> None:
             if goal is not None and goal != self._goal:
