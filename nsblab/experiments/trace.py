@@ -41,6 +41,7 @@ import numpy as np
 
 from nsblab.bus.messages import Message, PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.config import Lab
+from nsblab.controller.controller import Controller
 from nsblab.controller.mission import mission_state_names
 from nsblab.khepera.kinematics import control_points, point_speed, to_wheels
 
@@ -130,6 +131,8 @@ class TraceBuilder:
         self.rows: list[dict[str, Any]] = []
         self.task_names: list[str] = []
         self.state_names = mission_state_names(lab)
+        # The union of the phases' tasks, in the controller's order, as offline traces have it.
+        self.union = Controller(lab).task_names
         self.skipped: Counter[str] = Counter()
         self._truths: deque[SimTruth] = deque(maxlen=HISTORY)
         self._poses: dict[int, tuple[float, float, float]] = {}
@@ -164,11 +167,14 @@ class TraceBuilder:
 
     def on_telemetry(self, telemetry: Telemetry) -> dict[str, Any] | None:
         """One row for a running cycle of the whole team, when its world is known."""
-        self.task_names = list(telemetry.tasks)
+        self.task_names = self.union
         if telemetry.mission == "waiting" or telemetry.robots != self.ids:
             return None  # not running, or not the whole team in the lab's order
         if telemetry.mission not in self.state_names:
             self.skipped[f"mission {telemetry.mission}"] += 1
+            return None
+        if not set(telemetry.tasks) <= set(self.union):
+            self.skipped["tasks not of this lab's mission"] += 1
             return None
         if not (telemetry.p_velocity and telemetry.wheel_speeds and telemetry.task_velocities):
             self.skipped["telemetry without per-robot vectors"] += 1
@@ -224,14 +230,15 @@ class TraceBuilder:
     ) -> dict[str, Any]:
         assert self._t0 is not None
         p_velocity = np.array(telemetry.p_velocity)
+        velocities, alpha, errors = self._on_union(telemetry)
         return {
             "t": telemetry.stamp - self._t0,
             "poses": poses,
             "p": control_points(poses, self._delta_p),
             "target": target,
             "target_velocity": np.zeros(2),
-            "task_velocities": np.array(telemetry.task_velocities),
-            "alpha": np.array(telemetry.alpha),
+            "task_velocities": velocities,
+            "alpha": alpha,
             "beta": telemetry.beta,
             "p_velocity": p_velocity,
             # Eq. (12) of the commanded v_P at the pose used, before quantisation and clamping.
@@ -241,13 +248,27 @@ class TraceBuilder:
             "wheel_cmd": np.array(telemetry.wheel_speeds),
             "wheel_applied": wheels,
             "p_speed": p_speed,
-            "errors": np.array(telemetry.task_errors),
+            "errors": errors,
             "state": self.state_names.index(telemetry.mission),
             "entrapped": telemetry.entrapped,
             "entrapment_error": math.nan,
             "target_arrived": telemetry.target_arrived,
             "step_us": telemetry.cycle_s * 1e6,
         }
+
+    def _on_union(self, telemetry: Telemetry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(task velocities, α, errors) on the union of tasks: NaN α and error, zero velocity
+        for a task the cycle's phase does not have."""
+        velocities = np.array(telemetry.task_velocities, dtype=float)
+        alpha, errors = np.array(telemetry.alpha), np.array(telemetry.task_errors)
+        if list(telemetry.tasks) == self.union:
+            return velocities, alpha, errors
+        rows = [self.union.index(name) for name in telemetry.tasks]
+        full_v = np.zeros((len(self.union), *velocities.shape[1:]))
+        full_a = np.full(len(self.union), math.nan)
+        full_e = np.full(len(self.union), math.nan)
+        full_v[rows], full_a[rows], full_e[rows] = velocities, alpha, errors
+        return full_v, full_a, full_e
 
     def trace(self) -> dict[str, np.ndarray]:
         """The stacked trace with the lab's constants; ValueError if there is no row."""
