@@ -24,7 +24,7 @@ from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.experiments.figures import write_figures
 from nsblab.experiments.metrics import summarize
-from nsblab.experiments.trace import TraceBuilder, save_trace
+from nsblab.experiments.trace import Source, TraceBuilder, save_trace
 
 
 def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None]:
@@ -35,12 +35,13 @@ def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None
 
 
 class LiveRecorder:
-    def __init__(self, lab: Lab, bus: Bus) -> None:
+    def __init__(self, lab: Lab, bus: Bus, source: Source = "truth") -> None:
         self.lab = lab
         self._lock = threading.Lock()
         self._ids = [r.id for r in lab.robots]
-        # The same rows a recording of this run gives to ``nsblab plot``.
-        self.builder = TraceBuilder(lab, source="truth")
+        # The same rows a recording of this run gives to ``nsblab plot``; a real lab's from the
+        # poses the cameras saw (source "vision").
+        self.builder = TraceBuilder(lab, source=source)
         self.truth: SimTruth | None = None
         self.truth_speeds_max = 0.0
         self.truth_wheels_max = 0.0

@@ -206,8 +206,9 @@ def formation_notes(lab: Lab) -> list[str]:
 # --- the loop -------------------------------------------------------------------------------
 
 
-def simulate(setup: SimSetup) -> SimResult:
-    """Run one scenario for ``setup.duration_s`` simulated seconds; return trace and summary."""
+def simulate(setup: SimSetup, stop_when_done: float | None = None) -> SimResult:
+    """Run one scenario for ``setup.duration_s`` simulated seconds (or until ``stop_when_done``
+    s after the mission's last phase was entered); return trace and summary."""
     lab = setup.lab
     world = World(lab, setup.poses)
     mission = Mission(lab)
@@ -249,6 +250,9 @@ def simulate(setup: SimSetup) -> SimResult:
             world.set_wheel_speeds(i, float(left), float(right))
         recorder.add(t, measured, target, world, out, command, mission, step_us)
         world.advance_to((k + 1) * period)
+        if stop_when_done is not None and _done_for(mission, t, stop_when_done):
+            steps = k + 1
+            break
     wall = time.perf_counter() - wall
     trace = recorder.arrays()
     summary = summarize(trace, setup.describe())
@@ -256,6 +260,13 @@ def simulate(setup: SimSetup) -> SimResult:
     summary["wall_time_s"] = wall
     summary["real_time_factor"] = steps * period / max(wall, 1e-9)
     return SimResult(setup, trace, summary, list(mission.events))
+
+
+def _done_for(mission: Mission, t: float, seconds: float) -> bool:
+    """The mission has been in its last phase for ``seconds`` at t (or has stopped)."""
+    if mission.state == "stopped":
+        return True
+    return mission.done_at is not None and t - mission.done_at >= seconds - 1e-9
 
 
 def _interrupted(mission: Mission) -> bool:

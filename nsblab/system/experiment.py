@@ -1,0 +1,308 @@
+"""One script, three places: ``nsblab.Experiment(lab).run(mission, where=…)``.
+
+``where`` says what runs the mission:
+
+* ``"offline"``: the simulated world, faster than real time (what ``nsblab sim`` runs);
+* ``"emulated"``: an emulated lab (emulator, virtual cameras, vision, driver, controller as
+  processes over Zenoh, as ``nsblab demo`` starts), for as long as the mission takes in real
+  time; the trace holds the emulator's true world;
+* ``"lab"``: the lab that is running (``nsblab run`` on this machine, or the lab file's
+  endpoints), through its controller's mission queryable; the trace holds the poses the cameras
+  saw. Its controller runs the mission of *its* lab file, so the mission given here must have
+  the same phases (checked against the controller's reply; the bus cannot load code).
+
+Every run returns a ``RunResult``: the trace (``experiments.trace.Trace`` keys, the same dtype
+kinds and per-row shapes in all three places), the summary (``experiments.metrics.summarize``
+plus ``phases``: when each phase was entered and left and what ended it, read off the trace the
+same way everywhere), the mission's events and the output folder. By nature t is k·T offline
+and the telemetry's stamps live, and live speeds are the emulator's truth or the drivers'.
+
+A mission is a mapping of mission fields (``target_start``, ``waypoints``, ``phases``, …), a
+YAML file of one (or of a ``mission:`` section), or None for the lab file's own; it replaces the
+lab file's mission whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+
+from nsblab.bus.messages import MissionCommand, MissionState
+from nsblab.config.loader import (
+    ConfigError,
+    deep_merge,
+    inline_mission_file,
+    resolve_config_path,
+    validate_config,
+)
+from nsblab.config.mission import Condition
+from nsblab.config.schema import Lab
+from nsblab.errors import UserError
+from nsblab.experiments import offline
+from nsblab.experiments.figures import write_figures
+from nsblab.experiments.metrics import summarize
+from nsblab.experiments.trace import Trace, save_trace
+
+Where = Literal["offline", "emulated", "lab"]
+PLACES: tuple[str, ...] = ("offline", "emulated", "lab")
+POLL_S = 0.25  # how often a live run asks the controller for the mission state
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What one run gives back, alike in the three places."""
+
+    where: str
+    trace: Trace
+    summary: dict[str, Any]
+    events: list[tuple[float | None, str]]
+    out: Path | None
+
+
+class Experiment:
+    """A lab (a lab file's path, a built-in name or a ``Lab``'s source data) to run missions in.
+
+    ``overrides`` are deep-merged into the lab file as ``load_config`` does."""
+
+    def __init__(self, lab: str | Path = "paper", overrides: dict[str, Any] | None = None) -> None:
+        self.source = resolve_config_path(lab)
+        data = yaml.safe_load(self.source.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            raise ConfigError(f"{self.source.name}: the top level must be a mapping of sections")
+        data = inline_mission_file(data, self.source.parent, self.source.name)
+        self.data = deep_merge(data, overrides or {})
+        self.lab = self._validate(self.data)
+
+    def _validate(self, data: dict[str, Any]) -> Lab:
+        return validate_config(data, source=self.source.name, base_dir=self.source.parent)
+
+    def with_mission(self, mission: str | Path | dict[str, Any] | None) -> tuple[Lab, dict]:
+        """The lab with ``mission`` in place of its own, and the lab file's data for it."""
+        if mission is None:
+            return self.lab, self.data
+        spec = _mission_spec(mission)
+        data = {**self.data, "mission": spec}
+        return self._validate(data), data
+
+    def run(
+        self,
+        mission: str | Path | dict[str, Any] | None = None,
+        *,
+        where: Where = "offline",
+        duration_s: float | None = None,
+        out: Path | None = None,
+        stop_when_done: float | None = None,
+        seed: int | None = None,
+        method: str | None = None,
+        space: str | None = None,
+        projection: str | None = None,
+        figures: bool = False,
+    ) -> RunResult:
+        """Run ``mission`` ``where`` for ``duration_s`` (default mission.duration_s), or until
+        ``stop_when_done`` s after its last phase was entered; write summary.json and trace.npz
+        (and the figures if asked) to ``out`` if given."""
+        if where not in PLACES:
+            raise UserError(f"unknown place {where!r}; valid: {', '.join(PLACES)}")
+        if stop_when_done is not None and not stop_when_done >= 0:
+            raise UserError(f"stop_when_done must be >= 0 s, got {stop_when_done}")
+        lab, data = self.with_mission(mission)
+        duration = lab.mission.duration_s if duration_s is None else float(duration_s)
+        if not (math.isfinite(duration) and duration > 0):
+            raise UserError(f"duration_s must be a positive number of seconds, got {duration_s}")
+        choices = {"method": method, "space": space, "projection": projection}
+        if where == "offline":
+            trace, events = _offline(lab, duration, stop_when_done, seed, choices)
+        else:
+            if seed is not None or any(choices.values()):
+                raise UserError(f"seed, method, space, projection: offline choices, not {where}")
+            run_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="nsblab-"))
+            trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
+        summary = summarize(trace, describe(lab, where, choices, duration))
+        summary["phases"] = phase_record(trace, lab)
+        result = RunResult(where, trace, summary, events, Path(out) if out is not None else None)
+        if out is not None:
+            write_result(result, Path(out), figures)
+        return result
+
+
+def _mission_spec(mission: str | Path | dict[str, Any]) -> dict[str, Any]:
+    if isinstance(mission, dict):
+        return dict(mission)
+    path = Path(mission)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such mission file")
+    try:
+        spec = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path.name}: not valid YAML: {exc}") from exc
+    if isinstance(spec, dict) and isinstance(spec.get("mission"), dict):
+        spec = spec["mission"]
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{path.name}: a mission file is a mapping of mission fields")
+    return spec
+
+
+def describe(lab: Lab, where: str, choices: dict[str, str | None], duration: float) -> dict:
+    """The run's configuration as the summary holds it, alike in the three places."""
+    saturation = lab.controller.saturation
+    return {
+        "where": where,
+        "lab": lab.lab,
+        "phases": [p.name for p in lab.mission.phase_list()],
+        "method": choices["method"] or saturation.method,
+        "space": choices["space"] or saturation.space,
+        "projection": choices["projection"] or lab.controller.projection,
+        "robot_ids": [r.id for r in lab.robots],
+        "duration_s": duration,
+        "period_s": lab.period_s,
+    }
+
+
+# --- the three places -------------------------------------------------------------------------
+
+
+def _offline(
+    lab: Lab, duration: float, stop: float | None, seed: int | None, choices: dict
+) -> tuple[Trace, list[tuple[float | None, str]]]:
+    setup = offline.prepare(lab, seed=seed, duration_s=duration, config_source=lab.lab, **choices)
+    result = offline.simulate(setup, stop_when_done=stop)
+    return result.trace, result.mission_events
+
+
+def _live(
+    where: str, lab: Lab, data: dict, run_dir: Path, duration: float, stop: float | None
+) -> tuple[Trace, list[tuple[float | None, str]]]:
+    from nsblab.bus.address import reach_overrides
+    from nsblab.bus.session import Bus
+    from nsblab.experiments.live import LiveRecorder
+    from nsblab.system.lab import EmulatedLab
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if where == "emulated":
+        source = run_dir / "experiment-lab.yaml"
+        source.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+        with EmulatedLab(run_dir / "emulated", source) as emulated:
+            events = _drive(emulated.mission, lab, duration, stop)
+            return emulated.recorder.trace(), events
+    with Bus(lab, f"experiment-{id(lab):x}", announce=False, **reach_overrides(lab)) as bus:
+        recorder = LiveRecorder(lab, bus, source="vision")
+
+        def ask(action: str, **fields: Any) -> MissionState:
+            command = MissionCommand(action=action, by="experiment", stamp=time.time(), **fields)
+            return bus.request(bus.keys.mission, command, MissionState, timeout_s=5.0)
+
+        events = _drive(ask, lab, duration, stop)
+        return recorder.trace(), events
+
+
+def _drive(
+    ask: Callable[..., MissionState], lab: Lab, duration: float, stop: float | None
+) -> list[tuple[float | None, str]]:
+    """Start the mission, follow it until done (+ ``stop``) or ``duration``, stop it."""
+    names = [p.name for p in lab.mission.phase_list()]
+    first = ask("state")
+    if first.phases and first.phases != names:
+        raise UserError(
+            f"the running controller's mission has phases {first.phases}, not {names}: "
+            "put this mission in the lab file it runs"
+        )
+    started = ask("start")
+    if not started.accepted:
+        raise UserError(f"mission start refused: {started.detail}")
+    t0 = time.monotonic()
+    events: list[tuple[float | None, str]] = [(0.0, "start")]
+    state, done_at = started.state, None
+    try:
+        while (now := time.monotonic() - t0) < duration:
+            reply = ask("state")
+            if reply.state != state:
+                state = reply.state
+                events.append((round(now, 3), f"phase {state}"))
+            if reply.phase_index == len(names) - 1 and done_at is None:
+                done_at = now
+            if reply.state == "stopped" or (
+                stop is not None and done_at is not None and now - done_at >= stop
+            ):
+                break
+            time.sleep(POLL_S)
+    finally:
+        ask("stop")
+    events.append((round(time.monotonic() - t0, 3), "stop"))
+    return events
+
+
+# --- the phases, from the trace ---------------------------------------------------------------
+
+
+def phase_record(trace: Trace, lab: Lab) -> list[dict[str, Any]]:
+    """Each phase entered: its name, when it was entered and left (s, None if not), and which
+    parts of its condition held when it was left (``ended_by``), read off the trace rows."""
+    phases = lab.mission.phase_list()
+    names = [str(n) for n in trace["state_names"]]
+    states, t = trace["state"], trace["t"]
+    record = []
+    for k in range(len(states)):
+        if k and states[k] == states[k - 1]:
+            continue
+        name = names[int(states[k])]
+        if record and record[-1]["left_s"] is None:
+            record[-1]["left_s"] = float(t[k])
+            record[-1]["ended_by"] = _ended_by(trace, k, record[-1], phases)
+        if name in (p.name for p in phases):
+            record.append({"name": name, "entered_s": float(t[k]), "left_s": None, "ended_by": []})
+    return record
+
+
+def _ended_by(trace: Trace, k: int, entry: dict, phases: list) -> list[str]:
+    """The leaves of the phase's ``until`` that held at row k, the first row after it."""
+    phase = next(p for p in phases if p.name == entry["name"])
+    tasks = [str(n) for n in trace["task_names"]]
+    previous = trace["errors"][max(k - 1, 0)]
+    held = []
+    for leaf in phase.until.nodes():
+        if leaf.kind in ("all", "any", "never"):
+            continue
+        if _leaf_held(leaf, trace, k, entry, tasks, previous):
+            held.append(leaf.text())
+    return held or ["operator" if phase.until.uses("operator") else "stop"]
+
+
+def _leaf_held(
+    leaf: Condition, trace: Trace, k: int, entry: dict, tasks: list[str], errors: np.ndarray
+) -> bool:
+    if leaf.kind == "errors_below":
+        return all(
+            name in tasks and errors[tasks.index(name)] < bound for name, bound in leaf.thresholds
+        )
+    if leaf.kind == "timeout_s":
+        assert leaf.timeout_s is not None
+        return float(trace["t"][k]) - entry["entered_s"] >= leaf.timeout_s - 1e-9
+    if leaf.kind == "arrived":
+        return bool(trace["target_arrived"][k])
+    if leaf.kind == "entrapped":
+        return bool(trace["entrapped"][k])
+    return leaf.kind == "always"
+
+
+def write_result(result: RunResult, out: Path, figures: bool) -> list[Path]:
+    """summary.json and trace.npz (and the figures) of a run into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {
+        **result.summary,
+        "mission_events": [{"t": t, "event": what} for t, what in result.events],
+    }
+    paths = [out / "summary.json", out / "trace.npz"]
+    paths[0].write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", "utf-8")
+    save_trace(result.trace, paths[1])
+    if figures:
+        paths += write_figures(result.trace, out)
+    return paths
