@@ -86,23 +86,28 @@ class Condition:
         return {self.kind: value, **({"for_s": self.for_s} if self.for_s else {})}
 
 
-def parse_condition(data: Any, path: str = "until") -> Condition:
-    """The condition ``data`` writes; ValueError naming the sub-field (``all[1].timeout_s``)."""
+def parse_condition(data: Any, path: str = "") -> Condition:
+    """The condition ``data`` writes; ValueError naming the sub-field (``all[1].timeout_s``)
+    below ``path`` (the lab file's own error already names ``…until``)."""
     if isinstance(data, Condition):
         return data
     if isinstance(data, str):
         data = {data: True}
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: a condition is a name ({', '.join(KINDS)}) or a mapping")
+        raise ValueError(
+            f"{path or 'until'}: a condition is a name ({', '.join(KINDS)}) or a mapping"
+        )
     keys = [k for k in data if k != "for_s"]
     if len(keys) != 1 or keys[0] not in KINDS:
         raise ValueError(
-            f"{path}: needs exactly one of {', '.join(KINDS)} (and optionally for_s), "
+            f"{path or 'until'}: needs exactly one of {', '.join(KINDS)} (and optionally for_s), "
             f"got {', '.join(map(str, keys)) or 'none'}"
         )
     kind, value = keys[0], data[keys[0]]
-    here = f"{path}.{kind}"
-    fields: dict[str, Any] = {"for_s": _seconds(data.get("for_s", 0.0), f"{path}.for_s", zero=True)}
+    here = _join(path, kind)
+    fields: dict[str, Any] = {
+        "for_s": _seconds(data.get("for_s", 0.0), _join(path, "for_s"), zero=True)
+    }
     if kind in GROUPS:
         if not isinstance(value, list) or not value:
             raise ValueError(f"{here}: must be a non-empty list of conditions")
@@ -126,7 +131,11 @@ def parse_condition(data: Any, path: str = "until") -> Condition:
             )
     elif value is not True:
         raise ValueError(f"{here}: write it as '{kind}' or {{{kind}: true}}")
-    return Condition(kind, path, **fields)
+    return Condition(kind, path or "until", **fields)
+
+
+def _join(path: str, part: str) -> str:
+    return f"{path}.{part}" if path else part
 
 
 def _seconds(value: Any, path: str, *, zero: bool, unit: str = "seconds") -> float:

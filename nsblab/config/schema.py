@@ -295,7 +295,7 @@ PhaseName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_-]{0,31}$")]
 RESERVED_PHASES = ("waiting", "paused", "stopped")
 Until = Annotated[
     ConditionSpec,
-    PlainValidator(lambda v: parse_condition(v)),
+    PlainValidator(parse_condition),
     PlainSerializer(lambda c: c.to_data()),
 ]
 
