@@ -396,3 +396,32 @@ def test_oversized_and_foreign_pose_sets_are_dropped_and_counted(
 
 def _dropped(rig: Rig) -> int:
     return rig.bus.stats_of("controller").dropped.get("pose_set", 0)
+
+
+# --- missions of phases -------------------------------------------------------------------------
+
+
+def test_next_ends_a_phase_that_waits_for_the_operator_and_is_refused_otherwise() -> None:
+    phases = [
+        {"name": "hold", "until": "operator"},
+        {"name": "go", "target": "route", "until": {"timeout_s": 100}},
+    ]
+    mission = {"phases": phases, "on_move": None, "waypoints": ROUTE}
+    overrides = {"lab": f"t{uuid.uuid4().hex[:10]}", "zenoh": {}, "mission": mission}
+    rig = Rig(load_config("paper", overrides=overrides))
+    try:
+        rig.controller()
+        assert rig.ask("start").accepted
+        assert wait_for(lambda: rig.cycle().mission == "hold")
+        state = rig.ask("state")
+        assert (state.phase_index, state.phases) == (0, ["hold", "go"])
+        assert state.until == "until operator, then go" and state.progress == "operator ✗"
+        assert rig.cycle().target_moving is False
+        assert rig.ask("next").accepted
+        telemetry = rig.cycle()
+        assert telemetry.mission == "go" and telemetry.target_moving is True
+        refused = rig.ask("next")
+        assert not refused.accepted and refused.state == "go"
+        assert refused.detail == "phase 'go' does not end on the operator (until 100 s)"
+    finally:
+        rig.close()
