@@ -13,10 +13,10 @@ import nsblab
 HERE = Path(__file__).parent
 
 
-def main(where: str = "offline") -> nsblab.RunResult:
+def main(where: str = "offline", out: Path | None = None) -> nsblab.RunResult:
     overrides = yaml.safe_load((HERE / "overrides.yaml").read_text())
     experiment = nsblab.Experiment("paper", overrides=overrides)
-    return experiment.run(HERE / "mission.yaml", where=where, stop_when_done=1.0)
+    return experiment.run(HERE / "mission.yaml", where=where, out=out, stop_when_done=1.0)
 
 
 if __name__ == "__main__":

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
@@ -16,17 +14,9 @@ from nsblab.config import load_config
 from nsblab.errors import UserError
 from nsblab.experiments import offline
 from nsblab.experiments.metrics import pair_distances_min
+from tests.support.examples import example
 
-EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 TIMINGS = {"controller_step_us", "config", "phases"}
-
-
-def example(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / name / "run.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def states(trace: dict) -> np.ndarray:
