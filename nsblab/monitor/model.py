@@ -147,6 +147,7 @@ class Header:
     period_s: float
     expected_rate_hz: float
     stale_after_s: float
+    phase_note: str = ""  # "phase 2/3 — until arrived and entrapped: arrived ✓, entrapped ✗ (…)"
 
 
 @dataclass
@@ -258,6 +259,7 @@ class LabModel:
         self._mission = "unknown"
         self._mission_stamp = 0.0
         self._mission_detail = ""
+        self._phase_note = ""
         self._paused = False
         self._estop: EStop | None = None
         self._nodes: set[str] = set()
@@ -335,6 +337,7 @@ class LabModel:
         with self._lock:
             self._set_mission(state.state, state.stamp)
             self._mission_detail = state.detail  # why refused, or why held paused
+            self._phase_note = phase_note(state)
             if state.accepted and action == "pause":
                 self._paused = True
             elif state.accepted and action in ("resume", "start"):
@@ -422,6 +425,7 @@ class LabModel:
             period_s=self.period_s,
             expected_rate_hz=1.0 / self.period_s,
             stale_after_s=self.stale_after_s,
+            phase_note=self._phase_note,
         )
 
     def _vision_view(self, now: float) -> VisionView:
@@ -538,3 +542,13 @@ def _timing_alerts(header: Header, vision: VisionView, controller: ControllerVie
             )
         )
     return alerts
+
+
+def phase_note(state: MissionState) -> str:
+    """Which phase of how many, what ends it and how far that is ('' outside a phase)."""
+    if state.phase_index is None or not state.phases:
+        return ""
+    note = f"phase {state.phase_index + 1}/{len(state.phases)}"
+    if state.until:
+        note += f" — {state.until}"
+    return note + (f": {state.progress}" if state.progress else "")

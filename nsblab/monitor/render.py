@@ -44,6 +44,8 @@ def header_text(header: Header) -> Text:
     text.append("  mission ").append(mission, style="bold yellow" if header.paused else "bold")
     if header.mission_detail:
         text.append(f" ({header.mission_detail})", style="dim")
+    if header.phase_note:
+        text.append(f" [{header.phase_note}]", style="dim")
     text.append("  e-stop ")
     if header.estop:
         text.append(f"ENGAGED by {header.estop_by}", style="bold white on red")

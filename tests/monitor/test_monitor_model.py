@@ -23,7 +23,7 @@ from nsblab.bus.messages import (
     WheelCommand,
 )
 from nsblab.monitor.model import LabModel, Snapshot
-from nsblab.monitor.render import robot_cells, snapshot_renderable, spark
+from nsblab.monitor.render import header_text, robot_cells, snapshot_renderable, spark
 
 T0 = 1_800_000_000.0
 LATENCY = 0.03
@@ -231,6 +231,24 @@ def test_mission_phase_and_pause(model):
     assert model.snapshot(now=T0 + 4).header.mission == "escorting"
     model.on_mission(MissionState(state="paused", stamp=T0 + 5), "state")
     assert model.snapshot(now=T0 + 5).header.paused  # a controller that reports "paused"
+
+
+def test_the_header_shows_the_phase_and_what_ends_it(model):
+    reply = MissionState(
+        state="escorting",
+        stamp=T0,
+        phase_index=1,
+        phases=["entrapping", "escorting", "done"],
+        until="until arrived and entrapped, then done",
+        progress="arrived ✓, entrapped ✗ (0.018 m)",
+    )
+    model.on_mission(reply, "state")
+    header = model.snapshot(now=T0).header
+    note = "phase 2/3 — until arrived and entrapped, then done: arrived ✓, entrapped ✗ (0.018 m)"
+    assert header.phase_note == note
+    assert note in header_text(header).plain
+    model.on_mission(MissionState(state="waiting", stamp=T0 + 1), "state")
+    assert model.snapshot(now=T0 + 1).header.phase_note == ""
 
 
 def test_vision_status_and_nodes(model):
