@@ -195,6 +195,8 @@ def _live(
             return emulated.recorder.trace(), events
     with Bus(lab, f"experiment-{id(lab):x}", announce=False, **reach_overrides(lab)) as bus:
         recorder = LiveRecorder(lab, bus, source="vision")
+        if not bus.wait_queryable(bus.keys.mission, 5.0):
+            raise UserError(f"no controller of lab {lab.lab!r} answered within 5 s")
 
         def ask(action: str, **fields: Any) -> MissionState:
             command = MissionCommand(action=action, by="experiment", stamp=time.time(), **fields)
