@@ -72,6 +72,15 @@ def inline_mission_file(data: dict[str, Any], base_dir: Path, source: str) -> di
         path = BUILTIN_DIR / str(name) if (BUILTIN_DIR / str(name)).is_file() else path
     if not isinstance(name, str) or not path.is_file():
         raise ConfigError(f"{source}: mission.file: no such mission file {str(path)!r}")
+    spec = read_mission_file(path)
+    rest = {k: v for k, v in mission.items() if k != "file"}
+    return {**data, "mission": deep_merge(spec, rest)}
+
+
+def read_mission_file(path: Path) -> dict[str, Any]:
+    """A mission file: a mapping of mission fields, or of a ``mission:`` section."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such mission file")
     try:
         spec = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (OSError, yaml.YAMLError) as exc:
@@ -80,8 +89,15 @@ def inline_mission_file(data: dict[str, Any], base_dir: Path, source: str) -> di
         spec = spec["mission"]
     if not isinstance(spec, dict):
         raise ConfigError(f"{path.name}: a mission file is a mapping of mission fields")
-    rest = {k: v for k, v in mission.items() if k != "file"}
-    return {**data, "mission": deep_merge(spec, rest)}
+    return spec
+
+
+def with_mission(lab: Lab, mission: dict[str, Any], source: str) -> Lab:
+    """``lab`` with ``mission`` in place of its own mission section (not merged into it)."""
+    data = lab.model_dump(mode="python")
+    data["robot_defaults"] = dict(lab.robot_defaults)
+    data["mission"] = mission
+    return validate_config(data, source=source)
 
 
 def validate_config(

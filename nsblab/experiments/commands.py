@@ -9,7 +9,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from nsblab.config.loader import load_config
+from nsblab.config.loader import load_config, read_mission_file, with_mission
 from nsblab.errors import UserError
 
 DEFAULT_SCENARIO = "paper-escort"
@@ -20,11 +20,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim = subparsers.add_parser(
         "sim",
         help="run the escort mission offline (simulated world), write summary, trace and figures",
-        description="Run the NSB escort mission on the simulated world, faster than real time, "
-        "and write summary.json, trace.npz and the paper's figures to --out.",
+        description="Run the NSB escort mission (or the mission of --mission FILE) on the "
+        "simulated world, faster than real time, and write summary.json, trace.npz and the "
+        "paper's figures to --out.",
     )
     sim.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario (paper-escort)")
     sim.add_argument("--config", default="paper", help="lab file: a path or a built-in name")
+    sim.add_argument(
+        "--mission",
+        type=Path,
+        metavar="FILE",
+        help="a mission file (its phases: tasks, target motion, end conditions) instead of the "
+        "lab file's mission; see examples/",
+    )
     sim.add_argument(
         "--saturation",
         metavar="METHOD",
@@ -83,6 +91,8 @@ def run_sim(args: argparse.Namespace) -> int:
     from nsblab.experiments import compare, figures, offline
 
     lab = load_config(args.config)
+    if args.mission is not None:
+        lab = with_mission(lab, read_mission_file(args.mission), args.mission.name)
     setup = offline.prepare(
         lab,
         scenario=args.scenario,
@@ -128,7 +138,9 @@ def _metres(value: float | None) -> str:
 def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     """A few lines for the terminal: what ran, the mission times, speeds, distances, errors."""
     c = summary["config"]
-    errors = ", ".join(f"{k} {v:.4f}" for k, v in summary["final_errors"].items())
+    errors = ", ".join(
+        f"{k} {'-' if v is None else format(v, '.4f')}" for k, v in summary["final_errors"].items()
+    )
     team = f"{c['robots']} robots" + (f" (seed {c['seed']})" if c["seed"] is not None else "")
     speed_up = summary.get("real_time_factor", math.nan)
     lines = [

@@ -59,7 +59,10 @@ def event_times(trace: Trace) -> dict[str, float]:
     """First sample of entrapment, of the target setting off and of its arrival (if any)."""
     t = trace["t"]
     names = [str(n) for n in trace["state_names"]]
-    escorting = np.isin(trace["state"], [names.index("escorting"), names.index("done")])
+    if "escorting" in names and "done" in names:  # the escort: its phases say it
+        escorting = np.isin(trace["state"], [names.index("escorting"), names.index("done")])
+    else:  # another mission: the target's first motion
+        escorting = np.linalg.norm(trace["target_velocity"], axis=-1) > 0
     flags = {
         "entrapped": trace["entrapped"],
         "target sets off": escorting,

@@ -41,6 +41,7 @@ from nsblab.config.loader import (
     ConfigError,
     deep_merge,
     inline_mission_file,
+    read_mission_file,
     resolve_config_path,
     validate_config,
 )
@@ -135,20 +136,7 @@ class Experiment:
 
 
 def _mission_spec(mission: str | Path | dict[str, Any]) -> dict[str, Any]:
-    if isinstance(mission, dict):
-        return dict(mission)
-    path = Path(mission)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such mission file")
-    try:
-        spec = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path.name}: not valid YAML: {exc}") from exc
-    if isinstance(spec, dict) and isinstance(spec.get("mission"), dict):
-        spec = spec["mission"]
-    if not isinstance(spec, dict):
-        raise ConfigError(f"{path.name}: a mission file is a mapping of mission fields")
-    return spec
+    return dict(mission) if isinstance(mission, dict) else read_mission_file(Path(mission))
 
 
 def describe(lab: Lab, where: str, choices: dict[str, str | None], duration: float) -> dict:

@@ -178,3 +178,14 @@ def test_bad_input_through_the_real_command(tmp_path):
         " sequential, sequential_norm"
     ]
     assert done.stdout == ""
+
+
+def test_sim_runs_a_mission_file_in_place_of_the_labs(tmp_path: Path, capsys) -> None:
+    mission = Path(__file__).resolve().parents[2] / "examples/rendezvous_obstacle/mission.yaml"
+    out = tmp_path / "run"
+    assert main(["sim", "--mission", str(mission), "--duration", "2", "--out", str(out)]) == 0
+    trace = load_trace(out / "trace.npz")
+    assert list(trace["state_names"]) == ["waiting", "meet", "done", "stopped"]
+    assert list(trace["task_names"]) == ["boundary", "obstacle_avoidance", "rendezvous"]
+    assert main(["sim", "--mission", str(tmp_path / "nope.yaml"), "--out", str(out)]) == 2
+    assert "nope.yaml: no such mission file" in capsys.readouterr().err
