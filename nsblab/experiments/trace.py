@@ -41,7 +41,8 @@ import numpy as np
 
 from nsblab.bus.messages import Message, PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.config import Lab
-from nsblab.controller.mission import STATE_NAMES
+from nsblab.controller.controller import Controller
+from nsblab.controller.mission import mission_state_names
 from nsblab.khepera.kinematics import control_points, point_speed, to_wheels
 
 Source = Literal["truth", "vision"]
@@ -96,7 +97,7 @@ def trace_constants(lab: Lab, task_names: list[str]) -> dict[str, np.ndarray]:
     avoidance = tasks.get("obstacle_avoidance")
     return {
         "task_names": np.array(task_names),
-        "state_names": np.array(STATE_NAMES),
+        "state_names": np.array(mission_state_names(lab)),
         "robot_ids": np.array([r.id for r in robots]),
         "v_max": np.array([r.v_max_m_s for r in robots]),
         "wheel_limits": np.array([[r.wheel_speed_min_m_s, r.wheel_speed_max_m_s] for r in robots]),
@@ -129,6 +130,9 @@ class TraceBuilder:
         self._ratio = np.array([r.half_axle_m / r.delta_p_m for r in lab.robots])  # b / Δ_P
         self.rows: list[dict[str, Any]] = []
         self.task_names: list[str] = []
+        self.state_names = mission_state_names(lab)
+        # The union of the phases' tasks, in the controller's order, as offline traces have it.
+        self.union = Controller(lab).task_names
         self.skipped: Counter[str] = Counter()
         self._truths: deque[SimTruth] = deque(maxlen=HISTORY)
         self._poses: dict[int, tuple[float, float, float]] = {}
@@ -163,11 +167,14 @@ class TraceBuilder:
 
     def on_telemetry(self, telemetry: Telemetry) -> dict[str, Any] | None:
         """One row for a running cycle of the whole team, when its world is known."""
-        self.task_names = list(telemetry.tasks)
+        self.task_names = self.union
         if telemetry.mission == "waiting" or telemetry.robots != self.ids:
             return None  # not running, or not the whole team in the lab's order
-        if telemetry.mission not in STATE_NAMES:
+        if telemetry.mission not in self.state_names:
             self.skipped[f"mission {telemetry.mission}"] += 1
+            return None
+        if not set(telemetry.tasks) <= set(self.union):
+            self.skipped["tasks not of this lab's mission"] += 1
             return None
         if not (telemetry.p_velocity and telemetry.wheel_speeds and telemetry.task_velocities):
             self.skipped["telemetry without per-robot vectors"] += 1
@@ -223,14 +230,15 @@ class TraceBuilder:
     ) -> dict[str, Any]:
         assert self._t0 is not None
         p_velocity = np.array(telemetry.p_velocity)
+        velocities, alpha, errors = self._on_union(telemetry)
         return {
             "t": telemetry.stamp - self._t0,
             "poses": poses,
             "p": control_points(poses, self._delta_p),
             "target": target,
             "target_velocity": np.zeros(2),
-            "task_velocities": np.array(telemetry.task_velocities),
-            "alpha": np.array(telemetry.alpha),
+            "task_velocities": velocities,
+            "alpha": alpha,
             "beta": telemetry.beta,
             "p_velocity": p_velocity,
             # Eq. (12) of the commanded v_P at the pose used, before quantisation and clamping.
@@ -240,13 +248,27 @@ class TraceBuilder:
             "wheel_cmd": np.array(telemetry.wheel_speeds),
             "wheel_applied": wheels,
             "p_speed": p_speed,
-            "errors": np.array(telemetry.task_errors),
-            "state": STATE_NAMES.index(telemetry.mission),
+            "errors": errors,
+            "state": self.state_names.index(telemetry.mission),
             "entrapped": telemetry.entrapped,
             "entrapment_error": math.nan,
             "target_arrived": telemetry.target_arrived,
             "step_us": telemetry.cycle_s * 1e6,
         }
+
+    def _on_union(self, telemetry: Telemetry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(task velocities, α, errors) on the union of tasks: NaN α and error, zero velocity
+        for a task the cycle's phase does not have."""
+        velocities = np.array(telemetry.task_velocities, dtype=float)
+        alpha, errors = np.array(telemetry.alpha), np.array(telemetry.task_errors)
+        if list(telemetry.tasks) == self.union:
+            return velocities, alpha, errors
+        rows = [self.union.index(name) for name in telemetry.tasks]
+        full_v = np.zeros((len(self.union), *velocities.shape[1:]))
+        full_a = np.full(len(self.union), math.nan)
+        full_e = np.full(len(self.union), math.nan)
+        full_v[rows], full_a[rows], full_e[rows] = velocities, alpha, errors
+        return full_v, full_a, full_e
 
     def trace(self) -> dict[str, np.ndarray]:
         """The stacked trace with the lab's constants; ValueError if there is no row."""
