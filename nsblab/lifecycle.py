@@ -9,6 +9,10 @@ standard output and error are pointed at /dev/null: a late ``print`` must not ki
 supervisor passes its pid in ``NSBLAB_SUPERVISOR_PID`` and the child sets ``stop`` as soon as
 it is re-parented.
 
+``os_priority(fifo, nice)`` raises a process's scheduling as far as the OS permits (before it
+starts threads, so they inherit it) and ``thread_fifo(p)`` one thread's; both reset on fork, so
+no child of a real-time process is real-time. See docs/deployment.md.
+
 ``Node`` is the one lifecycle of every lab process (``nsblab node KIND``): ``start()`` wires it
 to the bus and returns, ``run(stop)`` works until ``stop`` is set, ``stop()`` releases what it
 holds (a driver stops its robots there, before the bus closes), ``stats()`` its own counters.
@@ -88,3 +92,37 @@ class Node(Protocol):
     def stop(self) -> None: ...
 
     def stats(self) -> dict[str, int]: ...
+
+
+def _fifo(priority: int) -> None:
+    """The calling thread (and the threads it starts) at SCHED_FIFO ``priority``."""
+    policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
+    os.sched_setscheduler(0, policy, os.sched_param(priority))
+
+
+def os_priority(fifo: int | None = None, nice: int | None = None) -> str:
+    """Raise the calling thread, and every thread it starts later, to SCHED_FIFO ``fifo`` or
+    else to ``nice``; says what it got ("fifo 10", "nice -5", "normal (not permitted: …)").
+
+    Never raises: a process without the right (CAP_SYS_NICE or systemd's LimitRTPRIO/LimitNICE)
+    simply runs at normal priority.
+    """
+    try:
+        if fifo is not None:
+            _fifo(fifo)
+            return f"fifo {fifo}"
+        if nice is not None:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            return f"nice {nice}"
+    except OSError as exc:
+        return f"normal (not permitted: {exc.strerror or exc})"
+    return "normal"
+
+
+def thread_fifo(priority: int) -> bool:
+    """The calling thread at SCHED_FIFO ``priority`` if permitted; True if so."""
+    try:
+        _fifo(priority)
+    except OSError:
+        return False
+    return True

@@ -183,6 +183,10 @@ class LastCommand(_Part):
     left: WheelSpeed
     right: WheelSpeed
     stamp: Stamp = Field(description="when it was written to the serial link, Unix s")
+    apply_at: Stamp | None = Field(default=None, description="its scheduled instant, Unix s")
+    sent: Stamp | None = Field(default=None, description="when the controller sent it, Unix s")
+    received: Stamp | None = Field(default=None, description="when the driver got it, Unix s")
+    acked_s: NonNegative | None = Field(default=None, description="the write's round trip, s")
 
 
 class RobotState(Message):
@@ -200,6 +204,9 @@ class RobotState(Message):
     ir: list[Annotated[int, Field(ge=0, le=1023)]] | None = Field(default=None, max_length=8)
     last_command: LastCommand | None = None
     stopped: Text = Field(default="", description="why the driver holds it stopped, '' if not")
+    written: Count = Field(default=0, description="commands written since the driver started")
+    late: Count = Field(default=0, description="of those, written after their instant")
+    expired: Count = Field(default=0, description="commands superseded or too old: never written")
 
 
 class Point2(_Part):
