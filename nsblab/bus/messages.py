@@ -167,6 +167,9 @@ class WheelCommand(Message):
     capture_stamp: Stamp = Field(description="capture stamp of that pose set, for latency")
     left: WheelSpeed
     right: WheelSpeed
+    apply_at: Stamp | None = Field(
+        default=None, description="Unix s at which the wheels must take these speeds; None: at once"
+    )
 
 
 class Odometry(_Part):

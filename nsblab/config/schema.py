@@ -202,6 +202,8 @@ class Camera(Strict):
     vignetting: Probability = 0.25
     drop_frame: Probability = 0.0
     late_frame: Probability = 0.0
+    # Exposure → stamp (e.g. a USB camera's 30–100 ms); the controller's horizon covers it.
+    latency_s: Annotated[float, Field(ge=0, le=0.5)] = 0.0
 
 
 class HsvRange(Strict):
@@ -283,6 +285,9 @@ class Controller(Strict):
     damping: NonNegativeFloat = 1e-3  # damped-least-squares λ of the singularity-robust inverse
     singular_threshold: NonNegativeFloat = 1e-6
     command_timeout_periods: Annotated[int, Field(ge=1)] = 3
+    # L: capture stamp → the instant a command takes effect; 0 means "write at once".
+    actuation_delay_s: Annotated[float, Field(ge=0, le=1.0)] = 0.14
+    compensation: Literal["predict", "none"] = "predict"  # predict the state at that instant?
 
     @field_validator("tasks")
     @classmethod
@@ -412,6 +417,18 @@ class Lab(Strict):
             seen = sorted({v for v in values if values.count(v) > 1})
             if seen:
                 raise ValueError(f"{field} must be unique, repeated: {seen}")
+        return self
+
+    @model_validator(mode="after")
+    def _delay_covers_cameras(self) -> Lab:
+        delay = self.controller.actuation_delay_s
+        for camera in self.cameras:
+            if 0 < delay < camera.latency_s + self.period_s:
+                raise ValueError(
+                    f"controller.actuation_delay_s {delay:.2f} s is shorter than camera "
+                    f"{camera.id}'s latency {camera.latency_s:.2f} s + one period "
+                    f"{self.period_s:.2f} s: every command would be late"
+                )
         return self
 
     def robot(self, robot_id: int) -> Robot:

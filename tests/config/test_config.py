@@ -163,3 +163,51 @@ def test_the_physical_wheel_limit_defaults_to_127_speed_units(tmp_path):
     assert physical == pytest.approx([1.27, 0.5, 1.27, 1.27, 1.27, 1.27])
     assert [r.physical_max_units for r in lab.robots[:2]] == [127, 50]
     assert all(r.wheel_speed_max_m_s == 0.15 for r in lab.robots)  # the controller's: unchanged
+
+
+def test_latency_and_delay_defaults(tmp_path):
+    data = paper_with(lambda d: d.pop("controller"))
+    data["cameras"][0].pop("latency_s", None)
+    lab = load_config(write_lab(tmp_path, data))
+    assert lab.controller.actuation_delay_s == 0.14
+    assert lab.controller.compensation == "predict"
+    assert all(c.latency_s == 0.0 for c in lab.cameras)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (
+            lambda d: (
+                d["cameras"][0].update(latency_s=0.06)
+                or d["controller"].update(actuation_delay_s=0.10)
+            ),
+            "controller.actuation_delay_s 0.10 s is shorter than camera left's latency 0.06 s"
+            " + one period 0.07 s: every command would be late",
+        ),
+        (
+            lambda d: d["controller"].update(actuation_delay_s=1.5),
+            "lab.yaml: controller.actuation_delay_s: must be <= 1",
+        ),
+        (
+            lambda d: d["controller"].update(compensation="smith"),
+            "lab.yaml: controller.compensation: must be one of",
+        ),
+        (
+            lambda d: d["cameras"][1].update(latency_s=0.6),
+            "lab.yaml: cameras[1].latency_s: must be <= 0.5",
+        ),
+    ],
+)
+def test_actuation_delay_shorter_than_camera_latency_is_refused(tmp_path, change, message):
+    path = write_lab(tmp_path, paper_with(change))
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert message in str(caught.value)
+    assert "\n" not in str(caught.value)
+
+
+def test_zero_delay_needs_no_camera_margin(tmp_path):
+    data = paper_with(lambda d: d["cameras"][0].update(latency_s=0.3))
+    data["controller"]["actuation_delay_s"] = 0.0
+    assert load_config(write_lab(tmp_path, data)).controller.actuation_delay_s == 0.0

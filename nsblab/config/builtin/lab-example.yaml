@@ -23,6 +23,14 @@ cameras:
   - {id: left, source: /dev/video0, width: 1280, height: 960, calibration: calib/left.yaml}
   - {id: right, source: /dev/video2, width: 1280, height: 960, calibration: calib/right.yaml}
 
+# A command takes effect L = actuation_delay_s after its frames' exposure; the controller
+# steps on the state predicted for that instant. Choose L >= the largest cameras[].latency_s
+# (exposure -> stamp; set it per camera) + the p99 of "capture -> driver" (bench/system.py);
+# with USB cameras and Bluetooth 0.21 s or more.
+controller:
+  actuation_delay_s: 0.14
+  compensation: predict
+
 zenoh:
   mode: client
   connect: ["tcp/control-pc:7447"]

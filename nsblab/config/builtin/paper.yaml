@@ -68,6 +68,8 @@ controller:
   projection: nested
   saturation: {method: sequential, space: operational}
   radius_m: 0.30
+  actuation_delay_s: 0.14    # L: two periods, so the writes land on the camera grid
+  compensation: predict      # step on the state predicted at capture + L
 
 mission:
   target_start: {x: 0.80, y: 1.10}
