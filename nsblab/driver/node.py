@@ -1,11 +1,24 @@
 """The driver node: owns robots' serial links and turns wheel commands into ``D,l,r``.
 
-One worker thread per robot keeps only the newest command (a late command is never queued behind
-a newer one), writes it as soon as it arrives, and in the spare time of the 70 ms period polls
-odometry (``H``) and proximity (``N``). A robot is stopped — and held stopped until a fresh
-command arrives — when its commands stop coming for ``command_timeout_periods`` periods, and
-every robot is stopped on e-stop (latched until reset) and on shutdown. A robot that cannot be
-reached is retried in the background; the others carry on.
+Actuation is time-triggered: a command carrying ``apply_at`` (Unix s) is held by its robot's
+worker thread and written at that instant, so the writes land on the camera's grid and the
+pipeline's own variation stays inside the controller's delay L. Held commands wait in a short
+queue sorted by instant (with L longer than a period, command k+1 arrives before k is due); a
+newer command supersedes held ones due at or after its own instant. A command that arrives
+after its instant is written at once and counted ``late``; one superseded, overdue by more than
+the timeout, or beyond ``HOLD_LIMIT_S`` (the clocks are out of step) is never written and
+counted ``expired``. A command without ``apply_at`` is written at once, as before.
+
+In the spare time between instants the worker polls odometry (``H``) and proximity (``N``), only
+when the poll can finish before the next instant. A robot is stopped — and held stopped until a
+fresh command arrives — when no command has taken effect for ``command_timeout_periods``
+periods after the newest one's instant; every robot is stopped at once on e-stop (latched
+until reset; held commands are dropped) and on shutdown, never waiting for an instant. A robot
+that cannot be reached is retried in the background; the others carry on.
+
+The worker threads run at SCHED_FIFO ``WORKER_FIFO`` when the OS permits (the driver process
+itself is raised by ``nsblab node``, see docs/deployment.md), so a busy machine does not delay
+the writes.
 """
 
 from __future__ import annotations
@@ -27,21 +40,30 @@ from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab, Robot
 from nsblab.driver.client import DriverError, Khepera
 from nsblab.driver.link import LinkError
+from nsblab.lifecycle import thread_fifo
 from nsblab.logs import event
 
 log = logging.getLogger("nsblab.driver")
 
 CONNECT_RETRY_S = (0.2, 2.0)  # backoff of a robot that cannot be connected: first, max
+MAX_HELD = 8  # held commands per robot; L of a few periods needs at most ⌈L/T⌉ + 1
+HOLD_LIMIT_S = 2.0  # an instant further ahead than this means the clocks disagree
+POLL_MARGIN_S = 0.002  # a poll must end this long before the next instant
+WORKER_FIFO = 20  # real-time priority of the worker threads, above the process's own
 
 
-@dataclass
-class Pending:
+@dataclass(frozen=True)
+class Held:
+    """A command waiting for its instant."""
+
     command: WheelCommand
-    received: float  # time.monotonic()
+    received: float  # time.time() when it reached the driver
+    due: float  # time.monotonic() of its instant (of its arrival without apply_at)
+    late: bool  # it reached the driver after its instant
 
 
 class RobotWorker:
-    """One robot: newest-command slot, command watchdog, e-stop, sensor polling, state."""
+    """One robot: held commands, command watchdog, e-stop, sensor polling, state."""
 
     def __init__(
         self, robot: Robot, period_s: float, timeout_periods: int, publish, url: str | None = None
@@ -52,18 +74,24 @@ class RobotWorker:
         self.publish = publish
         self.client = Khepera(robot, url, name=f"robot {robot.id}")
         self._wake = threading.Condition()
-        self._pending: Pending | None = None
+        self._held: list[Held] = []  # sorted by due
         self._estop = False
+        self._estop_news = False  # an e-stop change the worker has not acted on yet
         self._stopping = False
-        self._last_command_at: float | None = None
+        self._last_due: float | None = None  # instant of the newest command written
         self._held_reason = "waiting for the first command"
         self._last_written: LastCommand | None = None
         self._odometry: Odometry | None = None
         self._ir: list[int] | None = None
         self._poll_turn = 0
+        self._next_poll = 0.0  # time.monotonic() from which the next poll may run
         self._next_state = 0.0  # time.monotonic() of the next periodic state message
+        self._refused_ahead = False
         self.clamped = 0
-        self.latencies_s: list[float] = []
+        self.written = 0
+        self.late = 0
+        self.expired = 0
+        self.realtime = False
         self._thread = threading.Thread(target=self._run, name=f"robot-{robot.id}", daemon=True)
 
     # --- inputs (from Zenoh callback threads) -----------------------------------------------
@@ -72,27 +100,57 @@ class RobotWorker:
         self._thread.start()
 
     def submit(self, command: WheelCommand) -> None:
+        """Hold ``command`` until its instant; it supersedes held ones due at or after it."""
+        received, now = time.time(), time.monotonic()
+        apply_at = command.apply_at
+        due = now if apply_at is None else now + (apply_at - received)
+        held = Held(command, received, due, late=apply_at is not None and received > apply_at)
         with self._wake:
-            self._pending = Pending(command, time.monotonic())
+            if self._estop or self._stopping:
+                return  # refused while latched: nothing from now may run after the reset
+            if due - now > HOLD_LIMIT_S:
+                self.expired += 1
+                self._warn_far_ahead(due - now)
+                return
+            kept = [h for h in self._held if h.due < due]
+            self.expired += len(self._held) - len(kept)
+            kept.append(held)
+            if len(kept) > MAX_HELD:
+                self.expired += len(kept) - MAX_HELD
+                kept = kept[-MAX_HELD:]
+            self._held = kept
             self._wake.notify()
 
     def set_estop(self, engaged: bool) -> None:
         with self._wake:
             self._estop = engaged
-            self._pending = None  # a command from before the e-stop must never run after it
+            self._estop_news = True
+            self._held = []  # a command from before the e-stop must never run after it
             self._wake.notify()
 
     def shutdown(self, timeout_s: float = 3.0) -> None:
         """Stop the robot and release its link; the thread ends after the stop."""
         with self._wake:
             self._stopping = True
+            self._held = []
             self._wake.notify()
         self._thread.join(timeout_s)
+
+    def _warn_far_ahead(self, ahead_s: float) -> None:
+        if not self._refused_ahead:
+            self._refused_ahead = True
+            event(
+                log,
+                f"command instant {ahead_s:.1f} s ahead: clocks out of step?",
+                logging.WARNING,
+                robot=self.robot.id,
+            )
 
     # --- the worker -------------------------------------------------------------------------
 
     def _run(self) -> None:
         """Connect, then serve commands until shutdown; the robot is stopped however it ends."""
+        self.realtime = thread_fifo(WORKER_FIFO)
         try:
             self._connect_until_up()
             while not self._cycle():
@@ -103,28 +161,32 @@ class RobotWorker:
             self._publish_state()
 
     def _cycle(self) -> bool:
-        """One wake-up: e-stop, newest command or watchdog, spare-time polling, state; True to end.
+        """One wake-up: e-stop, a due command or watchdog, spare-time polling, state; True to end.
 
         An unexpected error (a bug) is logged and answered with a stop, never left to end the
         thread with the robot still driving.
         """
         with self._wake:
-            if not self._stopping and self._pending is None:
-                self._wake.wait(self._idle_wait())
-            pending, self._pending = self._pending, None
+            if not (self._stopping or self._estop_news or self._head_due()):
+                self._wake.wait(self._wait_s())
+            due = self._pop_due()
             estop, stopping = self._estop, self._stopping
+            self._estop_news = False
         if stopping:
             return True
         try:
+            wrote = False
             if estop:
                 self._hold_stopped("e-stop")
-            elif pending is not None:
-                self._apply(pending)
+            elif due is not None:
+                wrote = self._apply(due)
             elif self._timed_out():
                 self._hold_stopped("command timeout")
-            if self._has_spare_time():
-                self._poll_sensors()
-            if time.monotonic() >= self._next_state or pending is not None:
+            if time.monotonic() >= self._next_poll:
+                if self._has_spare_time():
+                    self._poll_sensors()
+                self._next_poll = time.monotonic() + self.period_s / 2  # no spare time: later
+            if time.monotonic() >= self._next_state or wrote:
                 self._publish_state()
                 self._next_state = time.monotonic() + self.period_s
         except Exception:
@@ -132,6 +194,31 @@ class RobotWorker:
             self._held_reason = ""
             self._hold_stopped("driver error")
         return False
+
+    def _head_due(self) -> bool:
+        return bool(self._held) and self._held[0].due <= time.monotonic()
+
+    def _pop_due(self) -> Held | None:
+        """The newest of the commands whose instant has come (under the lock); older ones are
+        superseded by it and count as expired."""
+        now = time.monotonic()
+        due = [h for h in self._held if h.due <= now]
+        if not due:
+            return None
+        self._held = self._held[len(due) :]
+        self.expired += len(due) - 1
+        return due[-1]
+
+    def _wait_s(self) -> float:
+        """Until the next instant, the command timeout, a poll or a state message, whichever
+        comes first (under the lock)."""
+        now = time.monotonic()
+        until = [self._next_state, max(self._next_poll, now + 0.001)]
+        if self._held:
+            until.append(self._held[0].due)
+        if self._last_due is not None and not self._held_reason:
+            until.append(self._last_due + self.timeout_s)
+        return max(0.0, min(until) - now)
 
     def _connect_until_up(self) -> None:
         delay = CONNECT_RETRY_S[0]
@@ -164,20 +251,32 @@ class RobotWorker:
                     self._wake.wait_for(lambda: self._stopping, timeout=delay)
                 delay = min(delay * 2, CONNECT_RETRY_S[1])
 
-    def _idle_wait(self) -> float:
-        if self._last_command_at is None or self._held_reason:
-            return self.period_s
-        return max(0.001, self._last_command_at + self.timeout_s - time.monotonic())
-
-    def _apply(self, pending: Pending) -> None:
-        command = pending.command
+    def _apply(self, held: Held) -> bool:
+        """Write a due command; True if written. One overdue beyond the timeout is dropped: the
+        robot would already have been stopped by then."""
+        if time.monotonic() - held.due > self.timeout_s:
+            with self._wake:
+                self.expired += 1
+            return False
+        command = held.command
         left, right = self._within_limits(command.left, command.right)
         written = time.time()
         if self._try(lambda: self.client.set_speed(left, right)):
-            self.latencies_s.append(written - command.capture_stamp)
-            self._last_written = LastCommand(seq=command.seq, left=left, right=right, stamp=written)
-        self._last_command_at = pending.received
+            self.written += 1
+            self.late += held.late
+            self._last_written = LastCommand(
+                seq=command.seq,
+                left=left,
+                right=right,
+                stamp=written,
+                apply_at=command.apply_at,
+                sent=command.stamp,
+                received=held.received,
+                acked_s=time.time() - written,
+            )
+        self._last_due = held.due
         self._held_reason = ""
+        return True
 
     def _within_limits(self, left: float, right: float) -> tuple[float, float]:
         lo, hi = self.robot.wheel_speed_min_m_s, self.robot.wheel_speed_max_m_s
@@ -196,10 +295,11 @@ class RobotWorker:
         return clamped
 
     def _timed_out(self) -> bool:
+        """No command has taken effect for the timeout since the newest one's instant."""
         return (
             not self._held_reason
-            and self._last_command_at is not None
-            and time.monotonic() - self._last_command_at > self.timeout_s
+            and self._last_due is not None
+            and time.monotonic() - self._last_due > self.timeout_s
         )
 
     def _hold_stopped(self, reason: str) -> None:
@@ -216,14 +316,19 @@ class RobotWorker:
         event(log, "robot stopped", logging.WARNING, robot=self.robot.id, reason=reason)
 
     def _has_spare_time(self) -> bool:
-        """Poll only when the next command is not due before a poll could finish."""
+        """Poll only when the poll can end before the next instant (the head of the queue, or
+        one period after the last one while driving)."""
         if not self.client.up:
             return False
-        if self._last_command_at is None or self._held_reason:
+        with self._wake:
+            head = self._held[0].due if self._held else None
+        if head is None and self._last_due is not None and not self._held_reason:
+            head = self._last_due + self.period_s
+        if head is None:
             return True
-        rtt = self.client.stats().rtt_median_s or 0.005
-        due = self._last_command_at + self.period_s
-        return time.monotonic() + 3 * rtt < due
+        stats = self.client.stats()
+        rtt = max(3 * (stats.rtt_median_s or 0.005), stats.rtt_p99_s or 0.0)
+        return time.monotonic() + rtt + POLL_MARGIN_S < head
 
     def _poll_sensors(self) -> None:
         self._poll_turn ^= 1
@@ -266,6 +371,9 @@ class RobotWorker:
                 ir=self._ir,
                 last_command=self._last_written,
                 stopped=self._held_reason,
+                written=self.written,
+                late=self.late,
+                expired=self.expired,
             ),
         )
 
@@ -339,6 +447,9 @@ class DriverNode:
             "retried": sum(c.retried for c in clients),
             "failed": sum(c.failed for c in clients),
             "clamped": sum(w.clamped for w in self.workers.values()),
+            "written": sum(w.written for w in self.workers.values()),
+            "late": sum(w.late for w in self.workers.values()),
+            "expired": sum(w.expired for w in self.workers.values()),
         }
 
     def stop(self) -> None:
