@@ -22,11 +22,13 @@ Builder = Callable[[Lab, Bus, argparse.Namespace, Path], Node]
 
 @dataclass(frozen=True)
 class NodeKind:
-    """One kind of node: its name, when it stops (lower first) and how it is built."""
+    """One kind of node: its name, when it stops (lower first), how it is built and the OS
+    priority it asks for (SCHED_FIFO level, nice), see docs/deployment.md."""
 
     name: str
     stop_order: int  # drivers own the robots: they stop before anything that feeds them
     build: Builder
+    priority: tuple[int | None, int | None] = (None, None)
 
 
 def parse_robot_ids(text: str | None, lab: Lab) -> list[int] | None:
@@ -82,10 +84,12 @@ def _emulator(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) ->
 NODES: dict[str, NodeKind] = {
     kind.name: kind
     for kind in (
-        NodeKind("vision", 2, _vision),
-        NodeKind("controller", 1, _controller),
-        NodeKind("driver", 0, _driver),
-        NodeKind("emulator", 3, _emulator),
+        # The driver holds each command to its instant: the whole process real-time, so the
+        # thread holding the GIL is never pre-empted by ordinary load; it needs a few % CPU.
+        NodeKind("vision", 2, _vision, priority=(None, -5)),
+        NodeKind("controller", 1, _controller, priority=(None, -5)),
+        NodeKind("driver", 0, _driver, priority=(10, None)),
+        NodeKind("emulator", 3, _emulator, priority=(None, -5)),
     )
 }
 NODE_KINDS: tuple[str, ...] = tuple(NODES)
@@ -106,6 +110,11 @@ def parse_kinds(text: str | None, default: Sequence[str]) -> list[str]:
     if unknown or not kinds:
         raise UserError(f"--nodes: unknown node kind(s) {unknown}; known: {', '.join(NODES)}")
     return kinds
+
+
+def node_priority(kind: str) -> tuple[int | None, int | None]:
+    """(SCHED_FIFO level, nice) a node of ``kind`` asks for."""
+    return NODES[kind].priority
 
 
 def build_node(kind: str, lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:

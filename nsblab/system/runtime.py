@@ -13,9 +13,9 @@ from nsblab.bus.address import names_endpoints, reach_overrides
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
-from nsblab.lifecycle import Node, stop_on_signals, watch_supervisor
+from nsblab.lifecycle import Node, os_priority, stop_on_signals, watch_supervisor
 from nsblab.logs import event, setup_logging
-from nsblab.system.nodes import NODE_KINDS, build_node, parse_robot_ids
+from nsblab.system.nodes import NODE_KINDS, build_node, node_priority, parse_robot_ids
 
 DRIVERS_GONE_WAIT_S = 0.5  # an orphaned node outlives the drivers this long at most
 
@@ -41,6 +41,11 @@ def run_node(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop, lambda signum: event(log, "stop signal", signal=signum))
     parse_robot_ids(args.robots, lab)  # a bad --robots fails before the bus opens
+    # Before the bus: Zenoh's threads inherit the priority (and never pass it to children).
+    priority = (
+        "normal (--no-realtime)" if args.no_realtime else os_priority(*node_priority(args.kind))
+    )
+    event(log, "timing", priority=priority)
     bus = Bus(lab, name, **node_bus_overrides(lab, args))
 
     def orphaned() -> None:
@@ -107,6 +112,12 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["jpeg", "raw"],
         default="jpeg",
         help="emulator: camera frames as JPEG, or raw BGR (no encode/decode; loopback labs)",
+    )
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="run at normal priority (by default the driver asks for SCHED_FIFO and the other "
+        "nodes for nice -5, where permitted; see docs/deployment.md)",
     )
     add_bus_arguments(parser)
 
