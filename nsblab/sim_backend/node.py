@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -22,6 +23,7 @@ import numpy as np
 from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_frame_data
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
+from nsblab.lifecycle import thread_fifo
 from nsblab.logs import event
 from nsblab.sim_backend.emulator import Emulator
 from nsblab.sim_backend.rig import VirtualCameraRig
@@ -32,6 +34,8 @@ log = logging.getLogger("nsblab.emulator")
 TRUTH_PERIOD_S = 0.02
 JPEG_QUALITY = 95
 FRAME_ENCODINGS = ("raw", "jpeg")
+CAPTURE_QUEUE = 3  # world snapshots waiting to be rendered; beyond that an instant is lost
+CAPTURE_FIFO = 5  # the capture thread only copies arrays: real-time where permitted
 
 
 class EmulatorNode:
@@ -69,6 +73,7 @@ class EmulatorNode:
         }
         self._unix_offset = 0.0
         self.frames_sent = 0
+        self.frames_skipped = 0  # capture instants lost: the render queue was full
         last = lab.mission.waypoints[-1] if lab.mission.waypoints else None
         self._goal = (last.x, last.y) if last is not None else None  # the route the world has
 
@@ -105,20 +110,58 @@ class EmulatorNode:
             stop.wait(max(0.0, next_tick - time.monotonic()))
 
     def _camera_loop(self, stop: threading.Event) -> None:
-        """Render when the next frame is due (never on a coarser fixed tick)."""
+        """Render the world snapshots the capture thread takes on the cameras' grid, in order.
+
+        Rendering and encoding take a good part of a period, and longer on a busy machine;
+        because the instant is taken by the capture thread, not here, a slow render delays a
+        frame (as a real camera's read-out does) but never moves or skips its capture instant.
+        """
         assert self._pool is not None
-        periods = [c.camera.period_s for rig in self.rigs for c in rig.cameras]
-        start: float | None = None
+        snapshots: queue.Queue[World] = queue.Queue(maxsize=CAPTURE_QUEUE)
+        capture = threading.Thread(
+            target=self._capture_loop, args=(stop, snapshots), name="capture", daemon=True
+        )
+        capture.start()
+        try:
+            while not stop.is_set():
+                try:
+                    view = snapshots.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                shots = [self._pool.submit(self._shoot, rig, view) for rig in self.rigs]
+                for shot in shots:
+                    shot.result()
+        finally:
+            capture.join(1.0)
+
+    def _capture_loop(self, stop: threading.Event, snapshots: queue.Queue[World]) -> None:
+        """A snapshot of the world at each instant ``start + k·T`` of the fastest camera."""
+        thread_fifo(CAPTURE_FIFO)
+        period = min(c.camera.period_s for rig in self.rigs for c in rig.cameras)
+        start = self.emulator.now()
+        k = 0
+        streak = 0
         while not stop.is_set():
-            view = self._world_view()
-            start = view.t if start is None else start  # the rigs' capture grid starts here
-            shots = [self._pool.submit(self._shoot, rig, view) for rig in self.rigs]
-            for shot in shots:
-                shot.result()
-            now = self.emulator.now()
-            # Next capture instant of the fastest camera on its k·period grid since start.
-            due = min(start + (math.floor((now - start) / p) + 1) * p for p in periods)
-            stop.wait(max(0.0, due - now + 1e-4))
+            instant = start + k * period
+            while not stop.is_set() and (wait := instant - self.emulator.now()) > 0:
+                stop.wait(wait)
+            k += 1
+            try:
+                snapshots.put_nowait(self._world_view())
+                streak = 0
+            except queue.Full:
+                self._lost_instant(streak)
+                streak += 1
+            behind = math.floor((self.emulator.now() - instant) / period)
+            for _ in range(max(behind, 0)):  # this thread itself was held up: instants passed
+                self._lost_instant(streak)
+                streak += 1
+            k += max(behind, 0)
+
+    def _lost_instant(self, streak: int) -> None:
+        self.frames_skipped += 1
+        if streak == 0:
+            event(log, "camera capture instant lost: rendering is behind", logging.WARNING)
 
     def _world_view(self) -> World:
         """A consistent copy of the world at "now", so rendering never holds the serial lock."""
@@ -212,7 +255,11 @@ class EmulatorNode:
         self.emulator.with_world(steer)
 
     def stats(self) -> dict[str, int]:
-        return {"robots": len(self.emulator.urls), "frames": self.frames_sent}
+        return {
+            "robots": len(self.emulator.urls),
+            "frames": self.frames_sent,
+            "frames_skipped": self.frames_skipped,
+        }
 
     def stop(self) -> None:
         if self._pool is not None:
