@@ -91,6 +91,8 @@ class RobotView:
     odometry: tuple[int, int] | None = None
     stopped: str = ""
     speed_history: list[float] = field(default_factory=list)  # ‖ṗ‖ from successive poses
+    commands_written: int = 0  # by the driver since it started
+    late_commands: int = 0  # of those, written after their instant
 
 
 @dataclass
@@ -131,6 +133,8 @@ class ControllerView:
     beta_history: list[float] = field(default_factory=list)
     alpha_history: list[list[float]] = field(default_factory=list)  # [task][sample]
     error_history: list[list[float]] = field(default_factory=list)  # [task][sample]
+    actuation_delay_s: float = 0.0  # the lab's L: capture → wheels
+    compensation: str = ""
 
 
 @dataclass
@@ -400,6 +404,7 @@ class LabModel:
             if state.last_command is not None:
                 view.written = (state.last_command.left, state.last_command.right)
             view.stopped = state.stopped
+            view.commands_written, view.late_commands = state.written, state.late
         return view
 
     def _header(self, robots: list[RobotView], now: float) -> Header:
@@ -443,6 +448,8 @@ class LabModel:
 
     def _controller_view(self, now: float) -> ControllerView:
         view = ControllerView(overruns=self._overruns)
+        view.actuation_delay_s = self.lab.controller.actuation_delay_s
+        view.compensation = self.lab.controller.compensation
         telemetry = self._telemetry
         if telemetry is None or self._telemetry_at is None:
             return view

@@ -27,7 +27,9 @@ ROBOT_COLUMNS = (
     "retry/fail",
     "IR max",
     "stopped",
+    "late %",
 )
+LATE_ALERT = 0.005  # the goal: at most 0.5 % of the commands written late
 BAR = " ▁▂▃▄▅▆▇█"
 IR_FULL_SCALE = 1023
 
@@ -81,7 +83,16 @@ def robot_cells(robot: RobotView, header: Header) -> list[Text]:
         Text(f"{robot.retries}/{robot.failures}", style="yellow" if robot.failures else ""),
         Text(_num(robot.ir_max, "d")),
         stopped,
+        late_cell(robot),
     ]
+
+
+def late_cell(robot: RobotView) -> Text:
+    """The share of the robot's commands written after their instant, alerted above the goal."""
+    if not robot.commands_written:
+        return Text(NONE)
+    share = robot.late_commands / robot.commands_written
+    return Text(f"{100 * share:.1f}", style="bold yellow" if share > LATE_ALERT else "")
 
 
 def robots_table(snapshot: Snapshot) -> Table:
@@ -131,6 +142,8 @@ def controller_summary(snapshot: Snapshot) -> Text:
     text.append(f"  β {_num(c.beta, '.2f')}")
     text.append(f"  overruns {c.overruns}", style="yellow" if c.overruns else "")
     text.append("  entrapped" if c.entrapped else "  not entrapped", style="cyan")
+    if c.actuation_delay_s:
+        text.append(f"  delay {1e3 * c.actuation_delay_s:.0f} ms {c.compensation}")
     return text
 
 

@@ -325,3 +325,22 @@ def test_an_accepted_reply_shows_why_the_mission_is_held(model):
     assert snap.header.paused and snap.header.mission_detail == held
     model.on_mission(MissionState(state="entrapping", stamp=T0 + 1), "resume")
     assert model.snapshot(now=T0 + 1).header.mission_detail == ""
+
+
+def test_late_commands_and_the_delay_are_shown(model):
+    last = feed_poses(model, 5, 0.07)
+    on_time = state(1).model_copy(update={"written": 1000, "late": 2})
+    behind = state(2).model_copy(update={"written": 1000, "late": 40})
+    model.on_state(on_time, now=last)
+    model.on_state(behind, now=last)
+    model.on_telemetry(telemetry(last), now=last)
+    snap = model.snapshot(now=last + 0.01)
+    assert (snap.robot(2).commands_written, snap.robot(2).late_commands) == (1000, 40)
+    fine, alerted = robot_cells(snap.robot(1), snap.header), robot_cells(snap.robot(2), snap.header)
+    assert fine[-1].plain == "0.2" and "yellow" not in str(fine[-1].style)
+    assert alerted[-1].plain == "4.0" and "yellow" in str(alerted[-1].style)  # above 0.5 %
+    assert robot_cells(snap.robot(3), snap.header)[-1].plain == "–"  # nothing written yet
+    console = Console(width=200, record=True, file=io.StringIO())
+    console.print(snapshot_renderable(snap))
+    delay_ms = 1e3 * model.lab.controller.actuation_delay_s
+    assert f"delay {delay_ms:.0f} ms {model.lab.controller.compensation}" in console.export_text()
