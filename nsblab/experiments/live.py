@@ -6,20 +6,27 @@ control cycle becomes one trace row in the offline simulation's format — the p
 wheels of the *true* world at that moment beside what the controller computed — so the same
 ``summarize`` and the same figures serve both, and a speed limit is checked against what the
 emulated robots really did.
+
+The loop figures follow one command from its capture to its serial write, in stages (Unix s,
+reported in ms, median and p99 over the run): capture → frame set held by the vision node
+(``frames_at − stamp``), localize (``locate_s``), vision → controller (the controller's cycle
+start less the localizer's end), the control step (``cycle_s``), controller → driver
+(``received − sent``), held until the instant (``stamp − received``) and the write's round
+trip (``acked_s``). ``jitter_ms`` is each on-time write's distance from its scheduled instant
+``|stamp − apply_at|``; late writes (the command reached the driver after its instant) are
+counted in ``late_commands`` instead, from the drivers' own counters.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import threading
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from nsblab.bus.messages import PoseSet, RobotState, SimTruth, Telemetry
+from nsblab.bus.messages import LastCommand, PoseSet, RobotState, SimTruth, Telemetry
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.experiments.figures import write_figures
@@ -32,6 +39,17 @@ def quantiles(values: list[float], scale: float = 1.0) -> dict[str, float | None
         return {"median": None, "p99": None}
     data = np.asarray(values) * scale
     return {"median": float(np.median(data)), "p99": float(np.percentile(data, 99))}
+
+
+STAGES = (
+    "capture_to_frames",
+    "localize",
+    "vision_to_controller",
+    "control_step",
+    "controller_to_driver",
+    "held",
+    "write",
+)
 
 
 class LiveRecorder:
@@ -47,8 +65,10 @@ class LiveRecorder:
         self.pose_stamps: dict[int, float] = {}
         self.poses_received = 0
         self.states: dict[int, RobotState] = {}
-        self.write_stamps: dict[int, list[float]] = defaultdict(list)
+        self.writes: list[LastCommand] = []  # every distinct write heard during the mission
         self.latencies_s: list[float] = []
+        self.pose_sets: dict[int, PoseSet] = {}
+        self.cycles: dict[int, Telemetry] = {}
         self.mission = "waiting"
         self.task_names: list[str] = []
         self.last_errors: list[float] = []
@@ -74,6 +94,8 @@ class LiveRecorder:
             self.builder.add(poses)
             self.poses_received += 1
             self.pose_stamps[poses.seq] = poses.stamp
+            if self.mission != "waiting":
+                self.pose_sets[poses.seq] = poses
 
     def _on_state(self, state: RobotState, key: str) -> None:
         with self._lock:
@@ -88,10 +110,10 @@ class LiveRecorder:
                 and (previous.last_command.stamp == command.stamp)
             ):
                 return  # the same write, reported again
-            self.write_stamps[state.robot].append(command.stamp)
             capture = self.pose_stamps.get(command.seq)
             if capture is not None and self.mission != "waiting":
                 self.latencies_s.append(command.stamp - capture)
+                self.writes.append(command)
 
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
         with self._lock:
@@ -99,6 +121,8 @@ class LiveRecorder:
             self.task_names = list(telemetry.tasks)
             self.last_errors = list(telemetry.task_errors)
             self.builder.add(telemetry)
+            if self.mission != "waiting":
+                self.cycles[telemetry.seq] = telemetry
 
     # --- reading it -------------------------------------------------------------------------
 
@@ -123,20 +147,54 @@ class LiveRecorder:
         with self._lock:
             seqs = sorted(self.pose_stamps)
             expected = seqs[-1] - seqs[0] + 1 if seqs else 0
-            period = self.lab.period_s
-            jitter = [
-                abs(b - a - period)
-                for stamps in self.write_stamps.values()
-                for a, b in itertools.pairwise(stamps)
-            ]
+            states = list(self.states.values())
+            written = sum(s.written for s in states)
+            late = sum(s.late for s in states)
             return {
                 "poses_received": len(seqs),
                 "poses_lost": max(expected - len(seqs), 0),
-                "jitter_ms": quantiles(jitter, 1e3),
+                "actuation_delay_ms": self.lab.controller.actuation_delay_s * 1e3,
+                "late_commands": {
+                    "count": late,
+                    "fraction": late / written if written else None,
+                    "expired": sum(s.expired for s in states),
+                },
+                "jitter_ms": quantiles(self._jitter_s(), 1e3),
+                "stages_ms": {k: quantiles(v, 1e3) for k, v in self._stages_s().items()},
                 "latency_ms": quantiles(self.latencies_s, 1e3),
-                "commands_retried": sum(s.retries for s in self.states.values()),
-                "commands_failed": sum(s.failures for s in self.states.values()),
+                "commands_retried": sum(s.retries for s in states),
+                "commands_failed": sum(s.failures for s in states),
             }
+
+    def _jitter_s(self) -> list[float]:
+        """|write − instant| of each write that reached the driver in time."""
+        return [
+            abs(w.stamp - w.apply_at)
+            for w in self.writes
+            if w.apply_at is not None and w.received is not None and w.received <= w.apply_at
+        ]
+
+    def _stages_s(self) -> dict[str, list[float]]:
+        """The stages of each write whose pose set and control cycle were heard (under lock)."""
+        stages: dict[str, list[float]] = {name: [] for name in STAGES}
+        for seq, poses in self.pose_sets.items():
+            cycle = self.cycles.get(seq)
+            if poses.frames_at is None or poses.locate_s is None:
+                continue
+            stages["capture_to_frames"].append(poses.frames_at - poses.stamp)
+            stages["localize"].append(poses.locate_s)
+            if cycle is not None:
+                located = poses.frames_at + poses.locate_s
+                stages["vision_to_controller"].append(cycle.stamp - cycle.cycle_s - located)
+                stages["control_step"].append(cycle.cycle_s)
+        for w in self.writes:
+            if w.sent is None or w.received is None:
+                continue
+            stages["controller_to_driver"].append(w.received - w.sent)
+            stages["held"].append(w.stamp - w.received)
+            if w.acked_s is not None:
+                stages["write"].append(w.acked_s)
+        return stages
 
     @property
     def rows(self) -> list[dict[str, Any]]:

@@ -144,4 +144,35 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
         f"latency median {fmt(latency.get('median'), ' ms')} p99 {fmt(latency.get('p99'), ' ms')}, "
         f"jitter p99 {fmt(jitter.get('p99'), ' ms')}"
     )
+    print(loop_line(loop))
     print(f"run folder: {run_dir} (summary.json, trace.npz, figures, nodes.log)")
+
+
+STAGE_LABELS = {
+    "capture_to_frames": "frames",
+    "localize": "localize",
+    "vision_to_controller": "→ctrl",
+    "control_step": "step",
+    "controller_to_driver": "→driver",
+    "held": "held",
+    "write": "write",
+}
+
+
+def loop_line(loop: dict[str, Any]) -> str:
+    """The delay, the late commands, the write jitter and the stages' p99 on one line."""
+    late = loop.get("late_commands") or {}
+    fraction = late.get("fraction")
+    share = "—" if fraction is None else f"{100 * fraction:.2f} %"
+    p99 = (loop.get("jitter_ms") or {}).get("p99")
+    stages = loop.get("stages_ms") or {}
+    parts = [
+        f"{label} {stages[name]['p99']:.0f}"
+        for name, label in STAGE_LABELS.items()
+        if (stages.get(name) or {}).get("p99") is not None
+    ]
+    return (
+        f"delay {loop.get('actuation_delay_ms', 0):.0f} ms; late {late.get('count', 0)} ({share}); "
+        f"write jitter p99 {'—' if p99 is None else f'{p99:.1f} ms'}; "
+        f"stages p99 ms: {', '.join(parts) or '—'}"
+    )
