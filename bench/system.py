@@ -2,26 +2,30 @@
 
 For each mode (``peer``: nodes meshed through a hub session; ``router``: clients of a real
 ``nsblab router``) and each frame encoding (``jpeg``, ``raw``), the lab runs the escort mission
-(the target is sent back and forth so the robots keep driving) for ``--duration`` seconds, and
-the bench prints, from what it hears on the bus:
+(the target is sent back and forth so the robots keep driving) for ``--duration`` seconds, with
+``--load N`` busy background processes (at normal priority, as a browser or a recording on a
+lab PC), and the bench prints, from what it hears on the bus:
 
 - latency from the frames' capture stamp to the serial write of each wheel command, split in
   stages: capture → frames on the bus (the emulator renders and encodes them: a real camera's
   exposure and read-out, which it stamps *after*), frames → set decoded in the vision node
   (transport, decode, pairing), the localizer (marker and target detection at 1280×960),
-  vision → controller sent (pose transport and the control step), controller → serial write
-  (command transport, driver); "frames on the bus → serial write" is what a real lab's loop
-  costs, and less the localizer, the loop's own overhead;
-- period jitter: |Δt − T| between consecutive serial writes of each robot;
-- pose sets lost (gaps in ``seq``), commands retried/failed;
+  vision → controller sent (pose transport and the control step), controller → driver
+  (command transport), held in the driver until the instant, the write's round trip;
+- write jitter: |write − apply_at| of every command that reached the driver before its instant
+  (time-triggered actuation, issue #12), and the late and expired commands the drivers counted;
+- capture instants skipped by the emulator's cameras (per camera Σ(round(Δstamp/T) − 1)),
+  pose sets lost (gaps in ``seq``), commands retried/failed;
 - CPU use of each node process (``/proc/<pid>/stat``, % of one core).
 
 It also times, in this process, what the emulator's cameras cost per frame set (render and
 JPEG encode of both cameras) and the JPEG decode in the vision node, to separate the inherent
-image work from loop overhead. Goals (issue #5): latency p99 ≤ 5 ms, jitter p99 ≤ 2 ms, no pose
-set lost. Timings on a shared 2-core machine are pessimistic.
+image work from loop overhead. Goals (issue #12), printed with ✓/✗: write jitter p99 ≤ 2 ms
+quiet and ≤ 3 ms with ``--load 1``, late commands ≤ 0.5 % with the built-in L, no capture
+instant skipped and no pose set lost, capture → serial write p99 < L. Timings on a shared
+2-core machine are pessimistic.
 
-    OMP_NUM_THREADS=1 python bench/system.py --duration 60 --modes peer,router --frames raw,jpeg
+    OMP_NUM_THREADS=1 python bench/system.py --duration 60 --modes peer --frames jpeg --load 1
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -42,13 +47,36 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.probe
 
-from nsblab.bus.messages import FRAME_HEADER, PoseSet, RobotState, SimTruth, WheelCommand
+from nsblab.bus.messages import (
+    FRAME_HEADER,
+    LastCommand,
+    PoseSet,
+    RobotState,
+    SimTruth,
+    WheelCommand,
+)
 from nsblab.config import load_config
 from nsblab.system.lab import EmulatedLab
 from tests.support.probe import SHORT_MISSION, child_pids, cmdline
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 GOALS = ({"x": 0.80, "y": 0.95}, {"x": 0.80, "y": 1.10})
+# A busy process at normal priority: never real-time, whatever the bench itself runs at.
+BUSY = (
+    "import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); "
+    "os.setpriority(os.PRIO_PROCESS, 0, 0)\nwhile True: pass"
+)
+
+
+def start_load(n: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(n)]
+
+
+def stop_load(load: list[subprocess.Popen]) -> None:
+    for process in load:
+        process.kill()
+    for process in load:
+        process.wait()
 
 
 def cpu_seconds(pid: int) -> float | None:
@@ -68,8 +96,10 @@ class LoopProbe:
         self._lock = threading.Lock()
         self.poses: dict[int, PoseSet] = {}
         self.sent: dict[tuple[int, int], float] = {}
-        self.written: dict[int, list[tuple[int, float]]] = defaultdict(list)
+        self.written: dict[int, list[LastCommand]] = defaultdict(list)
         self.states: dict[int, RobotState] = {}
+        self.counted_from: dict[int, RobotState] = {}  # each driver's counters when measuring began
+        self.capture_stamps: dict[str, list[float]] = defaultdict(list)
         bus = lab.bus
         bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
         bus.subscribe(bus.keys.cmd_all, WheelCommand, self._on_command)
@@ -89,8 +119,10 @@ class LoopProbe:
         header = sample.payload.to_bytes()[: FRAME_HEADER.size]
         if len(header) == FRAME_HEADER.size:
             stamp = round(FRAME_HEADER.unpack(header)[4], 6)
+            camera = str(sample.key_expr).rsplit("/", 1)[-1]
             with self._lock:  # the later of the set's frames is the one the set waits for
                 self.frames_seen[stamp] = max(self.frames_seen.get(stamp, 0.0), arrived)
+                self.capture_stamps[camera].append(stamp)
 
     def _on_truth(self, truth: SimTruth, key: str) -> None:
         if self.measuring:
@@ -112,15 +144,26 @@ class LoopProbe:
             last = state.last_command
             if not self.measuring or last is None:
                 return
+            self.counted_from.setdefault(state.robot, state)
             writes = self.written[state.robot]
-            if not writes or writes[-1] != (last.seq, last.stamp):
-                writes.append((last.seq, last.stamp))
+            if not writes or writes[-1].stamp != last.stamp:
+                writes.append(last)
 
     def figures(self, period_s: float) -> dict[str, dict[str, float] | float]:
         with self._lock:
             stages: dict[str, list[float]] = defaultdict(list)
             for robot, writes in self.written.items():
-                for seq, written in writes:
+                for write in writes:
+                    seq, written = write.seq, write.stamp
+                    if write.received is not None and write.sent is not None:
+                        stages["controller→driver (command transport)"].append(
+                            write.received - write.sent
+                        )
+                        stages["held in the driver until the instant"].append(
+                            written - write.received
+                        )
+                    if write.acked_s is not None:
+                        stages["write (D round trip)"].append(write.acked_s)
                     poses = self.poses.get(seq)
                     sent = self.sent.get((robot, seq))
                     if poses is None or sent is None or poses.frames_at is None:
@@ -147,17 +190,33 @@ class LoopProbe:
                         written - poses.stamp - (poses.locate_s or 0.0)
                     )
                     stages["TOTAL capture→serial write"].append(written - poses.stamp)
-            jitter = [
-                abs(b[1] - a[1] - period_s)
-                for writes in self.written.values()
-                for a, b in itertools.pairwise(writes)
+            writes = [w for ws in self.written.values() for w in ws]
+            on_time = [
+                w
+                for w in writes
+                if w.apply_at is not None and w.received is not None and w.received <= w.apply_at
             ]
             seqs = sorted(self.poses)
             lost = (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else 0
             out: dict[str, dict[str, float] | float] = {
                 name: _quantiles(values) for name, values in stages.items()
             }
-            out["jitter |Δt−T| of serial writes"] = _quantiles(jitter)
+            out[JITTER] = _quantiles([abs(w.stamp - w.apply_at) for w in on_time])
+            out["period |Δt−T| of serial writes"] = _quantiles(
+                [
+                    abs(b.stamp - a.stamp - period_s)
+                    for ws in self.written.values()
+                    for a, b in itertools.pairwise(ws)
+                ]
+            )
+            written, late, expired = self._counted()
+            out["commands written"] = float(written)
+            out[LATE] = float(late)
+            out["late fraction %"] = 100 * late / written if written else float("nan")
+            out["commands expired"] = float(expired)
+            out[SKIPPED] = float(
+                sum(_skipped(stamps, period_s) for stamps in self.capture_stamps.values())
+            )
             out["pose sets"] = float(len(seqs))
             out["pose sets expected (wall / T)"] = self.wall_s / period_s
             out["pose sets lost"] = float(lost)
@@ -165,6 +224,30 @@ class LoopProbe:
             out["commands retried"] = float(sum(s.retries for s in self.states.values()))
             out["commands failed"] = float(sum(s.failures for s in self.states.values()))
             return out
+
+    def _counted(self) -> tuple[int, int, int]:
+        """Commands the drivers wrote, wrote late and let expire while measuring (under lock)."""
+        totals = [0, 0, 0]
+        for robot, first in self.counted_from.items():
+            last = self.states[robot]
+            if last.written < first.written:
+                continue  # the driver restarted: its counters began again
+            totals[0] += last.written - first.written
+            totals[1] += last.late - first.late
+            totals[2] += last.expired - first.expired
+        return totals[0], totals[1], totals[2]
+
+
+JITTER = "write jitter |write − apply_at| (on time)"
+LATE = "commands late"
+SKIPPED = "capture instants skipped"
+TOTAL = "TOTAL capture→serial write"
+
+
+def _skipped(stamps: list[float], period_s: float) -> int:
+    """Capture instants missing between consecutive frames of one camera."""
+    ordered = sorted(set(stamps))
+    return sum(max(round((b - a) / period_s) - 1, 0) for a, b in itertools.pairwise(ordered))
 
 
 def _quantiles(values: list[float]) -> dict[str, float]:
@@ -190,7 +273,7 @@ def node_pids(lab: EmulatedLab) -> dict[str, int]:
     return pids
 
 
-def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float) -> None:
+def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float, load: int) -> bool:
     overrides = {**SHORT_MISSION, "mission": {**SHORT_MISSION["mission"], "duration_s": 3600}}
     with tempfile.TemporaryDirectory(prefix=f"bench-system-{mode}-") as tmp:
         lab = EmulatedLab(
@@ -205,26 +288,32 @@ def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float) -> None:
             lab.mission("start")
             time.sleep(warmup_s)
             pids = node_pids(lab)
-            cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}
-            probe.measuring = True
-            started = time.monotonic()
-            goal = 0
-            while time.monotonic() - started < duration_s:
-                if lab.recorder.mission == "done":  # keep the team driving: send it back
-                    goal ^= 1
-                    lab.mission("move_target", target=GOALS[goal])
-                lab.supervisor.poll()
-                time.sleep(0.2)
-            probe.measuring = False
-            wall = time.monotonic() - started
-            probe.wall_s = wall
-            cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
-        _print(mode, frames, duration_s, lab.lab.period_s, probe, cpu0, cpu1, wall)
+            busy = start_load(load)
+            try:
+                cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}
+                probe.measuring = True
+                started = time.monotonic()
+                goal = 0
+                while time.monotonic() - started < duration_s:
+                    if lab.recorder.mission == "done":  # keep the team driving: send it back
+                        goal ^= 1
+                        lab.mission("move_target", target=GOALS[goal])
+                    lab.supervisor.poll()
+                    time.sleep(0.2)
+                probe.measuring = False
+                wall = time.monotonic() - started
+                probe.wall_s = wall
+                cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
+            finally:
+                stop_load(busy)
+        print(f"\n== mode {mode}, frames {frames}, {duration_s:.0f} s, --load {load} ==")
+        figures = probe.figures(lab.lab.period_s)
+        _print(figures, cpu0, cpu1, wall)
+        return _print_goals(figures, load, lab.lab.controller.actuation_delay_s)
 
 
-def _print(mode, frames, duration_s, period_s, probe, cpu0, cpu1, wall) -> None:
-    print(f"\n== mode {mode}, frames {frames}, {duration_s:.0f} s ==")
-    for name, value in probe.figures(period_s).items():
+def _print(figures, cpu0, cpu1, wall) -> None:
+    for name, value in figures.items():
         if isinstance(value, dict):
             print(
                 f"  {name:<44} median {value['median']:7.2f} ms   p99 {value['p99']:7.2f} ms"
@@ -236,6 +325,24 @@ def _print(mode, frames, duration_s, period_s, probe, cpu0, cpu1, wall) -> None:
         a, b = cpu0[kind], cpu1.get(kind)
         if a is not None and b is not None:
             print(f"  CPU {kind:<40} {100 * (b - a) / wall:6.1f} % of one core")
+
+
+def _print_goals(figures: dict, load: int, delay_s: float) -> bool:
+    """The goals of issue #12 with ✓/✗; True if all are met."""
+    jitter_p99 = figures[JITTER]["p99"]
+    jitter_goal = 2.0 if load == 0 else 3.0
+    total_p99 = figures[TOTAL]["p99"] if TOTAL in figures else float("nan")
+    goals = [
+        (f"write jitter p99 ≤ {jitter_goal:g} ms (--load {load})", jitter_p99 <= jitter_goal),
+        ("late commands ≤ 0.5 %", figures["late fraction %"] <= 0.5),
+        ("no capture instant skipped", figures[SKIPPED] == 0),
+        ("no pose set lost", figures["pose sets lost"] == 0),
+        (f"capture → serial write p99 < L = {delay_s * 1e3:.0f} ms", total_p99 < delay_s * 1e3),
+    ]
+    print("  goals:")
+    for text, met in goals:
+        print(f"    {'✓' if met else '✗'} {text}")
+    return all(met for _, met in goals)
 
 
 def image_costs(iterations: int = 20) -> None:
@@ -278,13 +385,24 @@ def main() -> None:
     parser.add_argument("--modes", default="peer,router", help="peer and/or router")
     parser.add_argument("--frames", default="raw,jpeg", help="raw and/or jpeg")
     parser.add_argument("--no-images", action="store_true", help="skip the in-process image costs")
+    parser.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N busy background processes at normal priority while measuring (default 0)",
+    )
     args = parser.parse_args()
+    if args.load < 0:
+        parser.error(f"--load must be 0 or more, got {args.load}")
     if not args.no_images:
         image_costs()
-    for mode in args.modes.split(","):
-        for frames in args.frames.split(","):
-            run_lab(mode.strip(), frames.strip(), args.duration, args.warmup)
-    print("\ngoals: latency p99 ≤ 5 ms, jitter p99 ≤ 2 ms, 0 pose sets lost")
+    met = [
+        run_lab(mode.strip(), frames.strip(), args.duration, args.warmup, args.load)
+        for mode in args.modes.split(",")
+        for frames in args.frames.split(",")
+    ]
+    print(f"\nall goals met in {sum(met)} of {len(met)} runs")
 
 
 if __name__ == "__main__":
