@@ -9,9 +9,11 @@ standard output and error are pointed at /dev/null: a late ``print`` must not ki
 supervisor passes its pid in ``NSBLAB_SUPERVISOR_PID`` and the child sets ``stop`` as soon as
 it is re-parented.
 
-``os_priority(fifo, nice)`` raises a process's scheduling as far as the OS permits (before it
-starts threads, so they inherit it) and ``thread_fifo(p)`` one thread's; both reset on fork, so
-no child of a real-time process is real-time. See docs/deployment.md.
+``os_priority(fifo, nice)`` raises a process's scheduling as far as the OS permits, before it
+starts threads, so they inherit it; ``children_normal()`` then keeps any process it spawns from
+inheriting it, and ``thread_fifo(p)`` raises one thread (whose children are normal). The kernel
+applies SCHED_RESET_ON_FORK to new *threads* too, which is why the process-wide raise sets it
+only once the node's threads exist. See docs/deployment.md.
 
 ``Node`` is the one lifecycle of every lab process (``nsblab node KIND``): ``start()`` wires it
 to the bus and returns, ``run(stop)`` works until ``stop`` is set, ``stop()`` releases what it
@@ -20,6 +22,7 @@ holds (a driver stops its robots there, before the bus closes), ``stats()`` its 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -94,10 +97,16 @@ class Node(Protocol):
     def stats(self) -> dict[str, int]: ...
 
 
-def _fifo(priority: int) -> None:
-    """The calling thread (and the threads it starts) at SCHED_FIFO ``priority``."""
-    policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
-    os.sched_setscheduler(0, policy, os.sched_param(priority))
+def _fifo(priority: int, reset_on_fork: bool = True) -> None:
+    """The calling thread at SCHED_FIFO ``priority``; with ``reset_on_fork`` neither the
+    threads nor the processes it starts inherit it."""
+    flag = os.SCHED_RESET_ON_FORK if reset_on_fork else 0
+    os.sched_setscheduler(0, os.SCHED_FIFO | flag, os.sched_param(priority))
+
+
+def _normal_in_child() -> None:
+    with contextlib.suppress(OSError):  # a forked child starts at normal priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def os_priority(fifo: int | None = None, nice: int | None = None) -> str:
@@ -105,11 +114,12 @@ def os_priority(fifo: int | None = None, nice: int | None = None) -> str:
     else to ``nice``; says what it got ("fifo 10", "nice -5", "normal (not permitted: …)").
 
     Never raises: a process without the right (CAP_SYS_NICE or systemd's LimitRTPRIO/LimitNICE)
-    simply runs at normal priority.
+    simply runs at normal priority. Call ``children_normal()`` once its threads are started.
     """
     try:
         if fifo is not None:
-            _fifo(fifo)
+            _fifo(fifo, reset_on_fork=False)
+            os.register_at_fork(after_in_child=_normal_in_child)
             return f"fifo {fifo}"
         if nice is not None:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
@@ -117,6 +127,12 @@ def os_priority(fifo: int | None = None, nice: int | None = None) -> str:
     except OSError as exc:
         return f"normal (not permitted: {exc.strerror or exc})"
     return "normal"
+
+
+def children_normal() -> None:
+    """A real-time calling thread keeps its priority, but what it spawns from now on does not."""
+    if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO:
+        _fifo(os.sched_getparam(0).sched_priority)
 
 
 def thread_fifo(priority: int) -> bool:

@@ -13,7 +13,13 @@ from nsblab.bus.address import names_endpoints, reach_overrides
 from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Lab
-from nsblab.lifecycle import Node, os_priority, stop_on_signals, watch_supervisor
+from nsblab.lifecycle import (
+    Node,
+    children_normal,
+    os_priority,
+    stop_on_signals,
+    watch_supervisor,
+)
 from nsblab.logs import event, setup_logging
 from nsblab.system.nodes import NODE_KINDS, build_node, node_priority, parse_robot_ids
 
@@ -41,7 +47,7 @@ def run_node(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop, lambda signum: event(log, "stop signal", signal=signum))
     parse_robot_ids(args.robots, lab)  # a bad --robots fails before the bus opens
-    # Before the bus: Zenoh's threads inherit the priority (and never pass it to children).
+    # Before the bus, so Zenoh's threads inherit the priority.
     priority = (
         "normal (--no-realtime)" if args.no_realtime else os_priority(*node_priority(args.kind))
     )
@@ -58,6 +64,7 @@ def run_node(args: argparse.Namespace) -> int:
     try:
         node = build_node(args.kind, lab, bus, args, path.parent)
         node.start()
+        children_normal()  # the node's threads have the priority; no process it spawns will
         event(log, "node running", kind=args.kind, lab=lab.lab)
         node.run(stop)
     finally:

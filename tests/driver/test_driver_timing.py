@@ -20,7 +20,7 @@ import pytest
 
 from nsblab.bus.messages import RobotState, WheelCommand
 from nsblab.driver.node import HOLD_LIMIT_S, RobotWorker
-from nsblab.lifecycle import os_priority, thread_fifo
+from nsblab.lifecycle import children_normal, os_priority, thread_fifo
 from nsblab.sim_backend.emulator import Emulator
 
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}
@@ -215,20 +215,30 @@ def test_os_priority_reports_not_permitted(monkeypatch):
     assert thread_fifo(20) is False
 
 
-def test_realtime_is_not_inherited_by_children():
-    """A real-time thread's child process runs at normal priority (SCHED_RESET_ON_FORK)."""
-    result: dict[str, str] = {}
+def _policy_of_a_child() -> str:
+    child = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"]
+    return subprocess.run(child, capture_output=True, text=True, check=True).stdout.strip()
 
-    def spawn() -> None:
-        if not thread_fifo(5):
-            result["skip"] = "SCHED_FIFO not permitted here"
-            return
-        child = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"]
-        result["policy"] = subprocess.run(child, capture_output=True, text=True).stdout.strip()
 
-    thread = threading.Thread(target=spawn)
+def test_realtime_reaches_the_threads_but_not_the_children():
+    """A raised process: its threads inherit SCHED_FIFO, the processes it spawns do not."""
+    seen: dict[str, object] = {}
+
+    def node_main() -> None:  # a thread of its own, so pytest's main thread stays normal
+        seen["priority"] = os_priority(fifo=5)
+        inner = threading.Thread(target=lambda: seen.update(thread=os.sched_getscheduler(0)))
+        inner.start()
+        inner.join()
+        children_normal()
+        seen["child"] = _policy_of_a_child()
+        seen["raised"] = thread_fifo(6)
+        seen["child of a raised thread"] = _policy_of_a_child()
+
+    thread = threading.Thread(target=node_main)
     thread.start()
     thread.join()
-    if "skip" in result:
-        pytest.skip(result["skip"])
-    assert result["policy"] == str(os.SCHED_OTHER)
+    if seen["priority"] != "fifo 5":
+        pytest.skip(f"SCHED_FIFO not permitted here: {seen['priority']}")
+    assert seen["thread"] == os.SCHED_FIFO
+    assert seen["child"] == seen["child of a raised thread"] == str(os.SCHED_OTHER)
+    assert seen["raised"] is True
