@@ -173,30 +173,9 @@ class Controller:
         (2,) in m, its velocity (2,) in m/s (None: at rest), robot_ids of the rows (None: every
         robot of the lab in config order)."""
         team = self._team(robot_ids)
-        poses = np.asarray(poses, dtype=float)
-        size = len(team.ids)
-        if poses.shape != (size, 3):
-            raise ValueError(
-                f"poses must have shape ({size}, 3) for robots {team.ids}, got {poses.shape}"
-            )
-        target = np.asarray(target, dtype=float).reshape(2)
-        velocity = (
-            np.zeros(2)
-            if target_velocity is None
-            else np.asarray(target_velocity, dtype=float).reshape(2)
-        )
-        if not (
-            np.isfinite(poses).all() and np.isfinite(target).all() and np.isfinite(velocity).all()
-        ):
-            raise ValueError("poses, target and target velocity must be finite")
-        if size == 0:
+        formation, cos, sin = self._formation(team, poses, target, target_velocity)
+        if not team.ids:
             return self._empty_output()
-        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        centres = poses[:, :2]
-        points = np.empty((size, 2))
-        points[:, 0] = centres[:, 0] + team.delta_p * cos
-        points[:, 1] = centres[:, 1] + team.delta_p * sin
-        formation = Formation(points, centres, target, velocity, self._obstacles)
         steps = [task.linearize(formation) for task in self.tasks]
         v_bar = self._compose(steps)
         alpha, beta, v_final = self._saturate(v_bar, cos, sin, team)
@@ -220,6 +199,52 @@ class Controller:
             errors={t.name: s.error_norm() for t, s in zip(self.tasks, steps, strict=True)},
             sigma_errors={t.name: s.robot_error() for t, s in zip(self.tasks, steps, strict=True)},
         )
+
+    def task_errors(
+        self,
+        poses: np.ndarray,
+        target: np.ndarray,
+        target_velocity: np.ndarray | None = None,
+        robot_ids: Sequence[int] | None = None,
+    ) -> dict[str, float]:
+        """Per task the scalar error of ``step`` for this state, without composing a command
+        (what telemetry reports for the measured state when the step ran on a predicted one)."""
+        team = self._team(robot_ids)
+        formation, _, _ = self._formation(team, poses, target, target_velocity)
+        if not team.ids:
+            return {name: 0.0 for name in self.task_names}
+        return {t.name: t.linearize(formation).error_norm() for t in self.tasks}
+
+    def _formation(
+        self,
+        team: _Team,
+        poses: np.ndarray,
+        target: np.ndarray,
+        target_velocity: np.ndarray | None,
+    ) -> tuple[Formation, np.ndarray, np.ndarray]:
+        """The checked state as the tasks see it, and cos θ, sin θ of the headings."""
+        poses = np.asarray(poses, dtype=float)
+        size = len(team.ids)
+        if poses.shape != (size, 3):
+            raise ValueError(
+                f"poses must have shape ({size}, 3) for robots {team.ids}, got {poses.shape}"
+            )
+        target = np.asarray(target, dtype=float).reshape(2)
+        velocity = (
+            np.zeros(2)
+            if target_velocity is None
+            else np.asarray(target_velocity, dtype=float).reshape(2)
+        )
+        if not (
+            np.isfinite(poses).all() and np.isfinite(target).all() and np.isfinite(velocity).all()
+        ):
+            raise ValueError("poses, target and target velocity must be finite")
+        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        centres = poses[:, :2]
+        points = np.empty((size, 2))
+        points[:, 0] = centres[:, 0] + team.delta_p * cos
+        points[:, 1] = centres[:, 1] + team.delta_p * sin
+        return Formation(points, centres, target, velocity, self._obstacles), cos, sin
 
     def _compose(self, steps: list[TaskStep]) -> np.ndarray:
         """v̄_k for every task, (n_tasks, l, 2)."""

@@ -14,6 +14,14 @@ from nsblab.errors import UserError
 
 DEFAULT_SCENARIO = "paper-escort"
 PAPER_ENTRAPMENT_S = 5.65  # §IV-C: "After 5.65 seconds the six robots have entrapped the target"
+ONE_PERIOD = "one period"  # what a bare --delay means
+DEFAULT_DELAYS = "0,0.07,0.14,0.21,0.28,0.35"  # --compare-delays: `none` degrades from ~0.21 s
+
+
+def seconds(text: str) -> float | str:
+    """--delay's value: a number of seconds, or ONE_PERIOD for a bare --delay (argparse passes
+    the const through the type too)."""
+    return text if text == ONE_PERIOD else float(text)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,8 +52,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sim.add_argument(
         "--delay",
-        action="store_true",
-        help="apply each command one period late, like the live loop",
+        nargs="?",
+        type=seconds,
+        const=ONE_PERIOD,
+        default=0.0,
+        metavar="SECONDS",
+        help="each command takes effect SECONDS (0..1) after the capture of its poses, like the"
+        " live loop's controller.actuation_delay_s; bare --delay: one period (default 0)",
+    )
+    sim.add_argument(
+        "--compensation",
+        choices=("predict", "none"),
+        default="predict",
+        help="with a delay, step on the state predicted for the instant the command takes"
+        " effect (predict, default) or on the measured one (none)",
+    )
+    sim.add_argument(
+        "--compare-delays",
+        nargs="?",
+        const=DEFAULT_DELAYS,
+        metavar="LIST",
+        help="run the scenario at each delay (comma-separated seconds, default"
+        f" {DEFAULT_DELAYS}) with compensation none and predict and compare them",
     )
     sim.add_argument(
         "--robot",
@@ -83,6 +111,11 @@ def run_sim(args: argparse.Namespace) -> int:
     from nsblab.experiments import compare, figures, offline
 
     lab = load_config(args.config)
+    if args.compare and args.compare_delays is not None:
+        raise UserError("use --compare or --compare-delays, not both")
+    delays = None if args.compare_delays is None else parse_delays(args.compare_delays)
+    if delays is not None and args.delay:
+        raise UserError("--compare-delays runs its own delays: leave out --delay")
     setup = offline.prepare(
         lab,
         scenario=args.scenario,
@@ -92,8 +125,9 @@ def run_sim(args: argparse.Namespace) -> int:
         robots=args.robots,
         seed=args.seed,
         duration_s=args.duration,
-        delay_periods=1 if args.delay else 0,
+        delay_s=lab.period_s if args.delay == ONE_PERIOD else args.delay,
         config_source=str(args.config),
+        compensation=args.compensation,
     )
     if args.robot is not None and args.robot not in [r.id for r in setup.lab.robots]:
         ids = [r.id for r in setup.lab.robots]
@@ -103,6 +137,11 @@ def run_sim(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from exc
+    if delays is not None:
+        rows = compare.compare_delays(setup, delays, out)
+        print(compare.delay_table(rows))
+        print(f"wrote {out}/compare-delays.md and one folder per run")
+        return 0
     if args.compare:
         runs = compare.compare(setup, out)
         print(compare.compare_table(runs))
@@ -115,6 +154,23 @@ def run_sim(args: argparse.Namespace) -> int:
         written += figures.write_figures(result.trace, out, args.robot)
     print(human_summary(result.summary, out, len(written)))
     return 0
+
+
+def parse_delays(text: str) -> list[float]:
+    """``0,0.07,0.14`` → [0.0, 0.07, 0.14] (s); UserError naming a bad entry."""
+    from nsblab.experiments.offline import check_delay
+
+    delays = []
+    for item in text.split(","):
+        try:
+            delay = float(item)
+        except ValueError:
+            raise UserError(
+                f"--compare-delays: {item.strip()!r} is not a number of seconds"
+            ) from None
+        check_delay(delay, "none", "--compare-delays")
+        delays.append(delay)
+    return sorted(set(delays))
 
 
 def _seconds(value: float | None) -> str:
@@ -130,6 +186,8 @@ def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     c = summary["config"]
     errors = ", ".join(f"{k} {v:.4f}" for k, v in summary["final_errors"].items())
     team = f"{c['robots']} robots" + (f" (seed {c['seed']})" if c["seed"] is not None else "")
+    if c.get("delay_s"):
+        team += f", delay {c['delay_s'] * 1e3:.0f} ms ({c['compensation']})"
     speed_up = summary.get("real_time_factor", math.nan)
     lines = [
         f"{c['scenario']}: {team}, {c['method']}/{c['space']}, {c['projection']} projection, "

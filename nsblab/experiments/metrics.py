@@ -10,6 +10,9 @@ import numpy as np
 from nsblab.controller.mission import STATE_NAMES, MachineState
 from nsblab.experiments.trace import Trace
 
+# Two speed units of 8 mm/s: slower, a wheel counts as at rest for the oscillation figure.
+SIGN_DEADBAND_M_S = 0.016
+
 
 def _first_time(t: np.ndarray, flags: np.ndarray) -> float | None:
     hits = np.flatnonzero(flags)
@@ -28,6 +31,30 @@ def pair_distances_min(points: np.ndarray) -> np.ndarray:
     gaps = np.linalg.norm(points[:, :, None, :] - points[:, None, :, :], axis=-1)
     upper = np.triu_indices(points.shape[1], k=1)
     return gaps[:, upper[0], upper[1]].min(axis=1)
+
+
+def escort_rms_errors(trace: Trace) -> dict[str, float] | None:
+    """RMS of each task's error over the samples where the team escorts the target (None if it
+    never does)."""
+    escorting = trace["state"] == STATE_NAMES.index(MachineState.ESCORTING.value)
+    if not escorting.any():
+        return None
+    errors = trace["errors"][escorting]
+    names = [str(n) for n in trace["task_names"]]
+    return {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)}
+
+
+def wheel_sign_changes_per_s(trace: Trace, deadband_m_s: float = SIGN_DEADBAND_M_S) -> float:
+    """Oscillation: sign changes of each applied wheel speed per wheel per second, counting only
+    samples with |w| ≥ deadband_m_s (±1-unit flicker near rest is not a swing)."""
+    wheels = trace["wheel_applied"]  # (T, l, 2) m/s
+    fast = np.abs(wheels) >= deadband_m_s - 1e-9
+    signs = np.where(fast, np.sign(wheels), 0).reshape(len(wheels), -1)
+    changes = 0
+    for column in signs.T:
+        moving = column[column != 0]
+        changes += int(np.count_nonzero(moving[1:] != moving[:-1]))
+    return changes / (signs.shape[1] * len(wheels) * float(trace["period"]))
 
 
 def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
@@ -59,6 +86,8 @@ def summarize(trace: Trace, config: dict[str, Any]) -> dict[str, Any]:
         "min_target_distance_m": float(to_target.min()),
         "final_errors": {n: float(errors[-1, k]) for k, n in enumerate(names)},
         "rms_errors": {n: float(np.sqrt(np.mean(errors[:, k] ** 2))) for k, n in enumerate(names)},
+        "escort_rms_errors": escort_rms_errors(trace),
+        "wheel_sign_changes_per_s": wheel_sign_changes_per_s(trace),
         "alpha_mean": {n: float(alpha[:, k].mean()) for k, n in enumerate(names)},
         "scaled_fraction": {n: float((alpha[:, k] < 1 - 1e-9).mean()) for k, n in enumerate(names)},
         "beta_min": float(trace["beta"].min()),

@@ -12,9 +12,13 @@ One step of period T = ``lab.period_s`` (70 ms) at time t_k = k T:
    wheel limits) and integrates exact arcs over [t_k, t_{k+1}]. So ``none``, whose raw sum the
    controller clips only at that physical limit, drives as fast as a real robot would.
 
-With ``delay_periods=1`` the speeds computed from the poses of t_k are applied only over
-[t_{k+1}, t_{k+2}] (zero before), like the live loop where capture, fusion, the controller and
-the Bluetooth link take about one camera period before a command reaches the wheels.
+With ``delay_s`` = D > 0 the speeds computed from the poses of t_k take effect at t_k + D
+(zero before the first), like the live loop's ``controller.actuation_delay_s``: the world runs
+to each such instant and switches the wheels there. With ``compensation="predict"`` the
+controller steps on the state predicted for t_k + D (``controller.prediction``: the measured
+poses advanced on exact arcs by the commands already scheduled, the target by its velocity);
+with ``"none"`` on the measured one. The task errors recorded are always those of the measured
+(true) state at t_k.
 
 Every step is recorded in a trace (arrays keyed by name, saved as NPZ) from which ``summarize``
 computes the run's metrics; the speeds in it are measured on the world (applied wheel speeds and
@@ -36,6 +40,7 @@ from nsblab.config.loader import validate_config
 from nsblab.config.schema import PROJECTIONS, SATURATION_METHODS, SATURATION_SPACES, Lab
 from nsblab.controller.controller import Controller
 from nsblab.controller.mission import STATE_NAMES, Mission
+from nsblab.controller.prediction import Predictor, next_waypoint
 from nsblab.errors import UserError
 from nsblab.experiments.metrics import summarize
 from nsblab.experiments.trace import Trace, save_trace, trace_constants
@@ -43,6 +48,9 @@ from nsblab.khepera.kinematics import control_points, to_wheels
 from nsblab.sim_backend.world import World, overlapping_robots, random_start_poses, start_poses
 
 SCENARIOS = ("paper-escort",)
+COMPENSATIONS = ("predict", "none")
+MAX_DELAY_S = 1.0
+_SAME_INSTANT_S = 1e-9  # instants closer than this are one (t_k + D against the grid k T)
 
 
 @dataclasses.dataclass
@@ -57,11 +65,15 @@ class SimSetup:
     duration_s: float
     scenario: str = "paper-escort"
     seed: int | None = None
-    delay_periods: int = 0
+    delay_s: float = 0.0
     config_source: str = "paper"
+    compensation: str = "predict"
 
     def with_saturation(self, method: str, space: str) -> SimSetup:
         return dataclasses.replace(self, method=method, space=space)
+
+    def with_delay(self, delay_s: float, compensation: str) -> SimSetup:
+        return dataclasses.replace(self, delay_s=delay_s, compensation=compensation)
 
     def describe(self) -> dict[str, Any]:
         """The configuration used, as written into ``summary.json``."""
@@ -85,7 +97,8 @@ class SimSetup:
             "seed": self.seed,
             "duration_s": self.duration_s,
             "period_s": self.lab.period_s,
-            "delay_periods": self.delay_periods,
+            "delay_s": self.delay_s,
+            "compensation": self.compensation,
             "start_poses": np.round(self.poses, 6).tolist(),
         }
 
@@ -132,8 +145,9 @@ def prepare(
     robots: int | None = None,
     seed: int | None = None,
     duration_s: float | None = None,
-    delay_periods: int = 0,
+    delay_s: float = 0.0,
     config_source: str = "paper",
+    compensation: str = "predict",
 ) -> SimSetup:
     """Check the choices and build the team and its start poses.
 
@@ -151,8 +165,7 @@ def prepare(
     duration = lab.mission.duration_s if duration_s is None else duration_s
     if not (math.isfinite(duration) and duration > 0):
         raise UserError(f"--duration must be a positive number of seconds, got {duration_s}")
-    if delay_periods not in (0, 1):
-        raise UserError(f"delay must be 0 or 1 period, got {delay_periods}")
+    check_delay(delay_s, compensation)
     if robots is not None and robots != len(lab.robots):
         lab = team_of(lab, robots)
     if robots is not None or seed is not None:
@@ -173,9 +186,18 @@ def prepare(
         float(duration),
         scenario,
         seed,
-        delay_periods,
+        float(delay_s),
         config_source,
+        compensation,
     )
+
+
+def check_delay(delay_s: float, compensation: str, option: str = "--delay") -> None:
+    """Raise a ``UserError`` for a delay outside 0..MAX_DELAY_S or an unknown compensation."""
+    if not (math.isfinite(delay_s) and 0 <= delay_s <= MAX_DELAY_S):
+        raise UserError(f"{option} must be 0..{MAX_DELAY_S:g} s, got {delay_s:g}")
+    if compensation not in COMPENSATIONS:
+        raise UserError(f"unknown compensation {compensation!r}; valid: {', '.join(COMPENSATIONS)}")
 
 
 def _check_no_overlap(lab: Lab, poses: np.ndarray) -> None:
@@ -214,30 +236,43 @@ def simulate(setup: SimSetup) -> SimResult:
     controller = Controller(
         lab, method=setup.method, space=setup.space, projection=setup.projection
     )
-    period = lab.period_s
+    period, delay = lab.period_s, setup.delay_s
+    predictor = Predictor(lab)  # its history is also the schedule of the commands to apply
+    predict = delay > 0 and setup.compensation == "predict"
     steps = max(1, math.ceil(setup.duration_s / period - 1e-9))
     recorder = _Recorder(lab)
-    pending = np.zeros((len(lab.robots), 2))
+    schedule: list[tuple[float, np.ndarray]] = []  # (apply_at, wheels) not yet applied
     mission.start()
     wall = time.perf_counter()
     for k in range(steps):
         t = k * period  # not the world's running sum, so times print as 8.26, not 8.2600…014
         measured = world.poses.copy()
         target = world.target.position.copy()
+        velocity = world.target.velocity.copy()
         mission.update(t, measured, target)
         if mission.target_should_move:
             world.target.moving = True
         elif not mission.drive:
             world.target.moving = False
+        state, goal = measured, target
+        if predict:
+            state = predictor.poses_at(measured, world.ids, t, t + delay)
+            goal = predictor.target_at(target, velocity, t, t + delay, next_waypoint(mission))
         started = time.perf_counter_ns()
-        out = controller.step(measured, target, target_velocity=world.target.velocity.copy())
+        out = controller.step(state, goal, target_velocity=velocity)
         step_us = (time.perf_counter_ns() - started) / 1e3
         command = out.wheel_speeds if mission.drive else np.zeros_like(out.wheel_speeds)
-        applied, pending = (command, command) if setup.delay_periods == 0 else (pending, command)
-        for i, (left, right) in enumerate(applied):
-            world.set_wheel_speeds(i, float(left), float(right))
-        recorder.add(t, measured, target, world, out, command, mission, step_us)
-        world.advance_to((k + 1) * period)
+        if delay == 0:
+            _set_wheels(world, command)
+        else:
+            schedule.append((t + delay, command))
+            for robot_id, (left, right) in zip(world.ids, command, strict=True):
+                predictor.history.record(robot_id, t + delay, float(left), float(right))
+        errors = (
+            out.errors if state is measured else controller.task_errors(measured, target, velocity)
+        )
+        recorder.add(t, measured, target, world, out, command, mission, step_us, errors, state)
+        _advance(world, schedule, (k + 1) * period)
     wall = time.perf_counter() - wall
     trace = recorder.arrays(out.task_names)
     summary = summarize(trace, setup.describe())
@@ -245,6 +280,28 @@ def simulate(setup: SimSetup) -> SimResult:
     summary["wall_time_s"] = wall
     summary["real_time_factor"] = steps * period / max(wall, 1e-9)
     return SimResult(setup, trace, summary, list(mission.events))
+
+
+def _set_wheels(world: World, wheels: np.ndarray) -> None:
+    for i, (left, right) in enumerate(wheels):
+        world.set_wheel_speeds(i, float(left), float(right))
+
+
+def _advance(world: World, schedule: list[tuple[float, np.ndarray]], t_end: float) -> None:
+    """Run the world to t_end, switching the wheels at each scheduled instant on the way (those
+    at t_end too: a command due at a sample is in force at it)."""
+    while schedule and schedule[0][0] <= t_end + _SAME_INSTANT_S:
+        apply_at, wheels = schedule.pop(0)
+        _advance_to(world, apply_at)
+        _set_wheels(world, wheels)
+    _advance_to(world, t_end)
+
+
+def _advance_to(world: World, t: float) -> None:
+    # A sliver of a step (t_k + D a rounding error off the grid) would make the target's
+    # velocity, position change over dt, meaningless.
+    if t - world.t > _SAME_INSTANT_S:
+        world.advance_to(t)
 
 
 class _Recorder:
@@ -267,7 +324,11 @@ class _Recorder:
         command: np.ndarray,
         mission: Mission,
         step_us: float,
+        errors: dict[str, float],
+        stepped: np.ndarray,
     ) -> None:
+        """``poses`` as measured; ``stepped`` the state the controller stepped on (predicted or
+        measured), whose headings turn its v_P into wheel demands; ``errors`` of the measured."""
         row = {
             "t": t,
             "poses": poses,
@@ -282,14 +343,14 @@ class _Recorder:
             # command asks of the motors.
             "wheel_demand": to_wheels(
                 np.asarray(out.p_velocity, dtype=float),
-                np.cos(poses[:, 2]),
-                np.sin(poses[:, 2]),
+                np.cos(stepped[:, 2]),
+                np.sin(stepped[:, 2]),
                 self.ratio,
             ),
             "wheel_cmd": np.asarray(command, dtype=float),
             "wheel_applied": world.wheel_speeds.copy(),
             "p_speed": world.control_point_speeds(),
-            "errors": np.array([out.errors[name] for name in out.task_names], dtype=float),
+            "errors": np.array([errors[name] for name in out.task_names], dtype=float),
             "state": STATE_NAMES.index(mission.state.value),
             "entrapped": mission.entrapped,
             "entrapment_error": mission.last.worst if mission.last else math.nan,

@@ -9,6 +9,14 @@ components of v_P in the robot frame, (f, s) = R(θ)ᵀ v_P, eq. (12) times the 
 
 and its inverse f = (v_l + v_r)/2, s = (Δ_P/b)(v_r − v_l)/2, v_P = R(θ) (f, s); so
 ‖v_P‖² = f² + s² (with Δ_P = b, ‖v_P‖² = (v_l² + v_r²)/2).
+
+With the rim speeds held for dt the axle centre runs an exact arc: v = (v_l + v_r)/2,
+ω = (v_r − v_l)/(2b), Δθ = ω dt and
+
+    Δx = (v/ω)(sin(θ + Δθ) − sin θ),    Δy = −(v/ω)(cos(θ + Δθ) − cos θ),
+
+a straight segment (v cos θ, v sin θ) dt when |Δθ| < 1e-12. The emulated world and the
+controller's prediction both move robots with ``advance_arcs``.
 """
 
 from __future__ import annotations
@@ -56,3 +64,31 @@ def wheel_matrices(cos: np.ndarray, sin: np.ndarray, ratio: np.ndarray) -> np.nd
         axis=-2,
     )
     return mix @ rot_t
+
+
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """An angle (rad) wrapped into [−π, π)."""
+    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+
+
+def advance_arcs(
+    poses: np.ndarray, wheels: np.ndarray, half_axle: np.ndarray, dt: float
+) -> np.ndarray:
+    """Poses (l, 3) after dt seconds at constant rim speeds (l, 2) (m/s) on exact arcs; θ wrapped.
+
+    half_axle: (l,) b (m). The input is not changed.
+    """
+    vl, vr = wheels[:, 0], wheels[:, 1]
+    v = 0.5 * (vl + vr)
+    omega = (vr - vl) / (2.0 * half_axle)
+    theta = poses[:, 2]
+    dtheta = omega * dt
+    straight = np.abs(dtheta) < 1e-12
+    safe_omega = np.where(straight, 1.0, omega)
+    arc_x = v / safe_omega * (np.sin(theta + dtheta) - np.sin(theta))
+    arc_y = -v / safe_omega * (np.cos(theta + dtheta) - np.cos(theta))
+    out = np.array(poses, dtype=float)
+    out[:, 0] += np.where(straight, v * np.cos(theta) * dt, arc_x)
+    out[:, 1] += np.where(straight, v * np.sin(theta) * dt, arc_y)
+    out[:, 2] = wrap_angle(theta + dtheta)
+    return out

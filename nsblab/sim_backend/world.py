@@ -154,18 +154,7 @@ class World:
         """Advance by dt seconds with the current wheel speeds held constant (exact arcs)."""
         if dt <= 0:
             return
-        vl, vr = self.wheel_speeds[:, 0], self.wheel_speeds[:, 1]
-        v = 0.5 * (vl + vr)
-        omega = (vr - vl) / (2.0 * self._half_axle)
-        theta = self.poses[:, 2]
-        dtheta = omega * dt
-        straight = np.abs(dtheta) < 1e-12
-        safe_omega = np.where(straight, 1.0, omega)
-        arc_x = v / safe_omega * (np.sin(theta + dtheta) - np.sin(theta))
-        arc_y = -v / safe_omega * (np.cos(theta + dtheta) - np.cos(theta))
-        self.poses[:, 0] += np.where(straight, v * np.cos(theta) * dt, arc_x)
-        self.poses[:, 1] += np.where(straight, v * np.sin(theta) * dt, arc_y)
-        self.poses[:, 2] = wrap_angle(theta + dtheta)
+        self.poses[:] = kinematics.advance_arcs(self.poses, self.wheel_speeds, self._half_axle, dt)
         per_pulse = np.array([r.encoder_m_per_pulse for r in self.robots])[:, None]
         self._encoder_pulses += self.wheel_speeds * dt / per_pulse
         self.target.step(dt)

@@ -1,4 +1,5 @@
-"""`nsblab sim` options: --compare, random teams, one-period delay, and bad input (exit 2)."""
+"""`nsblab sim` options: --compare, --compare-delays, random teams, --delay/--compensation, and bad
+input (exit 2)."""
 
 from __future__ import annotations
 
@@ -96,7 +97,7 @@ def test_a_random_team_of_eight_runs_from_non_overlapping_poses(tmp_path):
     np.testing.assert_allclose(trace["poses"][0], expected)
     assert trace["poses"].shape[1:] == (8, 3)
     assert summary["config"]["robots"] == 8 and summary["config"]["seed"] == 3
-    assert summary["config"]["delay_periods"] == 1
+    assert summary["config"]["delay_s"] == 0.07  # a bare --delay is one period
     # One period late: the first step applies nothing, the second what the first computed.
     assert not trace["wheel_applied"][0].any()
     np.testing.assert_array_equal(trace["wheel_applied"][1], trace["wheel_cmd"][0])
@@ -147,6 +148,12 @@ BAD = [
     (["--robots", "0"], "--robots must be at least 1"),
     (["--config", small_arena, "--robots", "12"], "cannot place 12 robots without overlap"),
     (["--robot", "9"], "--robot 9: no such robot in the team"),
+    (["--delay", "1.5"], "--delay must be 0..1 s, got 1.5"),
+    (["--delay", "-0.1"], "--delay must be 0..1 s, got -0.1"),
+    (["--compare-delays", "0,abc"], "--compare-delays: 'abc' is not a number of seconds"),
+    (["--compare-delays", "0,2"], "--compare-delays must be 0..1 s, got 2"),
+    (["--compare-delays", "0", "--compare"], "use --compare or --compare-delays, not both"),
+    (["--compare-delays", "0", "--delay"], "--compare-delays runs its own delays"),
 ]
 
 

@@ -92,7 +92,7 @@ def test_summary_fields_are_present_and_agree_with_the_trace(paper_run):
         "projection": "nested",
         "robots": 6,
         "seed": None,
-        "delay_periods": 0,
+        "delay_s": 0.0,
     }
     assert {key: summary["config"][key] for key in expected} == expected
     # Operational space: the commanded ‖v_d‖ of every robot respects v_max.
