@@ -8,6 +8,12 @@ For a pose set that arrives stale every robot gets zeros. While an e-stop is lat
 gets zeros too, the mission is frozen (the target is not sent on) and reads ``stopped (e-stop)``,
 and the telemetry goes on (the tasks' errors, zero commands); the reset returns to the phase.
 
+Each command answering a pose set takes effect at its capture stamp + L
+(``controller.actuation_delay_s``; ``apply_at``, omitted when L = 0); with ``compensation:
+predict`` the step runs on the state predicted for that instant (``prediction.py``) from the
+commands already sent, while telemetry reports the errors of the state measured. Zeros for a stale
+pose set or a latched e-stop act at once: a stop never waits.
+
 With a mission state file the mission survives a restart: the node writes its snapshot there
 (atomically: a temporary file renamed over it) whenever it changes and each second while
 active, and a new node resumes from it. The mission clock is ``time.monotonic()`` less an
@@ -19,6 +25,7 @@ the reason in every mission reply.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -46,6 +53,7 @@ from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.controller.controller import Controller, ControlOutput
 from nsblab.controller.mission import Mission
+from nsblab.controller.prediction import Predictor, next_waypoint
 from nsblab.logs import event
 
 log = logging.getLogger("nsblab.controller")
@@ -70,6 +78,9 @@ class ControllerNode:
         self.bus = bus
         self.controller = Controller(lab)
         self.mission = Mission(lab)
+        self._delay = lab.controller.actuation_delay_s
+        self._predict = self._delay > 0 and lab.controller.compensation == "predict"
+        self.predictor = Predictor(lab)  # its history: every command sent, for the prediction
         self._lock = threading.Lock()
         self._t0 = time.monotonic()
         self._ids = [r.id for r in lab.robots]
@@ -153,38 +164,67 @@ class ControllerNode:
             present, matrix = self._usable(poses)
             t = time.monotonic() - self._t0
             out = None
+            apply_at = poses.stamp + self._delay if self._delay > 0 and not estop else None
             if present and poses.target is not None:
                 target = np.array([poses.target.x, poses.target.y])
                 velocity = np.array([poses.target.vx, poses.target.vy])
                 if not estop:  # the machine is frozen while the e-stop is latched
                     self.mission.update(t, matrix, target, present)
-                out = self.controller.step(matrix, target, velocity, present)
+                out = self._step(poses, matrix, target, velocity, present, apply_at)
             drive = out is not None and self.mission.drive and not estop
             speeds = dict(zip(present, out.wheel_speeds, strict=True)) if drive else {}
-            self._command_every_robot(poses, speeds)
+            self._command_every_robot(poses, speeds, apply_at)
             self.cycles += 1
             if out is not None:
                 cycle_s = time.perf_counter() - started
                 self._telemetry.put(self._telemetry_of(poses, out, cycle_s, drive))
             self._save_if_due()
 
+    def _step(
+        self,
+        poses: PoseSet,
+        measured: np.ndarray,
+        target: np.ndarray,
+        velocity: np.ndarray,
+        present: list[int],
+        apply_at: float | None,
+    ) -> ControlOutput:
+        """The NSB step for the state at ``apply_at`` (predicted) or as measured; its errors are
+        always those of the measured state."""
+        if not self._predict or apply_at is None:
+            return self.controller.step(measured, target, velocity, present)
+        predictor = self.predictor
+        state = predictor.poses_at(measured, present, poses.stamp, apply_at)
+        goal = predictor.target_at(
+            target, velocity, poses.stamp, apply_at, next_waypoint(self.mission)
+        )
+        out = self.controller.step(state, goal, velocity, present)
+        errors = self.controller.task_errors(measured, target, velocity, present)
+        return dataclasses.replace(out, errors=errors)
+
     def _send_zeros(self, poses: PoseSet) -> None:
         with self._lock:
-            self._command_every_robot(poses, {})
+            self._command_every_robot(poses, {}, None)
 
-    def _command_every_robot(self, poses: PoseSet, speeds: dict) -> None:
-        """One command per robot answering ``poses``: its speeds, or zero if it has none."""
+    def _command_every_robot(self, poses: PoseSet, speeds: dict, apply_at: float | None) -> None:
+        """One command per robot answering ``poses``: its speeds, or zero if it has none, taking
+        effect at ``apply_at`` (None: at once). Each is kept for the prediction."""
         for robot_id in self._ids:
-            left, right = speeds.get(robot_id, (0.0, 0.0))
+            left, right = (float(v) for v in speeds.get(robot_id, (0.0, 0.0)))
+            stamp = time.time()
             self._commands[robot_id].put(
                 WheelCommand(
                     robot=robot_id,
                     seq=poses.seq,
-                    stamp=time.time(),
+                    stamp=stamp,
                     capture_stamp=poses.stamp,
-                    left=float(left),
-                    right=float(right),
+                    left=left,
+                    right=right,
+                    apply_at=apply_at,
                 )
+            )
+            self.predictor.history.record(
+                robot_id, stamp if apply_at is None else apply_at, left, right
             )
 
     def _usable(self, poses: PoseSet) -> tuple[list[int], np.ndarray]:
