@@ -185,3 +185,34 @@ def test_bad_input_through_the_real_command(tmp_path):
         " sequential, sequential_norm"
     ]
     assert done.stdout == ""
+
+
+def test_delay_in_seconds_and_compensation_reach_the_run(tmp_path):
+    out = tmp_path / "delayed"
+    argv = ["sim", "--duration", "2", "--no-figures", "--delay", "0.14", "--compensation", "none"]
+    assert main([*argv, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert (summary["config"]["delay_s"], summary["config"]["compensation"]) == (0.14, "none")
+    trace = load_trace(out / "trace.npz")
+    # Two periods late: nothing in force at the first two samples, the first command at the third.
+    assert not trace["wheel_applied"][:2].any()
+    np.testing.assert_array_equal(trace["wheel_applied"][2], trace["wheel_cmd"][0])
+
+
+def test_compare_delays_writes_the_table(tmp_path, capsys):
+    out = tmp_path / "delays"
+    argv = ["sim", "--compare-delays", "0,0.14", "--duration", "3", "--out", str(out)]
+    assert main(argv) == 0
+    table = (out / "compare-delays.md").read_text(encoding="utf-8")
+    assert table.strip() in capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+    assert [r.split(" | ")[:2] for r in rows[1:]] == [
+        ["| 0", "-"],
+        ["| 140", "none"],
+        ["| 140", "predict"],
+    ]
+    assert "sign changes /wheel/s" in rows[0] and "max ‖v_P‖ (m/s)" in rows[0]
+    assert "140 ms predict: entrapment within 5% of 0 ms" in table
+    for name in ("delay-0ms", "delay-140ms-none", "delay-140ms-predict"):
+        summary = json.loads((out / name / "summary.json").read_text(encoding="utf-8"))
+        assert summary["config"]["delay_s"] == (0.14 if "140" in name else 0.0)

@@ -1,0 +1,75 @@
+"""Issue 12's offline evidence: the escort with an actuation delay, with and without prediction.
+
+Deterministic runs (the paper's start poses, no noise), so the goal figures are asserted: at
+140 ms with prediction, entrapment within 5 % and the escort's RMS task errors within 10 % of the
+zero-delay run; without compensation the loop degrades visibly at 350 ms; ‖v_P‖ ≤ v_max in every
+run. Delay 0 is pinned to the trace the simulator produced before delays were in seconds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from nsblab.config import load_config
+from nsblab.experiments import offline
+from nsblab.experiments.compare import compare_delays, goal_lines, worst_escort_change
+from nsblab.experiments.trace import Trace
+
+# sha256 of the 12 s paper-start trace (every key but the timings), made by the simulator of
+# commit 4144c23, before this change.
+ZERO_DELAY_TRACE = "5c9fd8a537bb7e1424ae58a4b035765a8f920d521d957b26788f6f678432d438"
+
+
+def trace_hash(trace: Trace) -> str:
+    digest = hashlib.sha256()
+    for key in sorted(trace):
+        if key != "step_us":
+            digest.update(key.encode())
+            digest.update(np.ascontiguousarray(trace[key]).tobytes())
+    return digest.hexdigest()
+
+
+def test_delay_zero_is_bit_identical_to_before():
+    setup = offline.prepare(load_config("paper"), duration_s=12.0)
+    assert trace_hash(offline.simulate(setup).trace) == ZERO_DELAY_TRACE
+    both = offline.simulate(setup.with_delay(0.0, "none")).trace
+    assert trace_hash(both) == ZERO_DELAY_TRACE  # at 0 s there is nothing to compensate
+
+
+@pytest.fixture(scope="module")
+def delay_runs(tmp_path_factory):
+    setup = offline.prepare(load_config("paper"))  # the mission's 60 s
+    runs = compare_delays(setup, [0.0, 0.14, 0.35], tmp_path_factory.mktemp("delays"))
+    return {(d, c): s for d, c, s in runs}, runs
+
+
+def _entrapment_change(runs, delay, compensation) -> float:
+    reference = runs[(0.0, "none")]["entrapment_time_s"]
+    return runs[(delay, compensation)]["entrapment_time_s"] / reference - 1
+
+
+@pytest.mark.slow
+def test_prediction_meets_the_goal_at_140ms(delay_runs):
+    runs, listed = delay_runs
+    assert abs(_entrapment_change(runs, 0.14, "predict")) <= 0.05
+    assert worst_escort_change(runs[(0.14, "predict")], runs[(0.0, "none")]) <= 0.10
+    assert all("✓" in line for line in goal_lines(listed))
+
+
+@pytest.mark.slow
+def test_without_compensation_a_long_delay_degrades_visibly(delay_runs):
+    runs, _ = delay_runs
+    assert _entrapment_change(runs, 0.35, "none") > 0.10
+    assert abs(_entrapment_change(runs, 0.35, "predict")) <= 0.05
+    none_swings = runs[(0.35, "none")]["wheel_sign_changes_per_s"]
+    assert none_swings > 1.5 * runs[(0.35, "predict")]["wheel_sign_changes_per_s"]
+
+
+@pytest.mark.slow
+def test_speed_bound_holds_with_delay(delay_runs):
+    runs, _ = delay_runs
+    for summary in runs.values():
+        assert summary["max_robot_speed_m_s"] <= summary["config"]["v_max_m_s"] + 1e-9
