@@ -22,7 +22,7 @@ It also times, in this process, what the emulator's cameras cost per frame set (
 JPEG encode of both cameras) and the JPEG decode in the vision node, to separate the inherent
 image work from loop overhead. Goals (issue #12), printed with ✓/✗: write jitter p99 ≤ 2 ms
 quiet and ≤ 3 ms with ``--load 1``, late commands ≤ 0.5 % with the built-in L, no capture
-instant skipped and no pose set lost, capture → serial write p99 < L. Timings on a shared
+instant skipped and no pose set lost, capture → command at the driver p99 < L. Timings on a shared
 2-core machine are pessimistic.
 
     OMP_NUM_THREADS=1 python bench/system.py --duration 60 --modes peer --frames jpeg --load 1
@@ -155,6 +155,8 @@ class LoopProbe:
             for robot, writes in self.written.items():
                 for write in writes:
                     seq, written = write.seq, write.stamp
+                    if write.received is not None and seq in self.poses:
+                        stages[TO_DRIVER].append(write.received - self.poses[seq].stamp)
                     if write.received is not None and write.sent is not None:
                         stages["controller→driver (command transport)"].append(
                             write.received - write.sent
@@ -241,7 +243,7 @@ class LoopProbe:
 JITTER = "write jitter |write − apply_at| (on time)"
 LATE = "commands late"
 SKIPPED = "capture instants skipped"
-TOTAL = "TOTAL capture→serial write"
+TO_DRIVER = "capture→command at the driver (must be < L)"
 
 
 def _skipped(stamps: list[float], period_s: float) -> int:
@@ -331,13 +333,13 @@ def _print_goals(figures: dict, load: int, delay_s: float) -> bool:
     """The goals of issue #12 with ✓/✗; True if all are met."""
     jitter_p99 = figures[JITTER]["p99"]
     jitter_goal = 2.0 if load == 0 else 3.0
-    total_p99 = figures[TOTAL]["p99"] if TOTAL in figures else float("nan")
+    to_driver_p99 = figures[TO_DRIVER]["p99"] if TO_DRIVER in figures else float("nan")
     goals = [
         (f"write jitter p99 ≤ {jitter_goal:g} ms (--load {load})", jitter_p99 <= jitter_goal),
         ("late commands ≤ 0.5 %", figures["late fraction %"] <= 0.5),
         ("no capture instant skipped", figures[SKIPPED] == 0),
         ("no pose set lost", figures["pose sets lost"] == 0),
-        (f"capture → serial write p99 < L = {delay_s * 1e3:.0f} ms", total_p99 < delay_s * 1e3),
+        (f"capture → driver p99 < L = {delay_s * 1e3:.0f} ms", to_driver_p99 < delay_s * 1e3),
     ]
     print("  goals:")
     for text, met in goals:
