@@ -275,8 +275,12 @@ def node_pids(lab: EmulatedLab) -> dict[str, int]:
     return pids
 
 
-def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float, load: int) -> bool:
+def run_lab(
+    mode: str, frames: str, duration_s: float, warmup_s: float, load: int, delay_s: float | None
+) -> bool:
     overrides = {**SHORT_MISSION, "mission": {**SHORT_MISSION["mission"], "duration_s": 3600}}
+    if delay_s is not None:
+        overrides["controller"] = {"actuation_delay_s": delay_s}
     with tempfile.TemporaryDirectory(prefix=f"bench-system-{mode}-") as tmp:
         lab = EmulatedLab(
             Path(tmp),
@@ -308,7 +312,11 @@ def run_lab(mode: str, frames: str, duration_s: float, warmup_s: float, load: in
                 cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
             finally:
                 stop_load(busy)
-        print(f"\n== mode {mode}, frames {frames}, {duration_s:.0f} s, --load {load} ==")
+        delay_ms = lab.lab.controller.actuation_delay_s * 1e3
+        print(
+            f"\n== mode {mode}, frames {frames}, {duration_s:.0f} s, --load {load}, "
+            f"L {delay_ms:.0f} ms =="
+        )
         figures = probe.figures(lab.lab.period_s)
         _print(figures, cpu0, cpu1, wall)
         return _print_goals(figures, load, lab.lab.controller.actuation_delay_s)
@@ -394,13 +402,21 @@ def main() -> None:
         metavar="N",
         help="N busy background processes at normal priority while measuring (default 0)",
     )
+    parser.add_argument(
+        "--delay",
+        type=float,
+        metavar="SECONDS",
+        help="controller.actuation_delay_s (L) for the run (default: the built-in lab's)",
+    )
     args = parser.parse_args()
+    if args.delay is not None and not 0 <= args.delay <= 1:
+        parser.error(f"--delay must be 0..1 s, got {args.delay}")
     if args.load < 0:
         parser.error(f"--load must be 0 or more, got {args.load}")
     if not args.no_images:
         image_costs()
     met = [
-        run_lab(mode.strip(), frames.strip(), args.duration, args.warmup, args.load)
+        run_lab(mode.strip(), frames.strip(), args.duration, args.warmup, args.load, args.delay)
         for mode in args.modes.split(",")
         for frames in args.frames.split(",")
     ]
