@@ -23,6 +23,8 @@ from nsblab.bus.messages import (
     SimFault,
     WheelCommand,
 )
+from nsblab.experiments.live import STAGES
+from nsblab.system.demo import loop_line
 from nsblab.system.lab import EmulatedLab
 from tests.support.probe import SHORT_MISSION, Observer, kill, wait_until
 
@@ -67,6 +69,21 @@ def test_six_robots_entrap_and_escort_within_v_max(lab: EmulatedLab, seen: Obser
     speeds = [s for t in truth for s in t.p_speeds]
     assert len(truth) > 100 and max(speeds) > 0.5 * v_max  # it really drove
     assert max(speeds) <= v_max + 1e-9, f"a robot went {max(speeds):.4f} m/s > v_max"
+
+
+def test_the_run_reports_its_loop_figures(lab: EmulatedLab) -> None:
+    """summary.json's ``loop``: the delay, late commands, every stage and the write jitter."""
+    loop = lab.recorder.loop_figures()
+    assert loop["actuation_delay_ms"] == pytest.approx(1e3 * lab.lab.controller.actuation_delay_s)
+    late = loop["late_commands"]
+    assert late["count"] >= 0 and 0 <= late["fraction"] <= 1 and late["expired"] >= 0
+    stages = loop["stages_ms"]
+    assert set(stages) == set(STAGES)
+    assert all(s["median"] is not None and s["p99"] >= s["median"] for s in stages.values())
+    assert stages["held"]["median"] > 10  # commands wait in the driver for their instant
+    assert loop["jitter_ms"]["median"] is not None  # on-time writes against their instants
+    line = loop_line(loop)
+    assert line.startswith(f"delay {loop['actuation_delay_ms']:.0f} ms; late ") and "held" in line
 
 
 def test_a_paused_mission_is_reported_paused_and_resumes(lab: EmulatedLab, seen: Observer) -> None:
@@ -130,7 +147,9 @@ def test_killed_controller_leaves_no_robot_moving(lab: EmulatedLab, seen: Observ
         10,
         "every driver to stop its robot on the command timeout",
     )
-    settle = killed + timeout + 0.2  # the timeout, the stop's round trip, one truth period
+    # The last command's instant (up to L after the kill), the timeout, the stop's round trip,
+    # one truth period.
+    settle = killed + lab.lab.controller.actuation_delay_s + timeout + 0.2
     wait_until(lambda: len(seen.truth_since(settle + 0.5)) > 0, 5, "truth after the timeout")
     after = seen.truth_since(settle)
     assert after and all(t.still(seen.ids, seen.ids) for t in after)
