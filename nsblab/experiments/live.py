@@ -154,8 +154,10 @@ class LiveRecorder:
                 "poses_received": len(seqs),
                 "poses_lost": max(expected - len(seqs), 0),
                 "actuation_delay_ms": self.lab.controller.actuation_delay_s * 1e3,
+                "compensation": self.lab.controller.compensation,
                 "late_commands": {
                     "count": late,
+                    "written": written,
                     "fraction": late / written if written else None,
                     "expired": sum(s.expired for s in states),
                 },

@@ -130,7 +130,7 @@ def follow(lab: EmulatedLab, stop: threading.Event) -> None:
 
 def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
     loop = summary.get("loop", {})
-    latency, jitter = loop.get("latency_ms", {}), loop.get("jitter_ms", {})
+    latency = loop.get("latency_ms", {})
 
     def fmt(value: Any, unit: str = "", scale: float = 1.0) -> str:
         return "—" if value is None else f"{value * scale:.3g}{unit}"
@@ -141,8 +141,7 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
         f"max robot speed {fmt(summary.get('max_robot_speed_m_s'), ' cm/s', 100)}, "
         f"min robot distance {fmt(summary.get('min_robot_distance_m'), ' cm', 100)}, "
         f"poses {loop.get('poses_received')} received / {loop.get('poses_lost')} lost, "
-        f"latency median {fmt(latency.get('median'), ' ms')} p99 {fmt(latency.get('p99'), ' ms')}, "
-        f"jitter p99 {fmt(jitter.get('p99'), ' ms')}"
+        f"latency median {fmt(latency.get('median'), ' ms')} p99 {fmt(latency.get('p99'), ' ms')}"
     )
     print(loop_line(loop))
     print(f"run folder: {run_dir} (summary.json, trace.npz, figures, nodes.log)")
@@ -172,7 +171,8 @@ def loop_line(loop: dict[str, Any]) -> str:
         if (stages.get(name) or {}).get("p99") is not None
     ]
     return (
-        f"delay {loop.get('actuation_delay_ms', 0):.0f} ms; late {late.get('count', 0)} ({share}); "
+        f"delay {loop.get('actuation_delay_ms', 0):.0f} ms ({loop.get('compensation', '—')}); "
+        f"late {late.get('count', 0)} of {late.get('written', '—')} ({share}); "
         f"write jitter p99 {'—' if p99 is None else f'{p99:.1f} ms'}; "
         f"stages p99 ms: {', '.join(parts) or '—'}"
     )

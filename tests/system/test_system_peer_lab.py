@@ -83,7 +83,8 @@ def test_the_run_reports_its_loop_figures(lab: EmulatedLab) -> None:
     assert stages["held"]["median"] > 10  # commands wait in the driver for their instant
     assert loop["jitter_ms"]["median"] is not None  # on-time writes against their instants
     line = loop_line(loop)
-    assert line.startswith(f"delay {loop['actuation_delay_ms']:.0f} ms; late ") and "held" in line
+    assert line.startswith(f"delay {loop['actuation_delay_ms']:.0f} ms ({loop['compensation']}); ")
+    assert f"late {late['count']} of {late['written']} " in line and "held" in line
 
 
 def test_a_paused_mission_is_reported_paused_and_resumes(lab: EmulatedLab, seen: Observer) -> None:
