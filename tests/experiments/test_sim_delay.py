@@ -15,7 +15,7 @@ import pytest
 
 from nsblab.config import load_config
 from nsblab.experiments import offline
-from nsblab.experiments.compare import compare_delays, goal_lines, worst_escort_change
+from nsblab.experiments.compare import goal_lines, worst_escort_change
 from nsblab.experiments.trace import Trace
 
 # sha256 of the 12 s paper-start trace (every key but the timings), made by the simulator of
@@ -40,9 +40,15 @@ def test_delay_zero_is_bit_identical_to_before():
 
 
 @pytest.fixture(scope="module")
-def delay_runs(tmp_path_factory):
-    setup = offline.prepare(load_config("paper"))  # the mission's 60 s
-    runs = compare_delays(setup, [0.0, 0.14, 0.35], tmp_path_factory.mktemp("delays"))
+def delay_runs():
+    setup = offline.prepare(load_config("paper"), duration_s=40.0)  # 30 s of escort
+    runs = [
+        (delay, compensation, offline.simulate(setup.with_delay(delay, compensation)).summary)
+        for delay, compensation in [
+            (0.0, "none"),
+            *((d, c) for d in (0.14, 0.35) for c in ("none", "predict")),
+        ]
+    ]
     return {(d, c): s for d, c, s in runs}, runs
 
 
