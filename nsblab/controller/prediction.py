@@ -47,39 +47,51 @@ class CommandHistory:
     def __init__(self, robot_ids: Sequence[int], keep_s: float = 2.0) -> None:
         self.keep_s = keep_s
         self._sent: dict[int, list[Sent]] = {int(i): [] for i in robot_ids}
+        self._instants: dict[int, list[float]] = {int(i): [] for i in robot_ids}  # apply_at
 
     def record(self, robot_id: int, apply_at: float, left: float, right: float) -> None:
         """A command for ``robot_id`` taking effect at ``apply_at``; a re-plan (an instant at or
         before a queued one) supersedes the queued ones, as the driver does."""
-        sent = self._sent[robot_id]
-        while sent and sent[-1].apply_at >= apply_at:
+        sent, instants = self._sent[robot_id], self._instants[robot_id]
+        while instants and instants[-1] >= apply_at:
             sent.pop()
+            instants.pop()
         sent.append(Sent(apply_at, left, right))
+        instants.append(apply_at)
         # Keep the newest command older than the horizon: it may still be in force.
-        cut = bisect.bisect_left([s.apply_at for s in sent], apply_at - self.keep_s)
-        del sent[: max(0, cut - 1)]
+        cut = max(0, bisect.bisect_left(instants, apply_at - self.keep_s) - 1)
+        del sent[:cut], instants[:cut]
 
     def sent(self, robot_id: int) -> list[Sent]:
         return list(self._sent[robot_id])
 
+    def changes(self, robot_id: int, t0: float, t1: float, timeout_s: float) -> list[float]:
+        """The instants inside (t0, t1) at which the robot's speeds may change: a command taking
+        effect, or the newest one timing out."""
+        instants = self._instants[robot_id]
+        first = max(0, bisect.bisect_right(instants, t0) - 1)  # the one in force at t0 on
+        ends = (at for a in instants[first:] for at in (a, a + timeout_s))
+        return [at for at in ends if t0 < at < t1]
+
     def segments(self, robot_id: int, t0: float, t1: float, timeout_s: float) -> list[Segment]:
         """(duration, left, right) covering [t0, t1] in order: the command in force at each s."""
-        ends = (at for s in self._sent[robot_id] for at in (s.apply_at, s.apply_at + timeout_s))
-        instants = sorted({t0, *(at for at in ends if t0 < at < t1)})
+        instants = sorted({t0, *self.changes(robot_id, t0, t1, timeout_s)})
         return [
-            (end - start, *self._in_force(robot_id, start, timeout_s))
+            (end - start, *self.in_force(robot_id, start, timeout_s))
             for start, end in zip(instants, [*instants[1:], t1], strict=True)
             if end > start
         ]
 
-    def _in_force(self, robot_id: int, s: float, timeout_s: float) -> tuple[float, float]:
+    def in_force(self, robot_id: int, s: float, timeout_s: float) -> tuple[float, float]:
         """The speeds at instant s (the newest command with apply_at ≤ s), zero if none or
         timed out."""
-        sent = self._sent[robot_id]
-        k = bisect.bisect_right([c.apply_at for c in sent], s) - 1
-        if k < 0 or s >= sent[k].apply_at + timeout_s:
+        k = bisect.bisect_right(self._instants[robot_id], s) - 1
+        if k < 0:
             return (0.0, 0.0)
-        return (sent[k].left, sent[k].right)
+        command = self._sent[robot_id][k]
+        if s >= command.apply_at + timeout_s:
+            return (0.0, 0.0)
+        return (command.left, command.right)
 
 
 class Predictor:
@@ -88,21 +100,26 @@ class Predictor:
     def __init__(self, lab: Lab, history: CommandHistory | None = None) -> None:
         self._half_axle = {r.id: r.half_axle_m for r in lab.robots}
         self.timeout_s = lab.controller.command_timeout_periods * lab.period_s
-        self.history = history or CommandHistory(self._half_axle, keep_s=2.0)
+        self.history = history or CommandHistory(list(self._half_axle), keep_s=2.0)
 
     def poses_at(
         self, poses: np.ndarray, ids: Sequence[int], t_measured: float, t_apply: float
     ) -> np.ndarray:
-        """Poses (l, 3) of robots ``ids`` at t_apply from those measured at t_measured."""
+        """Poses (l, 3) of robots ``ids`` at t_apply from those measured at t_measured.
+
+        The team moves together between the instants where any robot's speeds change (they
+        share their commands' instants), one vectorised arc per interval."""
+        history, timeout = self.history, self.timeout_s
         out = np.array(poses, dtype=float).reshape(-1, 3)
-        for row, robot_id in enumerate(ids):
-            half_axle = np.array([self._half_axle[robot_id]])
-            pose = out[row : row + 1]
-            for duration, left, right in self.history.segments(
-                robot_id, t_measured, t_apply, self.timeout_s
-            ):
-                pose = advance_arcs(pose, np.array([[left, right]]), half_axle, duration)
-            out[row] = pose[0]
+        half_axle = np.array([self._half_axle[i] for i in ids])
+        changes = {t_measured}
+        for robot_id in ids:
+            changes.update(history.changes(robot_id, t_measured, t_apply, timeout))
+        instants = sorted(changes)
+        for start, end in zip(instants, [*instants[1:], t_apply], strict=True):
+            if end > start:
+                wheels = np.array([history.in_force(i, start, timeout) for i in ids]).reshape(-1, 2)
+                out = advance_arcs(out, wheels, half_axle, end - start)
         return out
 
     @staticmethod
