@@ -38,9 +38,6 @@ class Sent:
     right: float
 
 
-Segment = tuple[float, float, float]  # (duration s, left m/s, right m/s)
-
-
 class CommandHistory:
     """Per robot the commands sent, in order of their instants, for ``keep_s`` seconds back."""
 
@@ -72,15 +69,6 @@ class CommandHistory:
         first = max(0, bisect.bisect_right(instants, t0) - 1)  # the one in force at t0 on
         ends = (at for a in instants[first:] for at in (a, a + timeout_s))
         return [at for at in ends if t0 < at < t1]
-
-    def segments(self, robot_id: int, t0: float, t1: float, timeout_s: float) -> list[Segment]:
-        """(duration, left, right) covering [t0, t1] in order: the command in force at each s."""
-        instants = sorted({t0, *self.changes(robot_id, t0, t1, timeout_s)})
-        return [
-            (end - start, *self.in_force(robot_id, start, timeout_s))
-            for start, end in zip(instants, [*instants[1:], t1], strict=True)
-            if end > start
-        ]
 
     def in_force(self, robot_id: int, s: float, timeout_s: float) -> tuple[float, float]:
         """The speeds at instant s (the newest command with apply_at ≤ s), zero if none or

@@ -56,13 +56,15 @@ def test_no_history_assumes_rest():
 
 
 def test_command_ends_after_timeout():
-    history = CommandHistory(IDS)
-    history.record(IDS[0], 10.0, 0.1, 0.2)
-    # Timeout 0.21 s: in force over [10.0, 10.21), zero after, as the driver stops the robot.
-    segments = history.segments(IDS[0], 9.9, 10.5, timeout_s=0.21)
-    assert [s[1:] for s in segments] == [(0.0, 0.0), (0.1, 0.2), (0.0, 0.0)]
-    assert [s[0] for s in segments] == pytest.approx([0.1, 0.21, 0.29])
-    assert sum(s[0] for s in segments) == pytest.approx(0.6)
+    predictor = Predictor(LAB)
+    predictor.history.record(IDS[0], 10.0, 0.1, 0.1)
+    # Timeout 3 × 70 ms: straight on at 0.1 m/s over [10.0, 10.21), then stopped by the driver.
+    assert predictor.timeout_s == pytest.approx(0.21)
+    start = np.array([[0.5, 0.5, 0.0]])
+    out = predictor.poses_at(start, IDS[:1], 9.9, 10.5)
+    np.testing.assert_allclose(out, [[0.5 + 0.1 * 0.21, 0.5, 0.0]], atol=1e-12)
+    assert predictor.history.in_force(IDS[0], 10.2, 0.21) == (0.1, 0.1)
+    assert predictor.history.in_force(IDS[0], 10.21, 0.21) == (0.0, 0.0)
 
 
 def test_a_replan_supersedes_later_commands():
