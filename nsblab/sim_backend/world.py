@@ -251,8 +251,7 @@ class World:
         return float(np.hypot(*(self.poses[:, :2] - self.target.position).T).min())
 
 
-def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
-    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+wrap_angle = kinematics.wrap_angle  # one definition, beside the arcs that wrap θ
 
 
 def start_poses(lab: Lab) -> np.ndarray:
