@@ -55,3 +55,13 @@ def test_a_phase_the_mission_does_not_have_is_refused(paper_lab, start_poses) ->
     ctrl = Controller(paper_lab, mission=phases(None))
     with pytest.raises(ValueError, match="no phase 3; the mission has 1"):
         ctrl.step(start_poses, np.array([0.8, 1.1]), phase=3)
+
+
+def test_task_errors_are_the_phase_steps_errors(paper_lab, start_poses) -> None:
+    """What telemetry reports for the measured state under compensation: the phase's tasks."""
+    ctrl = Controller(paper_lab, mission=phases(None, [{"type": "centroid"}]))
+    target, velocity = np.array([0.8, 1.1]), np.array([0.01, 0.0])
+    for phase in (0, 1):
+        out = ctrl.step(start_poses, target, velocity, phase=phase)
+        assert ctrl.task_errors(start_poses, target, velocity, phase=phase) == out.errors
+    assert list(ctrl.task_errors(start_poses, target, velocity, phase=1)) == ["centroid"]
