@@ -256,6 +256,9 @@ class Telemetry(Message):
     target_moving: bool | None = Field(
         default=None, description="the mission's phase moves the target (None: older node)"
     )
+    entrapment_error: NonNegative | None = Field(
+        default=None, description="the worst entrapment error of the cycle, m"
+    )
 
     @model_validator(mode="after")
     def _aligned(self) -> Telemetry:

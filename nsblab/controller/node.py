@@ -243,6 +243,7 @@ class ControllerNode:
             entrapped=self.mission.entrapped,
             target_arrived=self.mission.target_arrived_at is not None,
             target_moving=self._target_moving(),
+            entrapment_error=None if self.mission.last is None else self.mission.last.worst,
             task_velocities=out.task_velocities.tolist(),
             p_velocity=p_velocity.tolist(),
             wheel_speeds=wheel_speeds.tolist(),

@@ -251,7 +251,9 @@ class TraceBuilder:
             "errors": errors,
             "state": self.state_names.index(telemetry.mission),
             "entrapped": telemetry.entrapped,
-            "entrapment_error": math.nan,
+            "entrapment_error": (
+                math.nan if telemetry.entrapment_error is None else telemetry.entrapment_error
+            ),
             "target_arrived": telemetry.target_arrived,
             "step_us": telemetry.cycle_s * 1e6,
         }

@@ -31,6 +31,7 @@ def test_same_keys_offline_and_emulated(tmp_path: Path) -> None:
     for key in ("state_names", "task_names", "robot_ids"):
         assert np.array_equal(emulated.trace[key], offline.trace[key]), key
     assert set(emulated.summary) == set(offline.summary)
+    assert np.isfinite(emulated.trace["entrapment_error"]).all()  # from the telemetry
     phases = emulated.summary["phases"]
     assert [p["name"] for p in phases] == ["meet", "done"]
     assert phases[0]["ended_by"] == offline.summary["phases"][0]["ended_by"]
