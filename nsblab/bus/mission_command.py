@@ -24,7 +24,7 @@ TIMEOUT_S = 5.0
 
 # action → (what --help says, the past tense printed once the controller accepted it)
 ACTIONS: dict[str, tuple[str, str]] = {
-    "start": ("start the mission: entrap the target, then escort it", "started"),
+    "start": ("start the mission: its first phase (the escort: entrap the target)", "started"),
     "pause": ("hold every robot still; the mission keeps its phase", "paused"),
     "resume": ("carry on after a pause", "resumed"),
     "stop": ("end the mission and hold every robot still", "stopped"),
