@@ -184,6 +184,25 @@ class Intrinsics(Strict):
     dist: list[float] = []
 
 
+class SensorModel(Strict):
+    """What the virtual camera's sensor and encoder do to the light (virtual cameras only).
+
+    Linear light e = full_well_e · L (L ∈ [0, 1]) is mosaiced, gets shot noise √e and read noise
+    read_noise_e (electrons, Gaussian), is encoded as L^(1/gamma) in 8 bits, demosaiced and JPEG
+    compressed. Motion blur spreads each moving robot over exposure_s; a rolling shutter reads the
+    rows top to bottom over rolling_shutter_s.
+    """
+
+    gamma: Annotated[float, Field(ge=1.0, le=3.0)] = 2.2  # output encoding; 1.0 = linear
+    bayer: Literal["none", "RGGB", "BGGR", "GRBG", "GBRG"] = "RGGB"
+    demosaic: Literal["bilinear", "edge_aware"] = "bilinear"
+    full_well_e: PositiveFloat = 6000.0  # electrons at white
+    read_noise_e: NonNegativeFloat = 4.0
+    jpeg_quality: Annotated[int, Field(ge=0, le=100)] = 90  # 0: no compression
+    exposure_s: NonNegativeFloat = 0.016
+    rolling_shutter_s: NonNegativeFloat = 0.0  # readout time top to bottom; 0: global shutter
+
+
 class Camera(Strict):
     """One camera: its source string and, for the virtual camera, how it is mounted."""
 
@@ -202,11 +221,37 @@ class Camera(Strict):
     vignetting: Probability = 0.25
     drop_frame: Probability = 0.0
     late_frame: Probability = 0.0
+    # None: today's display-space renderer; set: blur and vignetting in linear light, then sensor.
+    sensor: SensorModel | None = None
+    capture_offset_s: NonNegativeFloat = 0.0  # the virtual camera's grid starts this much later
+
+    @model_validator(mode="after")
+    def _sensor_and_offset_consistent(self) -> Camera:
+        if self.sensor is not None and "noise_std" in self.model_fields_set and self.noise_std > 0:
+            raise ValueError(
+                f"camera {self.id!r}: noise_std applies only without sensor "
+                "(the sensor model makes its own shot and read noise): drop one of them"
+            )
+        if self.capture_offset_s >= self.period_s:
+            raise ValueError(
+                f"camera {self.id!r}: capture_offset_s {self.capture_offset_s} must be below "
+                f"period_s {self.period_s}"
+            )
+        return self
 
 
 class HsvRange(Strict):
     lower: tuple[int, int, int] = (20, 100, 100)
     upper: tuple[int, int, int] = (35, 255, 255)
+
+
+class ArucoTuning(Strict):
+    """ArUco detector parameters; the defaults read markers under real blur (design 11, §3)."""
+
+    group_distance: Annotated[float, Field(ge=0, le=0.5)] = 0.05  # minGroupDistance
+    cell_margin: Annotated[float, Field(ge=0, le=0.45)] = 0.35  # ...IgnoredMarginPerCell
+    pixels_per_cell: Annotated[int, Field(ge=4, le=16)] = 10  # perspectiveRemovePixelPerCell
+    threshold_windows: tuple[int, int, int] = (3, 23, 10)  # adaptive window min, max, step
 
 
 class Vision(Strict):
@@ -216,9 +261,11 @@ class Vision(Strict):
     target_min_area_px: PositiveFloat = 50
     target_max_area_px: PositiveFloat = 200000
     missing_after_frames: Annotated[int, Field(ge=1)] = 3
-    pair_tolerance_s: PositiveFloat = 0.035
+    pair_tolerance_s: PositiveFloat = 0.040
     disagreement_warn_m: PositiveFloat = 0.01
     target_velocity_frames: Annotated[int, Field(ge=2)] = 5  # least-squares window (frame sets)
+    detector: ArucoTuning = ArucoTuning()
+    robot_velocity_frames: Annotated[int, Field(ge=2)] = 3  # pose-track window (frame sets)
 
 
 # --- controller -----------------------------------------------------------------------------
