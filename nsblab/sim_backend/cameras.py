@@ -15,6 +15,17 @@ then the optics (vignetting, Gaussian blur of σ = ``blur_px``) are applied to t
 sensor noise (Gaussian, σ = ``noise_std`` grey levels) to the whole frame. With lens distortion
 the scene is drawn on an undistorted canvas and the redrawn regions are remapped through the
 lens (bilinear) into the frame.
+
+With a sensor model (``Camera.sensor``, see ``nsblab.sim_backend.sensor``) the renderer works in
+linear light: the supersampled canvas is linearised before it is area-averaged (a pixel's
+coverage averages light, not display values), vignetting, blur and the lens act on linear light,
+the frame is kept as the sensor's linear mosaic, and the sensor adds shot and read noise, the
+gamma and the demosaic, then ``render`` round-trips the camera's JPEG. Moving things are smeared
+over the exposure: a robot whose image speed is w px/s is drawn at
+M = clip(⌈w·exposure_s / 0.5 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
+extrapolated along its arc from the wheel speeds; the target along its velocity) and the instants
+are averaged in linear light. With a rolling shutter each moving object is drawn as it is when
+the row of its centre is read, t + row/H · rolling_shutter_s; the stamp stays the readout start.
 """
 
 from __future__ import annotations
@@ -27,7 +38,7 @@ import cv2
 import numpy as np
 
 from nsblab.camera_model import CameraGeometry, aruco_dictionary
-from nsblab.config.schema import Camera, Lab
+from nsblab.config.schema import Camera, Lab, Robot
 from nsblab.errors import UserError
 from nsblab.sim_backend.scene import (
     BLOCK_SIDE,
@@ -50,9 +61,13 @@ from nsblab.sim_backend.scene import (
     obstacles,
     walls,
 )
+from nsblab.sim_backend.sensor import SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
+SMEAR_STEP_PX = 0.5  # motion blur: one drawn instant per this much image travel
+MAX_INSTANTS = 8
+SMEAR_SUPERSAMPLE = 2
 
 
 class _Projector:
@@ -85,9 +100,16 @@ class VirtualCamera(CameraGeometry):
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
+        self.sensor = (
+            None
+            if camera.sensor is None
+            else SensorStage(camera.sensor, (self.height, self.width), self._seed)
+        )
         self._raw = self._static_scene()
-        self._static_canvas = self._optics(self._raw, 0, 0)
+        self._static_canvas = self._optics(self._light(self._raw), 0, 0)
         self._static = self._to_image(self._static_canvas)
+        if self.sensor is not None:  # the frame is kept as the sensor's linear mosaic
+            self._static = self.sensor.mosaic(self._static)
         self._noise = self._noise_fields()
 
     # --- the canvas -------------------------------------------------------------------------
@@ -158,13 +180,18 @@ class VirtualCamera(CameraGeometry):
 
     # --- rendering --------------------------------------------------------------------------
 
-    def render(self, world: World, t: float | None = None) -> np.ndarray:
+    def render(self, world: World, t: float | None = None, compress: bool = True) -> np.ndarray:
         """The camera's view of the world as it is now, HxWx3 uint8 BGR.
 
         ``t`` is the capture time (default ``world.t``); the sensor noise is a function of the
-        camera seed and t, so the same world rendered at the same t gives the same image.
+        camera seed and t, so the same world rendered at the same t gives the same image. With
+        a sensor model the frame is what a receiver decodes from the camera's JPEG, unless
+        ``compress`` is False (the caller encodes it itself, at ``jpeg_quality``).
         """
-        return self._compose(self._world_groups(world), world.t if t is None else t)
+        frame = self._compose(self._world_groups(world), world.t if t is None else t)
+        if compress and self.sensor is not None:
+            return self.sensor.round_trip(frame)
+        return frame
 
     def render_reference(
         self,
@@ -182,96 +209,170 @@ class VirtualCamera(CameraGeometry):
             items: list = [card]
             if z > 0:
                 items.insert(0, Prism(card.points()[:, :2], 0.0, z, BLOCK_SIDE, BLOCK_SIDE))
-            groups.append(items)
-        return self._compose(groups, t)
+            groups.append([items])
+        frame = self._compose(groups, t)
+        return frame if self.sensor is None else self.sensor.round_trip(frame)
 
-    def _world_groups(self, world: World) -> list[list]:
-        """Drawable items of the moving scene, grouped per object: each robot, the target."""
-        groups: list[list] = []
-        for robot, (x, y, theta) in zip(world.robots, world.poses, strict=True):
-            top = min(BODY_HEIGHT_M, robot.marker_height_m)
-            cue = circle(
-                x + 0.82 * robot.body_radius_m * math.cos(theta),
-                y + 0.82 * robot.body_radius_m * math.sin(theta),
-                0.14 * robot.body_radius_m,
-                24,
-            )
+    def _world_groups(self, world: World) -> list[list[list]]:
+        """The moving scene per object (each robot, the target): its items at each instant."""
+        groups: list[list[list]] = []
+        for robot, pose, (vl, vr) in zip(
+            world.robots, world.poses, world.wheel_speeds, strict=True
+        ):
+            v, omega = 0.5 * (vl + vr), (vr - vl) / (2.0 * robot.half_axle_m)
             groups.append(
                 [
-                    Prism(circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
-                    Prism(cue, top, top, HEADING_CUE),
-                    Card(
-                        card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
-                        x,
-                        y,
-                        robot.marker_height_m,
-                        theta + robot.yaw_offset_rad,
-                        card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
-                    ),
+                    self._robot_items(robot, *_along_arc(pose, v, omega, tau))
+                    for tau in self._instants(
+                        pose[:2], robot.marker_height_m, v, omega, robot.body_radius_m
+                    )
                 ]
             )
-        tx, ty = world.target.position
+        position, velocity = world.target.position, world.target.velocity
+        speed = float(np.hypot(*velocity))
         groups.append(
             [
-                Prism(
-                    circle(tx, ty, world.target.radius_m),
-                    0.0,
-                    self.lab.target.height_m,
-                    TARGET_TOP,
-                    TARGET_SIDE,
-                )
+                self._target_items(*(position + velocity * tau))
+                for tau in self._instants(position, self.lab.target.height_m, speed, 0.0, 0.0)
             ]
         )
         return groups
 
-    def _compose(self, groups: Iterable[list], t: float) -> np.ndarray:
+    def _robot_items(self, robot: Robot, x: float, y: float, theta: float) -> list:
+        top = min(BODY_HEIGHT_M, robot.marker_height_m)
+        cue = circle(
+            x + 0.82 * robot.body_radius_m * math.cos(theta),
+            y + 0.82 * robot.body_radius_m * math.sin(theta),
+            0.14 * robot.body_radius_m,
+            24,
+        )
+        return [
+            Prism(circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
+            Prism(cue, top, top, HEADING_CUE),
+            Card(
+                card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
+                x,
+                y,
+                robot.marker_height_m,
+                theta + robot.yaw_offset_rad,
+                card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
+            ),
+        ]
+
+    def _target_items(self, x: float, y: float) -> list:
+        disc = circle(x, y, self.lab.target.radius_m)
+        return [Prism(disc, 0.0, self.lab.target.height_m, TARGET_TOP, TARGET_SIDE)]
+
+    def _instants(
+        self, xy: np.ndarray, z: float, speed: float, omega: float, radius_m: float
+    ) -> list[float]:
+        """Times (s, relative to the world's t) at which an object is drawn for this frame.
+
+        The fastest point of an object of ``radius_m`` moves at |v| + |ω|·radius.
+
+        Without a sensor model: now. With one: M instants, the middles of M equal parts of
+        the exposure, which ends when the row of the object's centre is read out.
+        """
+        model = self.camera.sensor
+        if model is None:
+            return [0.0]
+        centre = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0]
+        readout = model.rolling_shutter_s * float(np.clip(centre[1] / self.height, 0.0, 1.0))
+        if model.exposure_s <= 0 or (speed == 0 and omega == 0):
+            return [readout]
+        px_per_m = self._px_per_m(xy, z)
+        travel_px = (abs(speed) + abs(omega) * radius_m) * px_per_m * model.exposure_s
+        m = int(np.clip(math.ceil(travel_px / SMEAR_STEP_PX) + 1, 1, MAX_INSTANTS))
+        return [readout - model.exposure_s * (1.0 - (k + 0.5) / m) for k in range(m)]
+
+    def _px_per_m(self, xy: np.ndarray, z: float) -> float:
+        """Image scale near a floor point at height z (px per m, along x)."""
+        ends = np.array([[xy[0], xy[1], z], [xy[0] + 0.01, xy[1], z]])
+        uv = self.project_ideal(ends)
+        return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
+
+    def _compose(self, groups: Iterable[list[list]], t: float) -> np.ndarray:
         """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
         frame = self._static.copy()
-        canvas = frame if self._maps is None else self._static_canvas.copy()
+        canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
         redrawn = []
-        for (x0, y0, x1, y1), inner, items in self._clusters(groups):
+        for (x0, y0, x1, y1), inner, members in self._clusters(groups):
             if not nonempty(inner):
                 continue  # the items' blur margin reaches into the image, the items do not
-            items += [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
-            region = self._draw_region(items, x0, y0, x1, y1)
+            members.append([[o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]])
+            region = self._draw_region(members, x0, y0, x1, y1)
             ix0, iy0, ix1, iy1 = inner
-            canvas[iy0:iy1, ix0:ix1] = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            if canvas is None:
+                self._put(frame, part, ix0, iy0)
+            else:
+                canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
-        if self._maps is not None:  # through the lens, once the canvas is complete
-            for bx0, by0, bx1, by1 in filter(nonempty, map(self._image_box, redrawn)):
-                frame[by0:by1, bx0:bx1] = self._to_image(canvas, (bx0, by0, bx1, by1))
+        if canvas is not None:  # through the lens, once the canvas is complete
+            for box in filter(nonempty, map(self._image_box, redrawn)):
+                self._put(frame, self._to_image(canvas, box), box[0], box[1])
+        if self.sensor is not None:
+            return self.sensor.develop(frame, t)
         self._add_noise(frame, t)
         return frame
 
-    def _draw_region(self, items: list, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        """Items drawn over the raw static scene of a region, supersampled, then the optics."""
-        s = SUPERSAMPLE
-        canvas = cv2.resize(
+    def _put(self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int) -> None:
+        """Write an image region into the frame (mosaiced, with a sensor model)."""
+        h, w = part.shape[:2]
+        frame[y0 : y0 + h, x0 : x0 + w] = (
+            part if self.sensor is None else self.sensor.mosaic(part, x0, y0)
+        )
+
+    def _light(self, bgr: np.ndarray) -> np.ndarray:
+        """What the optics act on: display values, or linear light with a sensor model."""
+        return bgr if self.sensor is None else self.sensor.to_linear(bgr)
+
+    def _draw_region(
+        self, members: list[list[list]], x0: int, y0: int, x1: int, y1: int
+    ) -> np.ndarray:
+        """Objects drawn over the raw static scene of a region, supersampled, then the optics.
+
+        ``members`` are objects as lists of instants (each a list of items); the region is
+        drawn at the most instants of any member, and the drawings are averaged.
+        """
+        count = max(len(m) for m in members)
+        # Smeared instants average out aliasing, so they need less supersampling.
+        s = SUPERSAMPLE if count == 1 else SMEAR_SUPERSAMPLE
+        background = cv2.resize(
             self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
         )
         to_canvas = _Projector(self, x0, y0, s)
-        for item in sorted(items, key=lambda i: i.height):
-            item.draw(canvas, to_canvas)
-        region = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-        return self._optics(region, x0, y0)
+        total = None
+        for k in range(count):
+            canvas = background.copy()
+            items = [i for m in members for i in m[k * len(m) // count]]
+            for item in sorted(items, key=lambda i: i.height):
+                item.draw(canvas, to_canvas)
+            region = cv2.resize(
+                self._light(canvas), (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA
+            )
+            total = region if total is None else cv2.add(total, region, dtype=cv2.CV_32F)
+        if count > 1:
+            total = total * np.float32(1.0 / count)
+        return self._optics(total, x0, y0)
 
-    def _clusters(self, groups: Iterable[list]):
-        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, items).
+    def _clusters(self, groups: Iterable[list[list]]):
+        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, members).
 
         Boxes are (x0, y0, x1, y1), clipped to the image; the inner box (the padded box less the
         blur margin) is what gets written, so every written pixel saw all it blurs over.
         """
         pad = self._pad
         boxes: list[list] = []
-        for items in groups:
-            uv = self.canvas_project(np.vstack([i.points() for i in items]))
+        for instants in groups:
+            uv = self.canvas_project(np.vstack([i.points() for s in instants for i in s]))
             x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad
             x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad
             width, height = self._canvas_size
             if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
-            boxes.append([x0, y0, x1, y1, list(items)])
+            boxes.append([x0, y0, x1, y1, [instants]])
         merged = True
         while merged:
             merged = False
@@ -291,11 +392,11 @@ class VirtualCamera(CameraGeometry):
                         break
                 if merged:
                     break
-        for x0, y0, x1, y1, items in boxes:
+        for x0, y0, x1, y1, members in boxes:
             yield (
                 self._clip(x0, y0, x1, y1),
                 self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad),
-                items,
+                members,
             )
 
     def _clip(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
@@ -335,10 +436,16 @@ class VirtualCamera(CameraGeometry):
         return (1.0 - self.camera.vignetting * rho2).astype(np.float32)[..., None]
 
     def _optics(self, region: np.ndarray, x0: int, y0: int) -> np.ndarray:
-        """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0)."""
+        """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0).
+
+        On uint8 display values, or on float32 linear light with a sensor model.
+        """
         h, w = region.shape[:2]
         gain = self._vignette[y0 : y0 + h, x0 : x0 + w]
-        out = np.clip(region * gain + 0.5, 0, 255).astype(np.uint8)
+        if self.sensor is not None:
+            out = region * gain
+        else:
+            out = np.clip(region * gain + 0.5, 0, 255).astype(np.uint8)
         sigma = self.camera.blur_px
         if sigma > 0:
             k = 2 * math.ceil(3 * sigma) + 1
@@ -347,7 +454,7 @@ class VirtualCamera(CameraGeometry):
 
     def _noise_fields(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Positive and negative parts of a Gaussian noise field a little larger than the frame."""
-        if self.camera.noise_std <= 0:
+        if self.camera.noise_std <= 0 or self.sensor is not None:
             return None
         rng = np.random.default_rng([*self._seed, 0])
         shape = (self.height + 64, self.width + 64, 3)
@@ -373,3 +480,11 @@ class VirtualCamera(CameraGeometry):
                     f"robots[{robot.id}].marker_id: {robot.marker_id} is not in "
                     f"{self.dictionary} (ids 0..{size - 1})"
                 )
+
+
+def _along_arc(pose: np.ndarray, v: float, omega: float, tau: float) -> tuple[float, float, float]:
+    """A unicycle's pose τ s from ``pose`` at speed v and turn rate ω (midpoint rule: exact for
+    straight lines, within ω²τ² of the arc)."""
+    x, y, theta = pose
+    mid = theta + 0.5 * omega * tau
+    return x + v * tau * math.cos(mid), y + v * tau * math.sin(mid), theta + omega * tau
