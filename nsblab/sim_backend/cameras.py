@@ -68,6 +68,7 @@ SUPERSAMPLE = 4
 SMEAR_STEP_PX = 0.5  # motion blur: one drawn instant per this much image travel
 MAX_INSTANTS = 8
 SMEAR_SUPERSAMPLE = 2
+TEXEL_SPLIT = 4
 
 
 class _Projector:
@@ -100,6 +101,7 @@ class VirtualCamera(CameraGeometry):
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
+        self._sharp_textures: dict[tuple[int, int], np.ndarray] = {}
         self.sensor = (
             None
             if camera.sensor is None
@@ -204,7 +206,7 @@ class VirtualCamera(CameraGeometry):
         side = card_side(self.dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
         groups = []
         for marker_id, x, y, z in markers:
-            texture = card_texture(self.dictionary, int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
+            texture = self._card_texture(int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
             card = Card(texture, x, y, z, math.pi / 2, side)
             items: list = [card]
             if z > 0:
@@ -250,7 +252,7 @@ class VirtualCamera(CameraGeometry):
             Prism(circle(x, y, robot.body_radius_m), 0.0, top, BODY_TOP, BODY_SIDE),
             Prism(cue, top, top, HEADING_CUE),
             Card(
-                card_texture(self.dictionary, robot.marker_id, QUIET_ZONE_CELLS),
+                self._card_texture(robot.marker_id, QUIET_ZONE_CELLS),
                 x,
                 y,
                 robot.marker_height_m,
@@ -258,6 +260,19 @@ class VirtualCamera(CameraGeometry):
                 card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
             ),
         ]
+
+    def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
+        """The card's texture; with a sensor model split into TEXEL_SPLIT² sharp texels, so
+        the bilinear warp (which mixes display values) spreads no edge over a visible width."""
+        texture = card_texture(self.dictionary, marker_id, quiet_cells)
+        if self.sensor is None:
+            return texture
+        key = (marker_id, quiet_cells)
+        if key not in self._sharp_textures:
+            self._sharp_textures[key] = cv2.resize(
+                texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
+            )
+        return self._sharp_textures[key]
 
     def _target_items(self, x: float, y: float) -> list:
         disc = circle(x, y, self.lab.target.radius_m)

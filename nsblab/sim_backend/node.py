@@ -21,7 +21,7 @@ import numpy as np
 
 from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_frame_data
 from nsblab.bus.session import Bus
-from nsblab.config.schema import Lab
+from nsblab.config.schema import Camera, Lab
 from nsblab.logs import event
 from nsblab.sim_backend.emulator import Emulator
 from nsblab.sim_backend.rig import VirtualCameraRig
@@ -30,7 +30,7 @@ from nsblab.sim_backend.world import World
 log = logging.getLogger("nsblab.emulator")
 
 TRUTH_PERIOD_S = 0.02
-JPEG_QUALITY = 95
+JPEG_QUALITY = 95  # for a camera without a sensor model (or one that does not compress)
 FRAME_ENCODINGS = ("raw", "jpeg")
 
 
@@ -54,12 +54,16 @@ class EmulatorNode:
         mounted = [c for c in lab.cameras if c.mount is not None] if cameras else []
         # One rig per camera, so the cameras render in parallel threads (OpenCV releases the
         # GIL) and each frame leaves as soon as it is rendered, not after the other camera's.
+        # Sent as JPEG, a sensor model's compression is the bus encoding (encoded once).
         self.rigs = [
             VirtualCameraRig(
-                lab.model_copy(update={"cameras": [c]}), seed=None if seed is None else seed + k
+                lab.model_copy(update={"cameras": [c]}),
+                seed=None if seed is None else seed + k,
+                compress=frame_encoding == "raw",
             )
             for k, c in enumerate(mounted)
         ]
+        self._jpeg_quality = {c.id: _jpeg_quality(c) for c in mounted}
         self._pool = ThreadPoolExecutor(len(self.rigs), "camera") if self.rigs else None
         self._truth = bus.publisher(bus.keys.truth, SimTruth)
         self._frames = {
@@ -107,7 +111,9 @@ class EmulatorNode:
     def _camera_loop(self, stop: threading.Event) -> None:
         """Render when the next frame is due (never on a coarser fixed tick)."""
         assert self._pool is not None
-        periods = [c.camera.period_s for rig in self.rigs for c in rig.cameras]
+        grids = [
+            (c.camera.period_s, c.camera.capture_offset_s) for rig in self.rigs for c in rig.cameras
+        ]
         start: float | None = None
         while not stop.is_set():
             view = self._world_view()
@@ -116,8 +122,11 @@ class EmulatorNode:
             for shot in shots:
                 shot.result()
             now = self.emulator.now()
-            # Next capture instant of the fastest camera on its k·period grid since start.
-            due = min(start + (math.floor((now - start) / p) + 1) * p for p in periods)
+            # Next capture instant of any camera on its offset + k·period grid since start.
+            due = min(
+                start + offset + (math.floor((now - start - offset) / p) + 1) * p
+                for p, offset in grids
+            )
             stop.wait(max(0.0, due - now + 1e-4))
 
     def _world_view(self) -> World:
@@ -161,7 +170,7 @@ class EmulatorNode:
         if self.frame_encoding == "raw":
             data = raw_frame_data(frame.image)
         else:
-            params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+            params = [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality[frame.camera_id]]
             ok, encoded = cv2.imencode(".jpg", frame.image, params)
             if not ok:
                 log.error("camera %s: JPEG encoding failed", frame.camera_id)
@@ -218,3 +227,10 @@ class EmulatorNode:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
         self.emulator.stop()
+
+
+def _jpeg_quality(camera: Camera) -> int:
+    """The quality a camera's frames are sent at: its sensor model's, if that compresses."""
+    if camera.sensor is not None and camera.sensor.jpeg_quality > 0:
+        return camera.sensor.jpeg_quality
+    return JPEG_QUALITY

@@ -32,10 +32,12 @@ class VirtualCameraRig:
     skipped by a caller that steps too coarsely are lost, as on a busy camera). With probability
     ``drop_frame`` a capture is lost (a RenderedFrame with image None, so the loss is visible)
     and with probability ``late_frame`` it is held back and delivered on a later call, between ½
-    and 1½ periods after its capture, still with its true capture stamp.
+    and 1½ periods after its capture, still with its true capture stamp. Camera k's capture grid
+    starts ``capture_offset_s`` after the first call, so unsynchronised cameras can be modelled.
+    ``compress`` False leaves the camera's JPEG to the caller (who sends it; see ``render``).
     """
 
-    def __init__(self, lab: Lab, seed: int | None = None) -> None:
+    def __init__(self, lab: Lab, seed: int | None = None, compress: bool = True) -> None:
         mounted = [c for c in lab.cameras if c.mount is not None]
         if not mounted:
             raise UserError("cameras: no camera has a mount, so there is nothing to simulate")
@@ -44,6 +46,7 @@ class VirtualCameraRig:
             VirtualCamera(c, lab, seed=int(s.generate_state(1)[0]))
             for c, s in zip(mounted, streams, strict=False)
         ]
+        self.compress = compress
         self._rng = np.random.default_rng(streams[-1])
         self._next: list[float | None] = [None] * len(mounted)
         self._seq = [0] * len(mounted)
@@ -69,7 +72,9 @@ class VirtualCameraRig:
                 out.append(RenderedFrame(config.id, now, None, self._seq[k]))
                 continue
             late = self._rng.random() < config.late_frame
-            frame = RenderedFrame(config.id, now, cam.render(world, now), self._seq[k], late)
+            frame = RenderedFrame(
+                config.id, now, cam.render(world, now, self.compress), self._seq[k], late
+            )
             if late:
                 self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
             else:
@@ -80,7 +85,7 @@ class VirtualCameraRig:
         """Whether camera k captures at ``now``; advances its capture clock if so."""
         period = self.cameras[k].camera.period_s
         if self._next[k] is None:
-            self._next[k] = now
+            self._next[k] = now + self.cameras[k].camera.capture_offset_s
         if now + 1e-9 < self._next[k]:
             return False
         skipped = math.floor((now - self._next[k]) / period + 1e-9)

@@ -29,15 +29,30 @@ def lab():
     return load_config("paper")
 
 
+# Today's display-space renderer (no sensor model, the Camera defaults): for the exact-edge tests.
+PLAIN = {"sensor": None, "blur_px": 0.6}
+
+
 @pytest.fixture(scope="module")
 def cameras(lab):
+    """The paper lab's cameras as configured (with their sensor model)."""
     return [VirtualCamera(c, lab, seed=3) for c in lab.cameras]
 
 
-def detect(image: np.ndarray) -> dict[int, np.ndarray]:
-    """ArUco corners (4, 2) by id, sub-pixel refined."""
+@pytest.fixture(scope="module")
+def plain_cameras(lab):
+    return [VirtualCamera(c.model_copy(update=PLAIN), lab, seed=3) for c in lab.cameras]
+
+
+def detect(image: np.ndarray, blurred: bool = False) -> dict[int, np.ndarray]:
+    """ArUco corners (4, 2) by id, sub-pixel refined; ``blurred``: cells read in their middle
+    (what a realistic camera's frames need, see design 11 §3)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    if blurred:
+        params.minGroupDistance = 0.05
+        params.perspectiveRemoveIgnoredMarginPerCell = 0.35
+        params.perspectiveRemovePixelPerCell = 10
     detector = cv2.aruco.ArucoDetector(aruco_dictionary("DICT_4X4_50"), params)
     corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
     if ids is None:
@@ -112,12 +127,12 @@ def test_every_marker_in_the_arena_is_fully_seen_by_a_camera_and_the_middle_by_b
 # --- rendered markers -----------------------------------------------------------------------
 
 
-def test_detected_marker_corners_land_where_project_says(lab, cameras):
+def test_detected_marker_corners_land_where_project_says(lab, plain_cameras):
     centre_errors, corner_errors = [], []
     for seed in range(4):
         world = World(lab, poses=random_start_poses(lab, seed))
         found = set()
-        for cam in cameras:
+        for cam in plain_cameras:
             markers = detect(cam.render(world))
             for k, robot in enumerate(world.robots):
                 if robot.marker_id not in markers:
@@ -155,7 +170,8 @@ def test_edges_are_unbiased_in_a_clean_frame(lab):
     Each pixel holds the area fraction it sees, so along a row crossing an edge from level A to
     level B, the edge lies at  a − ½ + Σ_u (I_u − B) / (A − B)  (window starting at pixel a).
     """
-    camera = lab.cameras[0].model_copy(update={"blur_px": 0.0, "noise_std": 0.0, "vignetting": 0})
+    clean = {"sensor": None, "blur_px": 0.0, "noise_std": 0.0, "vignetting": 0}
+    camera = lab.cameras[0].model_copy(update=clean)
     cam = VirtualCamera(camera, lab)
     errors = []
     for dy in np.linspace(0.0, 0.002, 5):  # sub-pixel shifts of the marker
@@ -202,9 +218,9 @@ def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras):
     assert np.linalg.norm(centroids[1] - centre) < 0.3
 
 
-def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab, cameras):
+def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab, plain_cameras):
     world = World(lab)
-    cam = cameras[1]
+    cam = plain_cameras[1]
     a, b, c = cam.render(world, 0.07), cam.render(world, 0.07), cam.render(world, 0.14)
     assert np.array_equal(a, b)
     diff = a.astype(int) - c
@@ -225,9 +241,9 @@ def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras):
     assert np.all((changed[:, ::-1] >= lo) & (changed[:, ::-1] <= hi))
 
 
-def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
+def test_reference_markers_lie_in_view_and_render_where_projected(lab, plain_cameras):
     robot_ids = {r.marker_id for r in lab.robots}
-    for cam in cameras:
+    for cam in plain_cameras:
         layout = reference_layout(lab, cam.camera)
         ids = [m[0] for m in layout]
         assert len(layout) >= 12 and len(set(ids)) == len(ids) and not set(ids) & robot_ids
@@ -242,7 +258,7 @@ def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
 def test_a_distorting_lens_bends_the_view_as_opencv_models_it(lab):
     """Undistorting the frame with OpenCV gives the pinhole camera's frame; markers still land
     where project() (lens included, as cv2.projectPoints) puts them."""
-    clean = {"noise_std": 0.0, "vignetting": 0.0}
+    clean = {**PLAIN, "noise_std": 0.0, "vignetting": 0.0}
     pinhole = VirtualCamera(lab.cameras[0].model_copy(update=clean), lab)
     fx, fy, cx, cy = pinhole.K[0, 0], pinhole.K[1, 1], pinhole.K[0, 2], pinhole.K[1, 2]
     intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.001, -0.0005, 0.0])
@@ -299,11 +315,11 @@ def test_nsblab_render_writes_views_and_reference_files(tmp_path, lab, capsys):
     for camera in lab.cameras:
         view = cv2.imread(str(tmp_path / f"{camera.id}.png"))
         assert view.shape == (camera.height, camera.width, 3)
-        assert detect(view)  # it shows markers
+        assert detect(view, blurred=True)  # it shows markers
         reference = yaml.safe_load((tmp_path / f"{camera.id}-reference.yaml").read_text())
         assert all(set(m) == {"id", "x", "y", "z"} for m in reference)
         image = cv2.imread(str(tmp_path / f"{camera.id}-reference.png"))
-        assert sorted(detect(image)) == sorted(m["id"] for m in reference)
+        assert sorted(detect(image, blurred=True)) == sorted(m["id"] for m in reference)
     assert str(tmp_path / "left.png") in capsys.readouterr().out
 
 

@@ -12,9 +12,10 @@ from nsblab.sim_backend.world import World
 
 
 def small_lab(**realism):
-    """The paper lab with 160×120 cameras (fast) and the given realism settings."""
+    """The paper lab with 160×120 cameras (fast), synchronised unless realism says otherwise."""
     lab = load_config("paper")
-    cameras = [c.model_copy(update={"width": 160, "height": 120, **realism}) for c in lab.cameras]
+    update = {"width": 160, "height": 120, "capture_offset_s": 0.0, **realism}
+    cameras = [c.model_copy(update=update) for c in lab.cameras]
     return lab.model_copy(update={"cameras": cameras})
 
 

@@ -38,6 +38,9 @@ target:
 # covering a bit over half of its 1.6 m: every marker is fully seen by at least one camera
 # anywhere in the arena and by both in the middle band x ≈ 0.48…1.12 m. A 4 cm marker is ~32 px
 # wide. The mounts are slightly tilted and rolled, as real ones are; calibration absorbs that.
+# The virtual cameras are honest ones: an RGGB sensor with shot and read noise, gamma 2.2, JPEG
+# 90, 16 ms exposure (moving robots smear), blur σ 0.9 px (focus and a little motion), and they
+# are not synchronised: the right one captures 20 ms after the left.
 cameras:
   - id: left
     source: sim://left
@@ -46,6 +49,8 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 0.55, y: 0.75, z: 1.18, look_at: {x: 0.565, y: 0.745}, roll_rad: 1.5708}
+    blur_px: 0.9
+    sensor: {}
   - id: right
     source: sim://right
     width: 1280
@@ -53,6 +58,9 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 1.05, y: 0.75, z: 1.18, look_at: {x: 1.04, y: 0.758}, roll_rad: 1.5608}
+    blur_px: 0.9
+    sensor: {}
+    capture_offset_s: 0.02
 
 vision:
   aruco_dictionary: DICT_4X4_50
