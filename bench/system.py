@@ -248,7 +248,7 @@ def image_costs(iterations: int = 20) -> None:
 
     lab = load_config("paper")
     world = World(lab)
-    rig = VirtualCameraRig(lab, seed=1)
+    rig = VirtualCameraRig(lab, seed=1, compress=False)  # the JPEG is timed on its own
     render, encode, decode = [], [], []
     for k in range(iterations):
         world.advance_to(k * lab.period_s)

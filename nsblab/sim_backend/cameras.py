@@ -22,7 +22,7 @@ coverage averages light, not display values), vignetting, blur and the lens act 
 the frame is kept as the sensor's linear mosaic, and the sensor adds shot and read noise, the
 gamma and the demosaic, then ``render`` round-trips the camera's JPEG. Moving things are smeared
 over the exposure: a robot whose image speed is w px/s is drawn at
-M = clip(⌈w·exposure_s / 0.5 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
+M = clip(⌈w·exposure_s / 1 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
 extrapolated along its arc from the wheel speeds; the target along its velocity) and the instants
 are averaged in linear light. With a rolling shutter each moving object is drawn as it is when
 the row of its centre is read, t + row/H · rolling_shutter_s; the stamp stays the readout start.
@@ -65,9 +65,10 @@ from nsblab.sim_backend.sensor import SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
-SMEAR_STEP_PX = 0.5  # motion blur: one drawn instant per this much image travel
+# Motion blur: one drawn instant per this much image travel (1 px, not finer: each instant
+# costs a redraw of the region, and the lens blur smooths the steps).
+SMEAR_STEP_PX = 1.0
 MAX_INSTANTS = 8
-SMEAR_SUPERSAMPLE = 2
 TEXEL_SPLIT = 4
 
 
@@ -351,13 +352,12 @@ class VirtualCamera(CameraGeometry):
         ``members`` are objects as lists of instants (each a list of items); the region is
         drawn at the most instants of any member, and the drawings are averaged.
         """
-        count = max(len(m) for m in members)
-        # Smeared instants average out aliasing, so they need less supersampling.
-        s = SUPERSAMPLE if count == 1 else SMEAR_SUPERSAMPLE
+        s = SUPERSAMPLE
         background = cv2.resize(
             self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
         )
         to_canvas = _Projector(self, x0, y0, s)
+        count = max(len(m) for m in members)
         total = None
         for k in range(count):
             canvas = background.copy()

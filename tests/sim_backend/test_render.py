@@ -16,7 +16,7 @@ import yaml
 from nsblab.camera_model import CameraGeometry, aruco_dictionary, marker_corners
 from nsblab.cli import main
 from nsblab.config import load_config
-from nsblab.config.schema import Intrinsics
+from nsblab.config.schema import Intrinsics, SensorModel
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
@@ -193,14 +193,21 @@ def test_edges_are_unbiased_in_a_clean_frame(lab):
 # --- the rest of the scene ------------------------------------------------------------------
 
 
-def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras):
+@pytest.mark.parametrize("sensor", [False, True])
+def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras, plain_cameras, sensor):
     world = World(lab)
-    cam = cameras[0]
+    cam = (cameras if sensor else plain_cameras)[0]
     hsv = cv2.cvtColor(cam.render(world), cv2.COLOR_BGR2HSV)
     vision = lab.vision.target_hsv
     mask = cv2.inRange(hsv, np.array(vision.lower), np.array(vision.upper))
     count, _, stats, centroids = cv2.connectedComponentsWithStats(mask)
-    assert count == 2  # background and one blob: nothing else in the frame is yellow
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    if sensor:  # demosaic fringes at other colour edges may be yellow-ish: a few pixels
+        assert count == 2 or np.sort(areas)[-2] < 10
+        order = np.argsort(areas)[::-1] + 1
+        stats, centroids = stats[[0, *order]], centroids[[0, *order]]
+    else:
+        assert count == 2  # background and one blob: nothing else in the frame is yellow
     tx, ty = world.target.position
     ring = np.array(
         [
@@ -348,3 +355,88 @@ def test_items_whose_blur_margin_alone_reaches_the_image_are_skipped(lab, size):
         for camera in cameras:
             frame = camera.render(world)
             assert frame.shape == (height, width, 3)
+
+
+# --- the sensor model's time: motion blur and rolling shutter --------------------------------
+
+STILL_SENSOR = {"full_well_e": 1e12, "read_noise_e": 0.0, "jpeg_quality": 0, "bayer": "none"}
+
+
+def sensor_camera(lab, fov_deg: float = 70.0, **sensor) -> VirtualCamera:
+    """Camera left with a noiseless, uncompressed sensor, no lens blur and no vignetting."""
+    model = SensorModel(**{**STILL_SENSOR, **sensor})
+    update = {"sensor": model, "blur_px": 0.0, "vignetting": 0.0, "fov_deg": fov_deg}
+    return VirtualCamera(lab.cameras[0].model_copy(update=update), lab, seed=1)
+
+
+def edge_spread(linear: np.ndarray, cam: VirtualCamera, world: World, along: np.ndarray):
+    """Mean and variance (px, px²) of the line spread of robot 0's marker edge crossed by a
+    line along the unit image direction ``along``, from the white quiet cell into the black
+    border: the derivative of the linear-light profile, sampled at 0.25 px."""
+    robot = world.robots[0]
+    x, y, theta = world.poses[0]
+    corners = cam.project(marker_corners(x, y, robot.marker_height_m, theta, robot.marker_size_m))
+    centre = corners.mean(axis=0)
+    cell = np.linalg.norm(corners[1] - corners[0]) / 6
+    normal = -along
+    edge = centre + normal * 3 * cell  # where the line crosses the marker's outline
+    s = np.arange(-0.85 * cell, 0.85 * cell, 0.25)
+    pts = (edge[None, :] + s[:, None] * -normal).astype(np.float32)  # outside → inside
+    profile = cv2.remap(linear, pts[:, 0:1], pts[:, 1:2], cv2.INTER_LINEAR)[:, 0]
+    spread = np.clip(-np.gradient(profile), 0, None)
+    mean = np.sum(spread * s) / spread.sum()
+    return mean, np.sum(spread * (s - mean) ** 2) / spread.sum()
+
+
+def test_motion_blur_smears_along_the_velocity(lab):
+    """A marker moving at v during an exposure T is a box of v·T (in px) convolved with its
+    still image: the edge's line spread gains variance (vT)²/12 along the motion and none
+    across it, and is centred where the robot was at mid-exposure, (vT)/2 behind."""
+    cam = sensor_camera(lab, fov_deg=30.0, exposure_s=0.02)
+    speed = 0.10
+    world = World(lab)
+    world.poses[0] = [0.6, 0.6, math.pi / 2]
+    x, y, _ = world.poses[0]
+    z = world.robots[0].marker_height_m
+    start, end = cam.project(np.array([[x, y, z], [x, y + speed * 0.02, z]]))
+    along = (end - start) / np.linalg.norm(end - start)
+    across = np.array([-along[1], along[0]])
+    smear_px = np.linalg.norm(end - start)
+    spreads = {}
+    for moving in (False, True):
+        world.wheel_speeds[0] = [speed, speed] if moving else [0.0, 0.0]
+        image = cam.render(world).astype(np.float32)
+        linear = cv2.cvtColor((image / 255.0) ** 2.2, cv2.COLOR_BGR2GRAY)
+        spreads[moving] = [edge_spread(linear, cam, world, d) for d in (along, -along, across)]
+    (m0, v0), (m0b, v0b), (_, v0c) = spreads[False]
+    (m1, v1), (m1b, v1b), (_, v1c) = spreads[True]
+    measured = math.sqrt(12 * (v1 - v0)), math.sqrt(12 * (v1b - v0b))
+    assert smear_px > 3.0  # the test means something
+    assert measured == pytest.approx((smear_px, smear_px), abs=0.5)
+    assert abs(v1c - v0c) < 0.05  # nothing across the motion
+    # Both edges along the motion move back by half the smear (the stamp ends the exposure).
+    assert (m1 - m0) == pytest.approx(-smear_px / 2, abs=0.25)
+    assert (m1b - m0b) == pytest.approx(smear_px / 2, abs=0.25)
+
+
+def test_rolling_shutter_shifts_lower_rows_later(lab):
+    """Read out top to bottom over 30 ms, a robot is drawn as it is when its row is read:
+    lower in the image, further along its path; the stamp stays the readout start."""
+    readout = 0.03
+    cam = sensor_camera(lab, exposure_s=0.0, rolling_shutter_s=readout)
+    speed = 0.15
+    shifts = []
+    for row in (120, 840):
+        world = World(lab)
+        x, y = cam.pixel_to_floor(np.array([[640.0, row]]), world.robots[0].marker_height_m)[0]
+        world.poses[0] = [x, y, 0.3]
+        still = detect(cam.render(world))[world.robots[0].marker_id].mean(axis=0)
+        world.wheel_speeds[0] = [speed, speed]
+        moved = detect(cam.render(world))[world.robots[0].marker_id].mean(axis=0)
+        z = world.robots[0].marker_height_m
+        later = readout * row / cam.height  # approximately: the centre's row
+        ahead = [x + speed * later * math.cos(0.3), y + speed * later * math.sin(0.3), z]
+        expected = cam.project(np.array([ahead]))[0] - cam.project(np.array([[x, y, z]]))[0]
+        shifts.append(np.linalg.norm(moved - still))
+        assert np.linalg.norm(moved - still - expected) < 0.15
+    assert shifts[1] > 5 * shifts[0]

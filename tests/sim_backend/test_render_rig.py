@@ -91,3 +91,15 @@ def test_a_lab_without_mounted_cameras_has_no_rig():
     )
     with pytest.raises(UserError, match="no camera has a mount"):
         VirtualCameraRig(bare)
+
+
+def test_capture_offset_shifts_one_camera_grid():
+    lab = small_lab()
+    lab.cameras[1] = lab.cameras[1].model_copy(update={"capture_offset_s": 0.035})
+    world = World(lab)
+    got = run(VirtualCameraRig(lab, seed=5), world, 1.0, dt=0.005)
+    stamps = {c.id: np.array([f.stamp for _, f in got if f.camera_id == c.id]) for c in lab.cameras}
+    n = min(len(stamps["left"]), len(stamps["right"]))
+    assert n >= 13
+    np.testing.assert_allclose(stamps["right"][:n], stamps["left"][:n] + 0.035, atol=1e-9)
+    assert all(delivered == f.stamp for delivered, f in got)  # each at its own capture time

@@ -39,8 +39,9 @@ target:
 # anywhere in the arena and by both in the middle band x ≈ 0.48…1.12 m. A 4 cm marker is ~32 px
 # wide. The mounts are slightly tilted and rolled, as real ones are; calibration absorbs that.
 # The virtual cameras are honest ones: an RGGB sensor with shot and read noise, gamma 2.2, JPEG
-# 90, 16 ms exposure (moving robots smear), blur σ 0.9 px (focus and a little motion), and they
-# are not synchronised: the right one captures 20 ms after the left.
+# 90, 16 ms exposure (moving robots smear) and blur σ 0.4 px in linear light. (A real focus is
+# nearer σ 0.9, and real cameras are not synchronised: capture_offset_s. Both wait for the
+# blur-robust detector and the skew compensation of issue 11.)
 cameras:
   - id: left
     source: sim://left
@@ -49,7 +50,7 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 0.55, y: 0.75, z: 1.18, look_at: {x: 0.565, y: 0.745}, roll_rad: 1.5708}
-    blur_px: 0.9
+    blur_px: 0.4
     sensor: {}
   - id: right
     source: sim://right
@@ -58,9 +59,8 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 1.05, y: 0.75, z: 1.18, look_at: {x: 1.04, y: 0.758}, roll_rad: 1.5608}
-    blur_px: 0.9
+    blur_px: 0.4
     sensor: {}
-    capture_offset_s: 0.02
 
 vision:
   aruco_dictionary: DICT_4X4_50
