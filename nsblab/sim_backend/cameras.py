@@ -113,6 +113,7 @@ class VirtualCamera(CameraGeometry):
         self._static = self._to_image(self._static_canvas)
         if self.sensor is not None:  # the frame is kept as the sensor's linear mosaic
             self._static = self.sensor.mosaic(self._static)
+            self.sensor.prepare_static(self._static)
         self._noise = self._noise_fields()
 
     # --- the canvas -------------------------------------------------------------------------
@@ -312,7 +313,7 @@ class VirtualCamera(CameraGeometry):
         frame = self._static.copy()
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
-        redrawn = []
+        redrawn, written = [], []
         for (x0, y0, x1, y1), inner, members in self._clusters(groups):
             if not nonempty(inner):
                 continue  # the items' blur margin reaches into the image, the items do not
@@ -321,24 +322,27 @@ class VirtualCamera(CameraGeometry):
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
-                self._put(frame, part, ix0, iy0)
+                written.append(self._put(frame, part, ix0, iy0))
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
-                self._put(frame, self._to_image(canvas, box), box[0], box[1])
+                written.append(self._put(frame, self._to_image(canvas, box), box[0], box[1]))
         if self.sensor is not None:
-            return self.sensor.develop(frame, t)
+            return self.sensor.develop_over_static(frame, written, t)
         self._add_noise(frame, t)
         return frame
 
-    def _put(self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int) -> None:
-        """Write an image region into the frame (mosaiced, with a sensor model)."""
+    def _put(
+        self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int
+    ) -> tuple[int, int, int, int]:
+        """Write an image region into the frame (mosaiced, with a sensor model); its box."""
         h, w = part.shape[:2]
         frame[y0 : y0 + h, x0 : x0 + w] = (
             part if self.sensor is None else self.sensor.mosaic(part, x0, y0)
         )
+        return x0, y0, x0 + w, y0 + h
 
     def _light(self, bgr: np.ndarray) -> np.ndarray:
         """What the optics act on: display values, or linear light with a sensor model."""

@@ -11,7 +11,11 @@ Model (``SensorModel`` in the lab file), per pixel of a frame of linear light L 
 
 For speed the noise comes from one precomputed standard-normal field, read at an offset drawn
 from (seed, t) per frame (so a frame is a function of the seed and its stamp), and the gamma and
-quantisation are one look-up table over a 16-bit quantised linear value.
+quantisation are one look-up table over a 16-bit quantised linear value. A renderer that redraws
+only parts of a frame reads out its static scene once with STATIC_READOUTS noise offsets
+(``prepare_static``); a frame is then one of those, chosen by (seed, t), with only the redrawn
+boxes read out anew (``develop_over_static``): the background's noise repeats among a few
+realisations, which costs nothing a localizer could notice.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ _DEMOSAIC = {
     ("GRBG", "edge_aware"): cv2.COLOR_BayerGB2BGR_EA,
     ("GBRG", "edge_aware"): cv2.COLOR_BayerGR2BGR_EA,
 }
+STATIC_READOUTS = 8
 NOISE_MARGIN = 64  # the noise field is this much larger than the frame: room for the offsets
 LEVELS = 65535  # quantisation of linear light before the gamma table
 
@@ -50,6 +55,7 @@ class SensorStage:
         self._encode = encode.astype(np.uint8)
         self._read_var = (model.read_noise_e / model.full_well_e) ** 2
         self._noise = self._noise_field()
+        self._static: list[tuple[tuple[int, int], np.ndarray]] = []  # (noise offset, read-out)
 
     @property
     def mosaiced(self) -> bool:
@@ -75,14 +81,27 @@ class SensorStage:
 
     def develop(self, mosaic: np.ndarray, t: float) -> np.ndarray:
         """A whole frame's linear mosaic → noisy, gamma-encoded, demosaiced uint8 BGR."""
-        noisy = self._add_noise(mosaic, t)
-        np.clip(noisy, 0.0, 1.0, out=noisy)
-        np.multiply(noisy, LEVELS, out=noisy)
-        np.add(noisy, 0.5, out=noisy)
-        values = self._encode[noisy.astype(np.uint16)]
-        if not self.mosaiced:
-            return values
-        return cv2.cvtColor(values, _DEMOSAIC[(self.model.bayer, self.model.demosaic)])
+        return self._demosaic(self._read_out(mosaic, self._noise_offset(t)))
+
+    def prepare_static(self, mosaic: np.ndarray) -> None:
+        """Read out a frame's static scene at STATIC_READOUTS noise offsets, once."""
+        rng = np.random.default_rng([*self._seed, 2])
+        offsets = rng.integers(0, NOISE_MARGIN, (STATIC_READOUTS, 2))
+        self._static = [
+            ((int(dy), int(dx)), self._read_out(mosaic, (dy, dx))) for dy, dx in offsets
+        ]
+
+    def develop_over_static(
+        self, mosaic: np.ndarray, boxes: list[tuple[int, int, int, int]], t: float
+    ) -> np.ndarray:
+        """Like ``develop``, reading out only the boxes (x0, y0, x1, y1) of ``mosaic`` that
+        differ from the static scene, over one of its read-outs chosen by (seed, t)."""
+        pick = np.random.default_rng([*self._seed, 3, _time_key(t)]).integers(len(self._static))
+        (dy, dx), static = self._static[pick]
+        values = static.copy()
+        for x0, y0, x1, y1 in boxes:
+            values[y0:y1, x0:x1] = self._read_out(mosaic[y0:y1, x0:x1], (dy + y0, dx + x0))
+        return self._demosaic(values)
 
     def capture(self, linear_bgr: np.ndarray, t: float) -> np.ndarray:
         """A whole frame of linear light → what the sensor reads out (before JPEG)."""
@@ -109,10 +128,26 @@ class SensorStage:
         shape = (self.height + NOISE_MARGIN, self.width + NOISE_MARGIN)
         return rng.standard_normal(shape if self.mosaiced else (*shape, 3), dtype=np.float32)
 
-    def _add_noise(self, mosaic: np.ndarray, t: float) -> np.ndarray:
-        """L + n·√(L/fw + (r/fw)²), with n a window of the noise field at an offset from t."""
-        rng = np.random.default_rng([*self._seed, round(abs(t) * 1000000.0) % (1 << 62)])
-        dy, dx = rng.integers(0, NOISE_MARGIN, 2)
+    def _noise_offset(self, t: float) -> tuple[int, int]:
+        dy, dx = np.random.default_rng([*self._seed, _time_key(t)]).integers(0, NOISE_MARGIN, 2)
+        return int(dy), int(dx)
+
+    def _read_out(self, mosaic: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
+        """Linear mosaic → noisy, gamma-encoded uint8 values (noise field read at offset)."""
+        noisy = self._add_noise(mosaic, offset)
+        np.clip(noisy, 0.0, 1.0, out=noisy)
+        np.multiply(noisy, LEVELS, out=noisy)
+        np.add(noisy, 0.5, out=noisy)
+        return self._encode[noisy.astype(np.uint16)]
+
+    def _demosaic(self, values: np.ndarray) -> np.ndarray:
+        if not self.mosaiced:
+            return values
+        return cv2.cvtColor(values, _DEMOSAIC[(self.model.bayer, self.model.demosaic)])
+
+    def _add_noise(self, mosaic: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
+        """L + n·√(L/fw + (r/fw)²), with n the noise field's window at offset (dy, dx)."""
+        dy, dx = offset
         h, w = mosaic.shape[:2]
         std = np.multiply(mosaic, 1.0 / self.model.full_well_e)
         np.maximum(std, 0.0, out=std)
@@ -121,3 +156,8 @@ class SensorStage:
         np.multiply(std, self._noise[dy : dy + h, dx : dx + w], out=std)
         np.add(std, mosaic, out=std)
         return std
+
+
+def _time_key(t: float) -> int:
+    """A frame's stamp as an integer seed (µs)."""
+    return round(abs(t) * 1000000.0) % (1 << 62)

@@ -234,12 +234,13 @@ def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab
     assert 1.0 < diff.std() < 2 * math.sqrt(2) * lab.cameras[1].noise_std
 
 
-def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras):
-    cam = cameras[0]
+@pytest.mark.parametrize("sensor", [False, True])
+def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras, plain_cameras, sensor):
+    cam = (cameras if sensor else plain_cameras)[0]
     world = World(lab)
-    before = cam.render(world, 0.0)
+    before = cam.render(world, 0.0, compress=False)  # (JPEG spreads a change over its blocks)
     world.poses[0, 0] += 0.05
-    after = cam.render(world, 0.0)
+    after = cam.render(world, 0.0, compress=False)
     changed = np.argwhere(np.any(before != after, axis=2))
     x, y, _ = world.poses[0]
     corners = cam.project(np.array([[x - 0.1, y - 0.1, 0], [x + 0.1, y + 0.1, 0.05]]))

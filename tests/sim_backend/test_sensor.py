@@ -138,3 +138,13 @@ def test_a_sensor_with_noise_std_or_an_offset_past_the_period_is_refused():
     ):
         with pytest.raises(ConfigError, match=re.escape(message)):
             load_config("paper", {"cameras": [{"id": "left", "source": "sim://l", **change}]})
+
+
+def test_a_rendered_frame_is_a_function_of_seed_and_time(lab):
+    """The static background's read-outs are reused, chosen by (seed, t); the redrawn boxes are
+    read out with the same noise field, so a frame depends on nothing else."""
+    cam = VirtualCamera(lab.cameras[0], lab, seed=2)
+    world = World(lab)
+    a, b = cam.render(world, 0.07, compress=False), cam.render(world, 0.07, compress=False)
+    c = cam.render(world, 0.14, compress=False)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
