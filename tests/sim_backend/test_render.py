@@ -441,3 +441,18 @@ def test_rolling_shutter_shifts_lower_rows_later(lab):
         shifts.append(np.linalg.norm(moved - still))
         assert np.linalg.norm(moved - still - expected) < 0.15
     assert shifts[1] > 5 * shifts[0]
+
+
+def test_a_distorting_lens_with_the_sensor_model_puts_markers_where_projected(lab, cameras):
+    """The lens remap runs on the linear canvas: markers land where project() says."""
+    base = cameras[0]
+    fx, fy, cx, cy = base.K[0, 0], base.K[1, 1], base.K[0, 2], base.K[1, 2]
+    intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.0, 0.0, 0.0])
+    lens = VirtualCamera(lab.cameras[0].model_copy(update={"intrinsics": intrinsics}), lab, seed=3)
+    world = World(lab, poses=random_start_poses(lab, 0))
+    markers = detect(lens.render(world), blurred=True)
+    seen = [k for k, r in enumerate(world.robots) if r.marker_id in markers]
+    assert len(seen) >= 3
+    for k in seen:
+        centre = markers[world.robots[k].marker_id].mean(axis=0)
+        assert np.linalg.norm(centre - true_corners(lens, world, k).mean(axis=0)) < 0.3
