@@ -221,13 +221,16 @@ class Camera(Strict):
     vignetting: Probability = 0.25
     drop_frame: Probability = 0.0
     late_frame: Probability = 0.0
-    # None: today's display-space renderer; set: blur and vignetting in linear light, then sensor.
+    # None: the display-space renderer; set: blur and vignetting in linear light, then the
+    # sensor model (which makes its own noise: noise_std is ignored, and refused if changed).
     sensor: SensorModel | None = None
     capture_offset_s: NonNegativeFloat = 0.0  # the virtual camera's grid starts this much later
 
     @model_validator(mode="after")
     def _sensor_and_offset_consistent(self) -> Camera:
-        if self.sensor is not None and "noise_std" in self.model_fields_set and self.noise_std > 0:
+        # A dumped lab carries the default noise_std, so only another value is a contradiction.
+        default_noise = type(self).model_fields["noise_std"].default
+        if self.sensor is not None and self.noise_std not in (0.0, default_noise):
             raise ValueError(
                 f"camera {self.id!r}: noise_std applies only without sensor "
                 "(the sensor model makes its own shot and read noise): drop one of them"

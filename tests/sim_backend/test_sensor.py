@@ -132,7 +132,7 @@ def test_jpeg_quality_is_applied(lab):
 
 def test_a_sensor_with_noise_std_or_an_offset_past_the_period_is_refused():
     for change, message in (
-        ({"sensor": {}, "noise_std": 2}, "camera 'left': noise_std applies only without sensor"),
+        ({"sensor": {}, "noise_std": 3}, "camera 'left': noise_std applies only without sensor"),
         ({"capture_offset_s": 0.08}, "capture_offset_s 0.08 must be below period_s 0.07"),
         ({"sensor": {"bayer": "RGB"}}, "cameras[0].sensor.bayer"),
     ):
@@ -148,3 +148,9 @@ def test_a_rendered_frame_is_a_function_of_seed_and_time(lab):
     a, b = cam.render(world, 0.07, compress=False), cam.render(world, 0.07, compress=False)
     c = cam.render(world, 0.14, compress=False)
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_a_dumped_lab_with_a_sensor_loads_again(lab):
+    """Run folders and overrides re-validate a dumped lab, default noise_std included."""
+    again = type(lab).model_validate(lab.model_dump())
+    assert again.cameras[0].sensor == lab.cameras[0].sensor is not None
