@@ -12,7 +12,15 @@ and covariance Σ exactly (Σ = ¼ R diag(a², b²) Rᵀ), hence its conic
 the image of the disc's circular rim. With G the plane→image homography at the disc's height the
 rim on that plane is the conic Gᵀ Q G, whose centre is the disc's centre. (The image centroid
 itself is not the image of the disc centre under perspective; the difference reaches ~0.5 mm
-here.) A blob that touches the image border is cut off; it is reported as such so the fusion
+here.)
+
+Through a lens: the moments of the *distorted* mask are not those of the pinhole image the
+calibration's homographies expect (5–30 mm off with k1 = −0.045…−0.12). With intrinsics that
+distort, the blob's outer contour is undistorted (``cv2.undistortPoints``, P = K, as the marker
+corners) and the moments are those of that polygon. Its points sit ½ px inside the region on
+every side, so the ellipse is a little small but its centre stays put (0.3–0.5 mm measured).
+
+A blob that touches the image border is cut off; it is reported as such so the fusion
 prefers a camera that sees it whole.
 """
 
@@ -23,7 +31,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nsblab.config.schema import Vision
+from nsblab.camera_model import camera_matrix
+from nsblab.config.schema import Intrinsics, Vision
 
 MAX_SUBSAMPLE = 4
 
@@ -49,15 +58,19 @@ class Blob:
 
 
 class BlobDetector:
-    """Finds the largest target-coloured blob within the area bounds in a BGR image."""
+    """Finds the largest target-coloured blob within the area bounds in a BGR image; with
+    ``intrinsics`` that distort, its moments are those of the undistorted outline."""
 
-    def __init__(self, vision: Vision) -> None:
+    def __init__(self, vision: Vision, intrinsics: Intrinsics | None = None) -> None:
         self.lower = np.array(vision.target_hsv.lower, dtype=np.uint8)
         self.upper = np.array(vision.target_hsv.upper, dtype=np.uint8)
         self.min_area = float(vision.target_min_area_px)
         self.max_area = float(vision.target_max_area_px)
         # A disc of the minimum area has diameter ≈ √area; k ≤ diameter/2 keeps ≥ 3 samples in it.
         self.step = max(1, min(MAX_SUBSAMPLE, int(np.sqrt(self.min_area) / 2)))
+        self._k, self._dist = camera_matrix(intrinsics) if intrinsics else (None, None)
+        if self._dist is not None and not np.any(self._dist):
+            self._k = self._dist = None  # a pinhole lens: the mask's moments are exact
 
     def mask(self, bgr: np.ndarray) -> np.ndarray:
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
@@ -108,16 +121,30 @@ class BlobDetector:
             return None
         k = int(ok[np.argmax(areas[ok])]) + 1
         x, y, w, h = (int(v) for v in stats[k, :4])
-        m = cv2.moments((labels[y : y + h, x : x + w] == k).astype(np.uint8), binaryImage=True)
+        component = (labels[y : y + h, x : x + w] == k).astype(np.uint8)
+        origin = np.array([x + offset[0], y + offset[1]], dtype=float)
+        if self._k is None:
+            m = cv2.moments(component, binaryImage=True)
+            shift = origin
+        else:
+            m = self._undistorted_moments(component, origin)
+            shift = np.zeros(2)
         if m["m00"] <= 0:
             return None
-        centroid = np.array(
-            [m["m10"] / m["m00"] + x + offset[0], m["m01"] / m["m00"] + y + offset[1]]
-        )
+        centroid = np.array([m["m10"], m["m01"]]) / m["m00"] + shift
         cov = np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"]
         gx, gy = x + offset[0], y + offset[1]
         border = gx <= 0 or gy <= 0 or gx + w >= size[0] or gy + h >= size[1]
         return Blob(centroid, float(m["m00"]), cov, bool(border))
+
+    def _undistorted_moments(self, component: np.ndarray, origin: np.ndarray) -> dict:
+        """Moments of the component's outer contour (image px from ``origin``), undistorted."""
+        contours, _ = cv2.findContours(component, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            return {"m00": 0.0}
+        outline = max(contours, key=len).reshape(-1, 1, 2).astype(np.float64) + origin
+        ideal = cv2.undistortPoints(outline, self._k, self._dist, P=self._k)
+        return cv2.moments(ideal.reshape(-1, 2).astype(np.float32))
 
 
 def disc_centre(blob: Blob, image_to_plane: np.ndarray) -> np.ndarray:

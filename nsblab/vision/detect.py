@@ -12,6 +12,14 @@ by ``CONTOUR_EDGE_BIAS_PX`` = 0.5 px and the corners re-intersected. Measured on
 0.1–0.2 px. The centre and heading are unaffected either way; the marker's apparent *size* is
 not, and the calibration's depth estimate depends on it.
 
+Blur: a blurred frame in linear light bleeds white cells into black ones, so a bit read near a
+cell's border is read wrong. The detector reads only the middle 30 % of each cell
+(``cell_margin`` 0.35 of a cell on each side), samples 10 px per cell, and keeps nested outlines
+(the card's and the marker's) apart with a grouping distance of 0.05; the thresholding uses
+OpenCV's windows 3, 13, 23 (a cap at 13 px lost 3 % at σ 1.5). Measured on the realistic sensor
+model (design 11, 20 robots, 1280×960): 100 / 98.3 % found at σ = 1.0 / 1.5 px, against 78 / 34 %
+with OpenCV's defaults, and the same corner error on sharp frames. ``vision.detector`` tunes them.
+
 Speed: ArUco's cost is dominated by adaptive thresholding and contour extraction over the whole
 frame, at every threshold window size. With ``coarse_scale < 1`` markers are *found* on a
 downscaled copy (a quarter of the pixels at 0.5) and then *measured* at full resolution: each
@@ -27,7 +35,7 @@ import cv2
 import numpy as np
 
 from nsblab.camera_model import aruco_dictionary, camera_matrix
-from nsblab.config.schema import Intrinsics, Vision
+from nsblab.config.schema import ArucoTuning, Intrinsics, Vision
 
 REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -51,8 +59,8 @@ class MarkerDetector:
 
     ``coarse_scale`` (0 < s ≤ 1): find markers at s× resolution, then measure each at full
     resolution (see the module docstring). ``intrinsics``: undistort the corners.
-    ``max_side_px``: the largest marker side expected in the image, if known (it bounds the
-    adaptive-threshold window; OpenCV's default windows otherwise).
+    ``edge_bias_px``: how far the contour refinement's edges lie inside the true ones (px; the
+    calibration measures it, see ``fitting.estimate_edge_bias``); ignored for other refinements.
     """
 
     FINE_MARGIN = 0.6  # of the marker side, around each coarse detection
@@ -62,26 +70,18 @@ class MarkerDetector:
         vision: Vision,
         intrinsics: Intrinsics | None = None,
         coarse_scale: float = 1.0,
-        max_side_px: float | None = None,
+        edge_bias_px: float = CONTOUR_EDGE_BIAS_PX,
     ) -> None:
         if not 0 < coarse_scale <= 1:
             raise ValueError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
         self.dictionary = aruco_dictionary(vision.aruco_dictionary)
         self.coarse_scale = coarse_scale
-        fine = cv2.aruco.DetectorParameters()
-        fine.cornerRefinementMethod = REFINEMENT[vision.corner_refinement]
-        if max_side_px is not None:
-            # Adaptive-threshold windows 3, 13, … up to ~0.4 of the largest marker side: a
-            # window much wider than a marker's cells adds cost and no detections (measured:
-            # windows 3 and 13 find every marker 16–36 px wide that windows 3, 13, 23 find, in
-            # 60 % of the time).
-            fine.adaptiveThreshWinSizeMax = max(13, int(0.4 * max_side_px))
+        fine = detector_parameters(vision.detector, REFINEMENT[vision.corner_refinement])
         self._fine = cv2.aruco.ArucoDetector(self.dictionary, fine)
-        coarse = cv2.aruco.DetectorParameters()
-        coarse.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # only to find them
-        self._coarse = cv2.aruco.ArucoDetector(self.dictionary, coarse)
+        coarse = detector_parameters(vision.detector, cv2.aruco.CORNER_REFINE_NONE)
+        self._coarse = cv2.aruco.ArucoDetector(self.dictionary, coarse)  # only to find them
         self._window = cv2.aruco.ArucoDetector(self.dictionary, _window_parameters(fine))
-        self.edge_bias_px = CONTOUR_EDGE_BIAS_PX if vision.corner_refinement == "contour" else 0.0
+        self.edge_bias_px = edge_bias_px if vision.corner_refinement == "contour" else 0.0
         self.intrinsics = intrinsics
         self._k, self._dist = camera_matrix(intrinsics) if intrinsics else (None, None)
         if self._dist is not None and not np.any(self._dist):
@@ -168,10 +168,33 @@ def offset_edges(corners: np.ndarray, delta: float) -> np.ndarray:
     return corners + np.where(ok[..., None], delta * shift / np.where(ok, det, 1.0)[..., None], 0)
 
 
+def detector_parameters(tuning: ArucoTuning, refinement: int) -> cv2.aruco.DetectorParameters:
+    """ArUco parameters with the lab's blur tuning (module docstring) and a corner refinement."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = refinement
+    params.minGroupDistance = tuning.group_distance
+    params.perspectiveRemoveIgnoredMarginPerCell = tuning.cell_margin
+    params.perspectiveRemovePixelPerCell = tuning.pixels_per_cell
+    low, high, step = tuning.threshold_windows
+    params.adaptiveThreshWinSizeMin = low
+    params.adaptiveThreshWinSizeMax = high
+    params.adaptiveThreshWinSizeStep = step
+    return params
+
+
 def _window_parameters(fine: cv2.aruco.DetectorParameters) -> cv2.aruco.DetectorParameters:
     """Parameters for a small window holding one marker: it fills much of the window."""
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = fine.cornerRefinementMethod
+    for name in (
+        "cornerRefinementMethod",
+        "minGroupDistance",
+        "perspectiveRemoveIgnoredMarginPerCell",
+        "perspectiveRemovePixelPerCell",
+        "adaptiveThreshWinSizeMin",
+        "adaptiveThreshWinSizeMax",
+        "adaptiveThreshWinSizeStep",
+    ):
+        setattr(params, name, getattr(fine, name))
     params.minMarkerPerimeterRate = 0.2
     params.maxMarkerPerimeterRate = 4.0
     return params

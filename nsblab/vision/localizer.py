@@ -135,12 +135,13 @@ class Localizer:
         self.calibrations = {c: calibrations[c] for c in self.camera_ids}
         self.detectors = {}
         for camera_id, cal in self.calibrations.items():
-            smallest, largest = self._marker_sides_px(cal)
             scale = coarse_scale
             if scale is None:  # coarse pass only where the markers stay big enough in it
-                scale = 0.5 if 0.5 * smallest >= COARSE_MIN_SIDE_PX else 1.0
-            self.detectors[camera_id] = MarkerDetector(lab.vision, cal.intrinsics, scale, largest)
-        self.blobs = BlobDetector(lab.vision)
+                scale = 0.5 if 0.5 * self._smallest_marker_px(cal) >= COARSE_MIN_SIDE_PX else 1.0
+            self.detectors[camera_id] = MarkerDetector(lab.vision, cal.intrinsics, scale)
+        self.blobs = {
+            c: BlobDetector(lab.vision, cal.intrinsics) for c, cal in self.calibrations.items()
+        }
         self.robots_by_marker: dict[int, Robot] = {r.marker_id: r for r in lab.robots}
         self.presence = Presence([r.id for r in lab.robots], lab.vision.missing_after_frames)
         self.track = TargetTrack(
@@ -153,9 +154,8 @@ class Localizer:
             else None
         )
 
-    def _marker_sides_px(self, calibration: CameraCalibration) -> tuple[float, float]:
-        """Smallest and largest robot-marker side (px) in a camera's image: at its corners and
-        at its centre."""
+    def _smallest_marker_px(self, calibration: CameraCalibration) -> float:
+        """Smallest robot-marker side (px) in a camera's image: at its corners and centre."""
         w, h = calibration.image_size
         spots = [(w / 2, h / 2), (0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)]
         sides = [
@@ -163,7 +163,7 @@ class Localizer:
             for r in self.lab.robots
             for spot in spots
         ]
-        return min(sides), max(sides)
+        return min(sides)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -282,7 +282,7 @@ class Localizer:
 
     def _blob(self, result: _CameraResult) -> Blob | None:
         try:
-            return self.blobs.detect(result.image)
+            return self.blobs[result.camera_id].detect(result.image)
         except cv2.error as exc:
             result.warnings.append(f"camera {result.camera_id}: target detection failed: {exc.err}")
             return None
