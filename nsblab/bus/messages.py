@@ -137,6 +137,7 @@ class CameraStatus(_Part):
     camera: Name
     fps: NonNegative
     markers: Count = 0
+    offset_ms: Finite = Field(default=0.0, description="median capture stamp − the set's, ms")
 
 
 class VisionStatus(Message):
@@ -151,6 +152,8 @@ class VisionStatus(Message):
     missing: list[Count] = Field(default_factory=list, description="robots reported missing")
     locate_ms: NonNegative = Field(default=0.0, description="median localizer time per set")
     warnings: list[Text] = Field(default_factory=list, max_length=20)
+    skew_ms: NonNegative = Field(default=0.0, description="median capture-stamp spread of a set")
+    calibration_warnings: list[Text] = Field(default_factory=list, max_length=20)
 
 
 # --- commands and robot state -----------------------------------------------------------------

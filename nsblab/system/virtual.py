@@ -24,7 +24,7 @@ def calibrate_virtual(lab: Lab, seed: int = 0) -> dict[str, CameraCalibration]:
     robots' marker height), and the camera is calibrated from that image exactly as a real one
     would be — never from the renderer's true projection. A camera with configured
     ``intrinsics`` (a lens) is undistorted with them and fitted by PnP, as ``nsblab calibrate``
-    does.
+    does. A lens without intrinsics is refused here as by ``nsblab calibrate`` (``LensError``).
     """
     size = lab.robots[0].marker_size_m
     out = {}
@@ -35,5 +35,7 @@ def calibrate_virtual(lab: Lab, seed: int = 0) -> dict[str, CameraCalibration]:
         virtual = VirtualCamera(camera, lab, seed=seed)
         image = virtual.render_reference(layout)
         reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
-        out[camera.id] = calibrate_image(image, reference, lab.vision, camera.id, camera.intrinsics)
+        out[camera.id] = calibrate_image(
+            image, reference, lab.vision, camera.id, camera.intrinsics, force=False
+        )
     return out

@@ -70,6 +70,8 @@ class CameraCalibration:
     outliers: list[int] = field(default_factory=list)
     not_seen: list[int] = field(default_factory=list)
     source: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # e.g. a lens kept with --force
+    residuals: dict = field(default_factory=dict)  # by image region (fitting.residual_regions)
     _plane_cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
 
     def plane_to_image(self, z: float) -> np.ndarray:
@@ -136,6 +138,8 @@ class CameraCalibration:
                 "outliers": self.outliers,
                 "not_seen": self.not_seen,
             },
+            "residuals": self.residuals,
+            "warnings": self.warnings,
             "source": self.source,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
@@ -201,6 +205,8 @@ class CameraCalibration:
             outliers=list(markers.get("outliers", [])),
             not_seen=list(markers.get("not_seen", [])),
             source=dict(data.get("source") or {}),
+            warnings=[str(w) for w in data.get("warnings") or []],
+            residuals=dict(data.get("residuals") or {}),
         )
 
 
@@ -217,3 +223,7 @@ def apply_homography(h: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 class CalibrationError(UserError):
     """The reference image does not determine the camera (too few markers, coplanar, …)."""
+
+
+class LensError(CalibrationError):
+    """The reference markers show a lens and the camera has no intrinsics to undistort it."""

@@ -7,7 +7,9 @@ writes the calibration file: ``--out``, else the camera's ``calibration:`` path 
 ``marker_size_m`` (or ``--marker-size``). A lens is modelled with the camera's configured
 ``intrinsics``, or with intrinsics estimated from ChArUco board images (``--charuco IMG…``,
 ``--board``, ``--square``, ``--marker``); either way they are stored in the calibration file and
-the corners are undistorted with them.
+the corners are undistorted with them. A lens that shows in the reference markers without
+intrinsics is refused (``--force`` keeps the calibration, with a warning in the file and in
+``vision/status``).
 
 ``nsblab locate --config FILE IMAGE [IMAGE]`` runs the localizer on one image per camera, in the
 config's camera order, and prints the pose set as JSON: ``{"robots": [{"id", "x", "y", "theta",
@@ -28,7 +30,7 @@ from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
 from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.charuco import intrinsics_from_charuco
-from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.fitting import LENS_EVIDENT_PX, calibrate_image
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.reference import load_reference
 from nsblab.vision.sources import Frame, read_image
@@ -53,6 +55,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.add_argument("--marker-size", type=float, help="side of REF markers without size (m)")
     calibrate.add_argument(
         "--inlier-px", type=float, default=2.0, help="RANSAC inlier threshold (px, default 2)"
+    )
+    calibrate.add_argument(
+        "--force",
+        action="store_true",
+        help="keep the calibration even though the markers show a lens and no intrinsics are "
+        "configured (the file and vision/status then carry a warning)",
+    )
+    calibrate.add_argument(
+        "--lens-threshold-px",
+        type=float,
+        default=LENS_EVIDENT_PX,
+        help="radial displacement at the image corners (px) above which a lens counts as "
+        f"evident (default {LENS_EVIDENT_PX:g})",
     )
     charuco = calibrate.add_argument_group(
         "lens intrinsics from ChArUco images (optional; else the camera's config intrinsics)"
@@ -114,8 +129,17 @@ def run_calibrate(args: argparse.Namespace) -> int:
             f"fx {intrinsics.fx:.1f} fy {intrinsics.fy:.1f} cx {intrinsics.cx:.1f} "
             f"cy {intrinsics.cy:.1f} px, rms {rms:.3f} px"
         )
+    if args.lens_threshold_px <= 0:
+        raise UserError("--lens-threshold-px must be positive (px)")
     calibration = calibrate_image(
-        image, reference, lab.vision, camera.id, intrinsics, args.inlier_px
+        image,
+        reference,
+        lab.vision,
+        camera.id,
+        intrinsics,
+        args.inlier_px,
+        force=args.force,
+        lens_threshold_px=args.lens_threshold_px,
     )
     calibration.source = {"image": str(args.image), "reference": str(args.reference)}
     height, width = image.shape[:2]
@@ -125,6 +149,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
             f"the config says {camera.width}×{camera.height}",
             file=sys.stderr,
         )
+    for warning in calibration.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     try:
         calibration.save(out)
     except OSError as exc:

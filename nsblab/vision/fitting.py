@@ -2,12 +2,22 @@
 
 The method (DLT + LO-RANSAC over markers + LM without intrinsics, PnP + LM with them) and the
 errors reported are described in ``nsblab.vision.calibration``.
+
+Lens check: a DLT fitted to a lensed image hides the lens — RANSAC drops the outer markers as
+outliers and the rms of the rest looks harmless (0.6–0.8 px with k1 = −0.045, 9 of 20 markers
+kept). So P is refitted on *all* seen markers with one radial term about the image centre c,
+    u_d = c + (u − c)(1 + k ρ²),   ρ = |u − c| / (half the image diagonal),
+robustly (soft-L1, 1 px scale: one misplaced marker cannot pose as a lens). k × half-diagonal is
+the radial displacement at the image corners (px): ≤ 0.2 px without a lens, 6 px for k1 = −0.01,
+26 px for k1 = −0.045. Above ``LENS_EVIDENT_PX`` and without intrinsics the calibration is
+refused (``LensError``) unless forced; with intrinsics it only warns that they do not fit.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -15,11 +25,13 @@ from scipy.optimize import least_squares
 
 from nsblab.camera_model import camera_matrix
 from nsblab.config.schema import Intrinsics, Vision
-from nsblab.vision.calibration import CalibrationError, CameraCalibration
+from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import MarkerDetection, MarkerDetector
 from nsblab.vision.reference import ReferenceMarker
 
 LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
+LENS_EVIDENT_PX = 2.0  # radial displacement at the image corners that counts as a lens
+RINGS = (("inner", 0.0, 0.35), ("middle", 0.35, 0.6), ("outer", 0.6, math.inf))  # ρ bounds
 
 
 def fit_calibration(
@@ -30,8 +42,14 @@ def fit_calibration(
     intrinsics: Intrinsics | None = None,
     inlier_px: float = 2.0,
     seed: int = 0,
+    force: bool = False,
+    lens_threshold_px: float = LENS_EVIDENT_PX,
 ) -> CameraCalibration:
-    """P from detected reference markers (corners already undistorted if intrinsics are given)."""
+    """P from detected reference markers (corners already undistorted if intrinsics are given).
+
+    Raises ``LensError`` when the markers show a lens (module docstring) and no intrinsics are
+    given, unless ``force``: then the calibration is kept with a warning.
+    """
     by_id = {m.id: m for m in reference}
     seen: dict[int, MarkerDetection] = {}
     for d in detections:
@@ -66,7 +84,119 @@ def fit_calibration(
         not_seen=not_seen,
     )
     _measure_errors(calibration, inliers, world, image)
+    check = radial_check(
+        projection,
+        np.vstack([world[i] for i in ids]),
+        np.vstack([image[i] for i in ids]),
+        image_size,
+    )
+    calibration.residuals = residual_regions(calibration, inliers, world, image)
+    calibration.residuals["radial_px_at_corner"] = round(check.displacement_px, 3)
+    _judge_lens(calibration, check, len(ids), lens_threshold_px, force)
     return calibration
+
+
+@dataclass(frozen=True)
+class LensCheck:
+    """Radial displacement at the image corners (px) and the rms without and with it (px)."""
+
+    displacement_px: float
+    rms_plain: float
+    rms_radial: float
+
+
+def radial_check(
+    projection: np.ndarray, xyz: np.ndarray, uv: np.ndarray, image_size: tuple[int, int]
+) -> LensCheck:
+    """P refitted to all corners (n, 3) → (n, 2) without and with a radial term (module doc).
+
+    Both fits run through the same robust optimiser, so the difference in rms is the lens's and
+    not the optimisers'.
+    """
+    centre = (np.asarray(image_size, dtype=float) - 1) / 2
+    half = math.hypot(*image_size) / 2
+
+    def residuals(v: np.ndarray, radial: bool) -> np.ndarray:
+        p, k = v[:12].reshape(3, 4), (v[12] if radial else 0.0)
+        u = project(p, xyz)
+        rho2 = (((u - centre) / half) ** 2).sum(axis=1, keepdims=True)
+        distorted = centre + (u - centre) * (1 + k * rho2)
+        return np.concatenate([(distorted - uv).ravel(), [np.linalg.norm(v[:12]) - 1.0]])
+
+    p0 = projection.ravel() / np.linalg.norm(projection)
+    fits = []
+    for radial in (False, True):
+        start = np.append(p0, 0.0) if radial else p0
+        result = least_squares(residuals, start, args=(radial,), loss="soft_l1", f_scale=1.0)
+        fits.append(result)
+    rms = [_robust_rms(r.fun[:-1]) for r in fits]
+    return LensCheck(float(fits[1].x[12] * half), rms[0], rms[1])
+
+
+def _robust_rms(residuals: np.ndarray) -> float:
+    """rms of the corner distances within 3 px (a misplaced marker would swamp it)."""
+    d = np.linalg.norm(residuals.reshape(-1, 2), axis=1)
+    kept = d[d <= 3.0]
+    return float(np.sqrt(np.mean(kept**2))) if kept.size else float("inf")
+
+
+def residual_regions(
+    calibration: CameraCalibration,
+    inliers: list[int],
+    world: dict[int, np.ndarray],
+    image: dict[int, np.ndarray],
+) -> dict:
+    """The inlier corners' reprojection errors by ring (ρ) and by image quadrant, for the file."""
+    uv = np.vstack([image[i] for i in inliers])
+    error = np.linalg.norm(np.vstack([calibration.project(world[i]) for i in inliers]) - uv, axis=1)
+    w, h = calibration.image_size
+    centre = (np.array([w, h], dtype=float) - 1) / 2
+    rho = np.linalg.norm(uv - centre, axis=1) / (math.hypot(w, h) / 2)
+    rings = {name: _stats(error[(rho >= lo) & (rho < hi)]) for name, lo, hi in RINGS}
+    left, top = uv[:, 0] < centre[0], uv[:, 1] < centre[1]
+    quadrants = {
+        "tl": _stats(error[left & top]),
+        "tr": _stats(error[~left & top]),
+        "bl": _stats(error[left & ~top]),
+        "br": _stats(error[~left & ~top]),
+    }
+    return {"rings": rings, "quadrants": quadrants}
+
+
+def _stats(error: np.ndarray) -> dict:
+    if error.size == 0:
+        return {"rms_px": None, "max_px": None, "corners": 0}
+    return {
+        "rms_px": round(float(np.sqrt(np.mean(error**2))), 4),
+        "max_px": round(float(error.max()), 4),
+        "corners": int(error.size),
+    }
+
+
+def _judge_lens(
+    calibration: CameraCalibration, check: LensCheck, seen: int, threshold_px: float, force: bool
+) -> None:
+    """Refuse (or, forced, warn about) a lens the calibration has no intrinsics for."""
+    if abs(check.displacement_px) <= threshold_px:
+        return
+    camera = calibration.camera_id
+    if calibration.intrinsics is not None:
+        calibration.warnings.append(
+            f"camera {camera}: the undistorted reference markers still show lens distortion "
+            f"({abs(check.displacement_px):.0f} px at the image corners): the configured "
+            "intrinsics do not fit this lens"
+        )
+        return
+    message = (
+        f"camera {camera}: the reference markers show lens distortion "
+        f"({abs(check.displacement_px):.0f} px at the image corners; {len(calibration.outliers)} "
+        f"of {seen} markers would be dropped) and no intrinsics are configured: run nsblab "
+        f"calibrate with --charuco IMG… or set cameras[{camera}].intrinsics "
+        "(or --force to keep it anyway)"
+    )
+    if not force:
+        raise LensError(message)
+    calibration.warnings.append(message.replace(" (or --force to keep it anyway)", "; forced"))
 
 
 def _require_heights(camera_id: str, heights: list[float]) -> None:
@@ -276,10 +406,19 @@ def calibrate_image(
     camera_id: str,
     intrinsics: Intrinsics | None = None,
     inlier_px: float = 2.0,
+    force: bool = False,
+    lens_threshold_px: float = LENS_EVIDENT_PX,
 ) -> CameraCalibration:
-    """Detect the reference markers in one image and fit the camera."""
+    """Detect the reference markers in one image and fit the camera (``fit_calibration``)."""
     detections = MarkerDetector(vision, intrinsics).detect(image)
     height, width = image.shape[:2]
     return fit_calibration(
-        camera_id, (width, height), detections, reference, intrinsics, inlier_px=inlier_px
+        camera_id,
+        (width, height),
+        detections,
+        reference,
+        intrinsics,
+        inlier_px=inlier_px,
+        force=force,
+        lens_threshold_px=lens_threshold_px,
     )

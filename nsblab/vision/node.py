@@ -57,6 +57,8 @@ def load_calibrations(
             if not path.is_absolute() and config_dir is not None:
                 path = config_dir / path
             calibrations[camera.id] = CameraCalibration.load(path)
+            for warning in calibrations[camera.id].warnings:
+                event(log, "calibration kept with a warning", logging.WARNING, warning=warning)
         elif camera.source.startswith("sim://") and camera.mount is not None:
             if fit_virtual is None:
                 raise UserError(
@@ -113,7 +115,10 @@ class VisionNode:
         self._status = bus.publisher(bus.keys.vision_status, VisionStatus)
         self.seq = 0
         self.warnings_seen: Counter[str] = Counter()
-        self._window = StatusWindow([c.id for c in lab.cameras])
+        self._window = StatusWindow(
+            [c.id for c in lab.cameras],
+            [w for cal in self.localizer.calibrations.values() for w in cal.warnings],
+        )
 
     def start(self) -> None:
         for source in self.sources:
@@ -195,12 +200,14 @@ class VisionNode:
 
 
 class StatusWindow:
-    """Per-camera frame rates and detections over about a second, for ``vision/status``."""
+    """Per-camera frame rates and detections over about a second, for ``vision/status``;
+    ``calibration_warnings`` (a calibration kept with ``--force``) go in every status."""
 
     PERIOD_S = 1.0
 
-    def __init__(self, camera_ids: list[str]) -> None:
+    def __init__(self, camera_ids: list[str], calibration_warnings: list[str] = ()) -> None:
         self.camera_ids = camera_ids
+        self.calibration_warnings = [w[:200] for w in calibration_warnings][:20]
         self._reset(time.monotonic())
 
     def _reset(self, now: float) -> None:
@@ -251,6 +258,7 @@ class StatusWindow:
             missing=self._missing,
             locate_ms=1e3 * times[len(times) // 2] if times else 0.0,
             warnings=self._warnings,
+            calibration_warnings=self.calibration_warnings,
         )
         self._reset(now)
         return message

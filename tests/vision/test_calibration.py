@@ -10,15 +10,16 @@ import yaml
 
 from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
-from nsblab.config.schema import Intrinsics
+from nsblab.config.schema import Intrinsics, Lab
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
-from nsblab.vision.calibration import CalibrationError, CameraCalibration
+from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import MarkerDetector, offset_edges
 from nsblab.vision.fitting import calibrate_image
 from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
+from tests.support.realcam import Sensor, sharp_cameras
 
 
 @pytest.fixture(scope="module")
@@ -228,3 +229,65 @@ def test_reference_files(tmp_path):
 def test_a_virtual_camera_without_a_file_needs_a_fit(lab):
     with pytest.raises(UserError, match=r"cameras\[left\]\.calibration: required \(.*no fit"):
         load_calibrations(lab, None)
+
+
+# --- lens check -----------------------------------------------------------------------------
+
+
+def _lensed(lab, k1: float) -> tuple[Lab, np.ndarray, list[ReferenceMarker]]:
+    """The lab with a barrel lens (k1) on the left camera, and that camera's reference image."""
+    lens = lab.model_copy(deep=True)
+    camera = lens.cameras[0]
+    f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+    camera.intrinsics = Intrinsics(
+        fx=f, fy=f, cx=(camera.width - 1) / 2, cy=(camera.height - 1) / 2, dist=[k1, 0, 0, 0, 0]
+    )
+    layout = reference_layout(lens, camera)
+    image = VirtualCamera(camera, lens, seed=5).render_reference(layout)
+    return lens, image, _reference(lens, layout)
+
+
+def test_a_lens_without_intrinsics_is_refused(lab):
+    lens, image, reference = _lensed(lab, -0.045)
+    with pytest.raises(LensError) as info:
+        calibrate_image(image, reference, lens.vision, "left")
+    message = str(info.value)
+    assert "\n" not in message
+    assert "camera left: the reference markers show lens distortion" in message
+    assert "--charuco" in message and "cameras[left].intrinsics" in message
+    assert "--force" in message
+    calibration = calibrate_image(image, reference, lens.vision, "left", lens.cameras[0].intrinsics)
+    assert calibration.warnings == []  # with the lens's intrinsics it is accepted
+    assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
+
+
+def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
+    lens, image, reference = _lensed(lab, -0.045)
+    calibration = calibrate_image(image, reference, lens.vision, "left", force=True)
+    assert len(calibration.warnings) == 1 and "lens distortion" in calibration.warnings[0]
+    assert calibration.residuals["radial_px_at_corner"] < -10  # barrel: corners pulled in
+    calibration.save(tmp_path / "left.yaml")
+    loaded = CameraCalibration.load(tmp_path / "left.yaml")
+    assert loaded.warnings == calibration.warnings
+
+
+@pytest.mark.parametrize("sigma", [0.4, 1.5])
+def test_no_lens_passes_the_check(lab, layout, sigma):
+    sharp = sharp_cameras(lab)[0]
+    image = Sensor(sigma, seed=3)(sharp.render_reference(layout))
+    calibration = calibrate_image(image, _reference(lab, layout), lab.vision, "left")
+    assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
+    assert calibration.warnings == []
+
+
+def test_residuals_per_region_are_in_the_file(tmp_path, calibration):
+    regions = calibration.residuals
+    assert set(regions["rings"]) == {"inner", "middle", "outer"}
+    assert set(regions["quadrants"]) == {"tl", "tr", "bl", "br"}
+    corners = sum(r["corners"] for r in regions["rings"].values())
+    assert corners == 4 * len(calibration.markers_used)
+    assert sum(q["corners"] for q in regions["quadrants"].values()) == corners
+    worst = max(r["max_px"] for r in regions["rings"].values() if r["corners"])
+    assert worst == pytest.approx(calibration.max_px, abs=1e-3)
+    calibration.save(tmp_path / "left.yaml")
+    assert CameraCalibration.load(tmp_path / "left.yaml").residuals == regions

@@ -14,6 +14,7 @@ import yaml
 from nsblab.cli import main
 from nsblab.config import load_config
 from nsblab.config.loader import builtin_configs
+from nsblab.config.schema import Intrinsics
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.world import World
@@ -228,3 +229,43 @@ def test_the_console_script_runs_locate(calibrated):
     )
     assert done.returncode == 0, done.stderr
     assert len(json.loads(done.stdout)["robots"]) == 6
+
+
+def test_calibrate_refuses_a_lens_without_intrinsics_unless_forced(shots, lab, tmp_path, capsys):
+    folder, _ = shots
+    lens = lab.model_copy(deep=True)
+    camera = lens.cameras[0]
+    f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+    camera.intrinsics = Intrinsics(
+        fx=f, fy=f, cx=(camera.width - 1) / 2, cy=(camera.height - 1) / 2, dist=[-0.045, 0, 0, 0, 0]
+    )
+    image = tmp_path / "lens-ref.png"
+    cv2.imwrite(
+        str(image),
+        VirtualCamera(camera, lens, seed=4).render_reference(reference_layout(lens, camera)),
+    )
+    out = tmp_path / "left.yaml"
+    args = [
+        "calibrate",
+        "--config",
+        "paper",
+        "--camera",
+        "left",
+        "--image",
+        str(image),
+        "--reference",
+        str(folder / "left-ref.yaml"),
+        "--out",
+        str(out),
+    ]
+    error = _error(args, capsys)
+    assert "lens distortion" in error and "--charuco" in error and "intrinsics" in error
+    assert not out.exists()
+    assert main([*args, "--force"]) == 0
+    assert (
+        "warning: camera left: the reference markers show lens distortion"
+        in capsys.readouterr().err
+    )
+    written = yaml.safe_load(out.read_text())
+    assert "lens distortion" in written["warnings"][0]
+    assert written["residuals"]["radial_px_at_corner"] < -10
