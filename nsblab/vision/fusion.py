@@ -22,10 +22,17 @@ the heading the weighted circular mean atan2(Σ w sin θ, Σ w cos θ). The disa
 largest distance between two cameras' positions — flags calibration drift when it exceeds
 ``vision.disagreement_warn_m``; one beyond ``duplicate_m`` is two different markers with one id.
 
-Target velocity
----------------
-The least-squares slope of x(t), y(t) over the last ``target_velocity_frames`` stamps (m/s), for
-the centroid task's feed-forward. A gap longer than ``max_gap_s`` or a jump starts a new track.
+Velocities, and cameras that are not synchronised
+-------------------------------------------------
+``PoseTrack``: the least-squares slope of x(t), y(t) and of the unwrapped θ(t) over the last
+few stamps (m/s, rad/s): the target's over ``target_velocity_frames`` sets (the centroid task's
+feed-forward), each robot's over ``robot_velocity_frames`` (short, so an acceleration lags
+little). A gap longer than ``max_gap_s`` or a jump starts a new track.
+
+Two free-running cameras capture one set up to half a period apart. The set's stamp is the
+*later* capture t*; a view from camera c, captured at t_c, is moved to t* with the track's
+velocity before the views are fused: x += vx Δ, y += vy Δ, θ += ω Δ, Δ = t* − t_c
+(``advance_view``). At 15 cm/s and 35 ms that removes 5 mm of apparent disagreement.
 """
 
 from __future__ import annotations
@@ -33,7 +40,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -175,41 +182,57 @@ def fuse_target(views: Sequence[TargetView]) -> tuple[np.ndarray, list[str], flo
     return centre, [v.camera_id for v in whole], max(gaps, default=0.0)
 
 
-class TargetTrack:
-    """Velocity of the target from its last positions: least-squares slope over time (m/s)."""
+def advance_view(view: MarkerView, velocity: tuple[float, float, float], dt: float) -> MarkerView:
+    """The view moved ``dt`` seconds along ``velocity`` (vx, vy in m/s, ω in rad/s)."""
+    if dt == 0:
+        return view
+    vx, vy, omega = velocity
+    return replace(
+        view, x=view.x + vx * dt, y=view.y + vy * dt, theta=wrap(view.theta + omega * dt)
+    )
+
+
+class PoseTrack:
+    """Velocity from the last poses: least-squares slopes of x, y and unwrapped θ over time."""
 
     def __init__(self, frames: int = 5, max_gap_s: float = 0.5, max_speed_m_s: float = 1.0) -> None:
         self.frames = max(2, frames)
         self.max_gap_s = max_gap_s
         self.max_speed_m_s = max_speed_m_s  # faster than this between samples: a jump, not motion
-        self._samples: deque[tuple[float, float, float]] = deque(maxlen=self.frames)
+        self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.frames)
 
-    def update(self, stamp: float, x: float, y: float) -> tuple[float, float]:
-        """Add a sample; the velocity estimate (0, 0 until two samples of one track)."""
+    def update(self, stamp: float, x: float, y: float, theta: float = 0.0) -> None:
+        """Add a sample (θ unwrapped against the previous one)."""
         if self._samples:
-            t0, x0, y0 = self._samples[-1]
+            t0, x0, y0, theta0 = self._samples[-1]
             dt = stamp - t0
             if dt <= 0:
                 if dt < 0:
                     self._samples.clear()  # time went back: a replay restarted
                 else:
-                    return self.velocity()  # same instant again: nothing new
+                    return  # same instant again: nothing new
             elif dt > self.max_gap_s or math.hypot(x - x0, y - y0) > self.max_speed_m_s * dt + 0.01:
                 self._samples.clear()
-        self._samples.append((stamp, x, y))
-        return self.velocity()
+            else:
+                theta = theta0 + wrap(theta - theta0)
+        self._samples.append((stamp, x, y, theta))
 
-    def velocity(self) -> tuple[float, float]:
+    @property
+    def known(self) -> bool:
+        """Whether there are two samples of one track, hence a velocity."""
+        return len(self._samples) >= 2
+
+    def velocity(self) -> tuple[float, float, float]:
+        """(vx, vy, ω); zeros until two samples of one track."""
         if len(self._samples) < 2:
-            return 0.0, 0.0
+            return 0.0, 0.0, 0.0
         s = np.array(self._samples)
         t = s[:, 0] - s[:, 0].mean()
         denom = float(t @ t)
         if denom <= 0:
-            return 0.0, 0.0
-        vx = float(t @ (s[:, 1] - s[:, 1].mean()) / denom)
-        vy = float(t @ (s[:, 2] - s[:, 2].mean()) / denom)
-        return vx, vy
+            return 0.0, 0.0, 0.0
+        vx, vy, omega = (float(t @ (s[:, k] - s[:, k].mean()) / denom) for k in (1, 2, 3))
+        return vx, vy, omega
 
 
 @dataclass

@@ -9,6 +9,14 @@
    fused, duplicate and unknown marker ids set aside, missing robots counted, the target fused
    and its velocity tracked.
 
+Cameras that free-run capture a set's frames at different instants. The set's stamp is the
+latest usable capture stamp t*, and every view is brought to t* with its robot's (or the
+target's) tracked velocity before fusing (``fusion.advance_view``); ``Localization.skew_s`` is
+the spread of the stamps. A robot without a velocity yet is fused as seen, its disagreement
+limits widened by its top speed × the skew, so the skew is not taken for calibration drift;
+its track is then fed that fused pose at the views' weighted mean stamp, where a constant-speed
+robot was when the weighted mean of its positions is taken (``_capture_stamp``).
+
 Everything that goes wrong with the input — a frame missing, blank, unreadable or of the wrong
 size, a duplicate or unknown marker, cameras that disagree — becomes a line in
 ``Localization.warnings`` and never an exception, so the vision node keeps running.
@@ -31,9 +39,10 @@ from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.detect import MarkerDetection, MarkerDetector
 from nsblab.vision.fusion import (
     MarkerView,
+    PoseTrack,
     Presence,
-    TargetTrack,
     TargetView,
+    advance_view,
     fuse_target,
     fuse_views,
     marker_view,
@@ -72,7 +81,9 @@ class Localization:
     """One localisation: capture stamp (s), robots seen, target, missing robots, warnings, timings.
 
     ``unseen`` counts, for robots not in ``robots``, the frame sets they have gone unseen;
-    ``missing`` lists those unseen for ``vision.missing_after_frames`` or more.
+    ``missing`` lists those unseen for ``vision.missing_after_frames`` or more. ``stamp`` is the
+    latest usable capture stamp; ``skew_s`` the spread of those stamps, ``offsets_s`` each
+    camera's capture stamp minus ``stamp`` (≤ 0).
     """
 
     stamp: float
@@ -82,6 +93,8 @@ class Localization:
     unseen: dict[int, int]
     warnings: list[str]
     timings_ms: dict[str, float]
+    skew_s: float = 0.0
+    offsets_s: dict[str, float] = field(default_factory=dict)
 
     def robot(self, robot_id: int) -> LocatedRobot | None:
         return next((r for r in self.robots if r.id == robot_id), None)
@@ -95,6 +108,8 @@ class Localization:
             "unseen": {str(k): v for k, v in self.unseen.items()},
             "warnings": self.warnings,
             "timings_ms": self.timings_ms,
+            "skew_s": self.skew_s,
+            "offsets_s": self.offsets_s,
         }
 
 
@@ -103,6 +118,7 @@ class _CameraResult:
     """What one camera's frame gave: markers, target blob, and what was wrong with it."""
 
     camera_id: str
+    stamp: float = float("nan")  # capture stamp (s)
     markers: list[MarkerDetection] = field(default_factory=list)
     blob: Blob | None = None
     warnings: list[str] = field(default_factory=list)
@@ -144,10 +160,12 @@ class Localizer:
         }
         self.robots_by_marker: dict[int, Robot] = {r.marker_id: r for r in lab.robots}
         self.presence = Presence([r.id for r in lab.robots], lab.vision.missing_after_frames)
-        self.track = TargetTrack(
-            frames=lab.vision.target_velocity_frames,
-            max_gap_s=max(5 * lab.period_s, 0.2),
-        )
+        self.max_gap_s = max(5 * lab.period_s, 0.2)
+        self.track = PoseTrack(frames=lab.vision.target_velocity_frames, max_gap_s=self.max_gap_s)
+        self.robot_tracks = {
+            r.id: PoseTrack(frames=lab.vision.robot_velocity_frames, max_gap_s=self.max_gap_s)
+            for r in lab.robots
+        }
         self._pool = (
             ThreadPoolExecutor(max_workers=len(self.camera_ids), thread_name_prefix="localizer")
             if threads and len(self.camera_ids) > 1
@@ -185,7 +203,10 @@ class Localizer:
         by_camera = self._sort_frames(frames, warnings)
         results = {c: self._check_frame(c, by_camera.get(c)) for c in self.camera_ids}
         usable = [r for r in results.values() if r.image is not None]
+        for result in usable:
+            result.stamp = float(by_camera[result.camera_id].stamp)  # type: ignore[attr-defined]
         stamp = self._stamp([by_camera[r.camera_id] for r in usable] or list(by_camera.values()))
+        offsets = {r.camera_id: r.stamp - stamp for r in usable}
 
         t0 = time.perf_counter()
         for result, found in zip(usable, self._map(self._detect, usable), strict=True):
@@ -196,7 +217,7 @@ class Localizer:
         t2 = time.perf_counter()
         for result in results.values():
             warnings.extend(result.warnings)
-        robots = self._fuse_robots(usable, warnings)
+        robots = self._fuse_robots(usable, stamp, warnings)
         target = self._fuse_target(usable, stamp, warnings)
         missing, unseen = self._presence(robots, warnings)
         t3 = time.perf_counter()
@@ -206,13 +227,16 @@ class Localizer:
             "fusion": 1000 * (t3 - t2),
             "total": 1000 * (t3 - started),
         }
-        return Localization(stamp, robots, target, missing, unseen, warnings, timings)
+        skew = max(offsets.values(), default=0.0) - min(offsets.values(), default=0.0)
+        return Localization(
+            stamp, robots, target, missing, unseen, warnings, timings, skew, offsets
+        )
 
     @staticmethod
     def _stamp(frames: list[object]) -> float:
-        """The set's capture stamp: the mean of its (usable) frames' stamps (s), NaN if none."""
+        """The set's capture stamp: the latest of its (usable) frames' stamps (s), NaN if none."""
         stamps = [float(f.stamp) for f in frames]  # type: ignore[attr-defined]
-        return float(np.mean(stamps)) if stamps else float("nan")
+        return float(np.max(stamps)) if stamps else float("nan")
 
     def _sort_frames(self, frames: Sequence[object], warnings: list[str]) -> dict[str, object]:
         by_camera: dict[str, object] = {}
@@ -289,7 +313,9 @@ class Localizer:
 
     # --- fusion -----------------------------------------------------------------------------
 
-    def _fuse_robots(self, results: list[_CameraResult], warnings: list[str]) -> list[LocatedRobot]:
+    def _fuse_robots(
+        self, results: list[_CameraResult], stamp: float, warnings: list[str]
+    ) -> list[LocatedRobot]:
         views: dict[int, list[MarkerView]] = {}
         banned: set[int] = set()
         for result in results:
@@ -311,16 +337,18 @@ class Localizer:
             for d in result.markers:
                 robot = self.robots_by_marker.get(d.marker_id)
                 if robot is not None and ids.count(d.marker_id) == 1:
-                    views.setdefault(robot.id, []).append(
-                        marker_view(robot, result.camera_id, d, cal)
-                    )
+                    view = marker_view(robot, result.camera_id, d, cal)
+                    track = self.robot_tracks[robot.id]
+                    view = advance_view(view, track.velocity(), stamp - result.stamp)
+                    views.setdefault(robot.id, []).append(view)
         poses = []
-        warn_m = self.lab.vision.disagreement_warn_m
         for robot in self.lab.robots:
             if robot.marker_id in banned or robot.id not in views:
                 continue
+            slack = self._unknown_motion_m(robot, results, stamp)
+            warn_m = self.lab.vision.disagreement_warn_m + slack
             fused = fuse_views(views[robot.id], warn_m)
-            if fused.disagreement_m > 2 * robot.body_radius_m:
+            if fused.disagreement_m > 2 * robot.body_radius_m + slack:
                 warnings.append(
                     f"robot {robot.id}: cameras {' and '.join(fused.cameras)} see marker "
                     f"{robot.marker_id} {fused.disagreement_m * 1000:.0f} mm apart: two markers "
@@ -333,6 +361,9 @@ class Localizer:
                     f"{fused.disagreement_m * 1000:.1f} mm (> {warn_m * 1000:.1f} mm): "
                     "calibration drift? re-run nsblab calibrate"
                 )
+            track = self.robot_tracks[robot.id]
+            seen_at = stamp if track.known else self._capture_stamp(views[robot.id], results)
+            track.update(seen_at, fused.x, fused.y, fused.theta)
             poses.append(
                 LocatedRobot(
                     id=robot.id,
@@ -346,16 +377,35 @@ class Localizer:
             )
         return poses
 
+    @staticmethod
+    def _capture_stamp(
+        views: Sequence[MarkerView | TargetView], results: list[_CameraResult]
+    ) -> float:
+        """The views' capture stamps, weighted as the fusion weights them (s)."""
+        stamps = {r.camera_id: r.stamp for r in results}
+        w = np.array([v.weight for v in views], dtype=float)
+        t = np.array([stamps[v.camera_id] for v in views])
+        return float(w @ t / w.sum()) if w.sum() > 0 else float(t.mean())
+
+    def _unknown_motion_m(self, robot: Robot, results: list[_CameraResult], stamp: float) -> float:
+        """How far the robot may have moved between the set's captures while it has no velocity
+        to bring its views to one instant (m): its top speed × the skew."""
+        if self.robot_tracks[robot.id].known or not results:
+            return 0.0
+        top = max(-robot.wheel_speed_min_m_s, robot.wheel_speed_max_m_s)
+        return top * max(stamp - r.stamp for r in results)
+
     def _fuse_target(
         self, results: list[_CameraResult], stamp: float, warnings: list[str]
     ) -> LocatedTarget | None:
         height = self.lab.target.height_m
         views = []
+        vx, vy, _ = self.track.velocity()
         for result in results:
             if result.blob is None:
                 continue
             h = self.calibrations[result.camera_id].image_to_plane(height)
-            x, y = disc_centre(result.blob, h)
+            x, y = disc_centre(result.blob, h) + np.array([vx, vy]) * (stamp - result.stamp)
             weight = result.blob.area_px
             views.append(
                 TargetView(result.camera_id, float(x), float(y), weight, result.blob.touches_border)
@@ -369,7 +419,10 @@ class Localizer:
                 f"target: cameras {' and '.join(cameras)} see yellow blobs {gap * 1000:.0f} mm "
                 "apart (something else yellow in view?)"
             )
-        vx, vy = self.track.update(stamp, float(centre[0]), float(centre[1]))
+        used = [v for v in views if v.camera_id in cameras]
+        seen_at = stamp if self.track.known else self._capture_stamp(used, results)
+        self.track.update(seen_at, float(centre[0]), float(centre[1]))
+        vx, vy, _ = self.track.velocity()
         return LocatedTarget(float(centre[0]), float(centre[1]), vx, vy, cameras)
 
     def _presence(

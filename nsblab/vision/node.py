@@ -220,6 +220,8 @@ class StatusWindow:
         self._missing: list[int] = []
         self._warnings: list[str] = []
         self._times: list[float] = []
+        self._skews: list[float] = []
+        self._offsets: dict[str, list[float]] = {c: [] for c in self.camera_ids}
 
     def add(self, frames, located: Localization, seconds: float) -> None:
         for frame in frames:
@@ -234,6 +236,9 @@ class StatusWindow:
         self._missing = list(located.missing)
         self._warnings = [w[:200] for w in located.warnings][:20]
         self._times.append(seconds)
+        self._skews.append(located.skew_s)
+        for camera, offset in located.offsets_s.items():
+            self._offsets.setdefault(camera, []).append(offset)
 
     def due(self) -> bool:
         return time.monotonic() - self._start >= self.PERIOD_S
@@ -250,6 +255,7 @@ class StatusWindow:
                     camera=c,
                     fps=self._frames[c] / span,
                     markers=round(self._markers[c] / sets),
+                    offset_ms=1e3 * _median(self._offsets.get(c, [])),
                 )
                 for c in self.camera_ids
             ],
@@ -259,6 +265,13 @@ class StatusWindow:
             locate_ms=1e3 * times[len(times) // 2] if times else 0.0,
             warnings=self._warnings,
             calibration_warnings=self.calibration_warnings,
+            skew_ms=1e3 * _median(self._skews),
         )
         self._reset(now)
         return message
+
+
+def _median(values: list[float]) -> float:
+    """The median of the finite values, 0 if there are none."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.median(finite)) if finite else 0.0
