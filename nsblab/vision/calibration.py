@@ -49,6 +49,7 @@ import yaml
 
 from nsblab.config.schema import Intrinsics
 from nsblab.errors import UserError
+from nsblab.vision.detect import CONTOUR_EDGE_BIAS_PX
 
 FORMAT = "nsblab-camera-calibration/1"
 
@@ -72,6 +73,7 @@ class CameraCalibration:
     source: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # e.g. a lens kept with --force
     residuals: dict = field(default_factory=dict)  # by image region (fitting.residual_regions)
+    edge_bias_px: float = CONTOUR_EDGE_BIAS_PX  # the contour corners' measured inward offset
     _plane_cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
 
     def plane_to_image(self, z: float) -> np.ndarray:
@@ -138,6 +140,7 @@ class CameraCalibration:
                 "outliers": self.outliers,
                 "not_seen": self.not_seen,
             },
+            "corner_refinement": {"edge_bias_px": round(self.edge_bias_px, 4)},
             "residuals": self.residuals,
             "warnings": self.warnings,
             "source": self.source,
@@ -190,6 +193,11 @@ class CameraCalibration:
         except ValueError as exc:
             raise UserError(f"{path}: intrinsics: {exc}") from None
         error = data.get("reprojection_error") or {}
+        refinement = data.get("corner_refinement") or {}
+        try:
+            edge_bias = float(refinement.get("edge_bias_px", CONTOUR_EDGE_BIAS_PX))
+        except (TypeError, ValueError, AttributeError):
+            raise UserError(f"{path}: corner_refinement.edge_bias_px must be a number") from None
         markers = data.get("markers") or {}
         return cls(
             camera_id=str(need("camera")),
@@ -207,6 +215,7 @@ class CameraCalibration:
             source=dict(data.get("source") or {}),
             warnings=[str(w) for w in data.get("warnings") or []],
             residuals=dict(data.get("residuals") or {}),
+            edge_bias_px=edge_bias,
         )
 
 

@@ -7,10 +7,12 @@ with ``P = K``), so the calibration and the fusion work with an ideal pinhole ca
 Contour bias: ``CORNER_REFINE_CONTOUR`` fits each edge to the centres of the marker's boundary
 pixels, which lie on average half a pixel *inside* the true edge (where the intensity crosses the
 threshold, between the last dark and the first light pixel). So every edge line is moved outward
-by ``CONTOUR_EDGE_BIAS_PX`` = 0.5 px and the corners re-intersected. Measured on rendered markers
-(blur 0–1.2 px, noise 0–5): the corner error drops from 0.67 px (all of it an inward pull) to
-0.1–0.2 px. The centre and heading are unaffected either way; the marker's apparent *size* is
-not, and the calibration's depth estimate depends on it.
+by ``edge_bias_px`` and the corners re-intersected. On gamma-encoded, blurred frames the offset
+is not ½ px: it grows with blur and marker size (0.4–1.1 px measured), so the calibration
+measures it on the reference markers (``fitting.estimate_edge_bias``) and stores it; 0.5 px
+(``CONTOUR_EDGE_BIAS_PX``) is the default for calibration files without it. The centre and
+heading are unaffected either way; the marker's apparent *size* is not, and the calibration's
+depth estimate depends on it.
 
 Blur: a blurred frame in linear light bleeds white cells into black ones, so a bit read near a
 cell's border is read wrong. The detector reads only the middle 30 % of each cell
@@ -83,9 +85,6 @@ class MarkerDetector:
         self._window = cv2.aruco.ArucoDetector(self.dictionary, _window_parameters(fine))
         self.edge_bias_px = edge_bias_px if vision.corner_refinement == "contour" else 0.0
         self.intrinsics = intrinsics
-        self._k, self._dist = camera_matrix(intrinsics) if intrinsics else (None, None)
-        if self._dist is not None and not np.any(self._dist):
-            self._dist = np.zeros(0)
 
     def detect(self, image: np.ndarray) -> list[MarkerDetection]:
         """Markers in a BGR or grey image; corners undistorted when intrinsics are set."""
@@ -137,11 +136,16 @@ class MarkerDetector:
         return [(i, c) for i, cs in out.items() for c in cs]
 
     def _undistort(self, corners: np.ndarray) -> np.ndarray:
-        """Corners (n, 4, 2) of the lens's image → those of the ideal pinhole camera K."""
-        if self._k is None:
-            return corners
-        points = cv2.undistortPoints(corners.reshape(-1, 1, 2), self._k, self._dist, P=self._k)
-        return points.reshape(corners.shape).astype(float)
+        return undistort(corners, self.intrinsics)
+
+
+def undistort(corners: np.ndarray, intrinsics: Intrinsics | None) -> np.ndarray:
+    """Points (..., 2) of the lens's image → those of the ideal pinhole camera K (P = K)."""
+    if intrinsics is None or not np.any(intrinsics.dist) or corners.size == 0:
+        return corners
+    k, dist = camera_matrix(intrinsics)
+    points = cv2.undistortPoints(corners.reshape(-1, 1, 2), k, dist, P=k)
+    return points.reshape(corners.shape).astype(float)
 
 
 _NEXT = np.array([1, 2, 3, 0])

@@ -11,6 +11,13 @@ robustly (soft-L1, 1 px scale: one misplaced marker cannot pose as a lens). k ×
 the radial displacement at the image corners (px): ≤ 0.2 px without a lens, 6 px for k1 = −0.01,
 26 px for k1 = −0.045. Above ``LENS_EVIDENT_PX`` and without intrinsics the calibration is
 refused (``LensError``) unless forced; with intrinsics it only warns that they do not fit.
+
+Corner bias: the contour refinement's edges lie inside the true ones by δ px, and δ depends on
+the blur, the gamma and the marker's size. The reference markers' known size measures it: δ̂
+minimises the reprojection rms of P refitted (DLT + LM, or PnP + LM) to the inliers' corners
+with every edge moved out by δ (``estimate_edge_bias``; golden-section search on [−0.5, 2] px).
+Measured on realistic frames: 8 cm references at σ 1.0 px give δ̂ ≈ 0.95 px and the rms falls
+from 0.68 px (δ = 0.5) to 0.29 px.
 """
 
 from __future__ import annotations
@@ -26,7 +33,13 @@ from scipy.optimize import least_squares
 from nsblab.camera_model import camera_matrix
 from nsblab.config.schema import Intrinsics, Vision
 from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
-from nsblab.vision.detect import MarkerDetection, MarkerDetector
+from nsblab.vision.detect import (
+    CONTOUR_EDGE_BIAS_PX,
+    MarkerDetection,
+    MarkerDetector,
+    offset_edges,
+    undistort,
+)
 from nsblab.vision.reference import ReferenceMarker
 
 LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
@@ -44,11 +57,13 @@ def fit_calibration(
     seed: int = 0,
     force: bool = False,
     lens_threshold_px: float = LENS_EVIDENT_PX,
+    start_inliers: list[int] | None = None,
 ) -> CameraCalibration:
     """P from detected reference markers (corners already undistorted if intrinsics are given).
 
     Raises ``LensError`` when the markers show a lens (module docstring) and no intrinsics are
-    given, unless ``force``: then the calibration is kept with a warning.
+    given, unless ``force``: then the calibration is kept with a warning. ``start_inliers``
+    (markers that fitted an earlier DLT) skips the RANSAC.
     """
     by_id = {m.id: m for m in reference}
     seen: dict[int, MarkerDetection] = {}
@@ -68,7 +83,7 @@ def fit_calibration(
     image = {i: seen[i].corners for i in ids}
     if intrinsics is None:
         _require_heights(camera_id, [by_id[i].z for i in ids])
-        projection, inliers = _fit_dlt(ids, world, image, inlier_px, seed)
+        projection, inliers = _fit_dlt(ids, world, image, inlier_px, seed, start_inliers)
         method = "dlt-ransac+lm"
     else:
         projection, inliers = _fit_pnp(ids, world, image, intrinsics, inlier_px)
@@ -215,8 +230,10 @@ def _fit_dlt(
     image: dict[int, np.ndarray],
     inlier_px: float,
     seed: int,
+    start_inliers: list[int] | None = None,
 ) -> tuple[np.ndarray, list[int]]:
-    """LO-RANSAC over markers around the DLT, then LM on the inliers.
+    """LO-RANSAC over markers around the DLT (unless ``start_inliers`` are known), then LM on
+    the inliers.
 
     A 3-marker DLT is poorly conditioned (its depth comes from a few pixels of parallax), so
     each sample's model only *proposes* inliers within a loose ``LOOSE × inlier_px``; the DLT
@@ -238,30 +255,36 @@ def _fit_dlt(
     def inliers_of(p: np.ndarray, threshold: float) -> list[int]:
         return [i for i, e in zip(ids, errors(p), strict=True) if e <= threshold]
 
-    best: tuple[int, float, list[int]] | None = None
-    tried: set[tuple[int, ...]] = set()
-    for sample in _samples(ids, 3, seed):
-        if len({round(float(world[i][0, 2]), 4) for i in sample}) < 2:
-            continue  # three coplanar markers cannot fix P
-        p = fit(list(sample))
-        proposed = [] if p is None else inliers_of(p, LOOSE * inlier_px)
-        if len(proposed) < 3 or tuple(proposed) in tried:
-            continue
-        tried.add(tuple(proposed))
-        p = fit(proposed)
-        if p is None:
-            continue
-        e = errors(p)
-        inliers = [i for i, err in zip(ids, e, strict=True) if err <= inlier_px]
-        score = (len(inliers), -float(e[e <= inlier_px].sum()))
-        if best is None or score > best[:2]:
-            best = (*score, inliers)
-    if best is None or len(best[2]) < 3:
-        raise CalibrationError(
-            "reference markers disagree: no three fit one camera within "
-            f"{inlier_px} px (check their positions, heights and sizes in REF)"
-        )
-    inliers = best[2]
+    def ransac() -> list[int]:
+        """The largest set of markers that fit one DLT within ``inlier_px``."""
+        best: tuple[int, float, list[int]] | None = None
+        tried: set[tuple[int, ...]] = set()
+        for sample in _samples(ids, 3, seed):
+            if len({round(float(world[i][0, 2]), 4) for i in sample}) < 2:
+                continue  # three coplanar markers cannot fix P
+            p = fit(list(sample))
+            proposed = [] if p is None else inliers_of(p, LOOSE * inlier_px)
+            if len(proposed) < 3 or tuple(proposed) in tried:
+                continue
+            tried.add(tuple(proposed))
+            p = fit(proposed)
+            if p is None:
+                continue
+            e = errors(p)
+            inliers = [i for i, err in zip(ids, e, strict=True) if err <= inlier_px]
+            score = (len(inliers), -float(e[e <= inlier_px].sum()))
+            if best is None or score > best[:2]:
+                best = (*score, inliers)
+        if best is None or len(best[2]) < 3:
+            raise CalibrationError(
+                "reference markers disagree: no three fit one camera within "
+                f"{inlier_px} px (check their positions, heights and sizes in REF)"
+            )
+        return best[2]
+
+    known = [i for i in start_inliers or [] if i in world]
+    inliers = known if len(known) >= 3 else ransac()
+
     for _ in range(5):  # refine, then re-decide the inliers with the refined P, until stable
         xyz = np.vstack([world[i] for i in inliers])
         uv = np.vstack([image[i] for i in inliers])
@@ -399,6 +422,65 @@ def _measure_errors(
     calibration.max_mm = float(mm.max())
 
 
+EDGE_BIAS_RANGE_PX = (-0.5, 2.0)
+
+
+def estimate_edge_bias(
+    inliers: list[int],
+    world: dict[int, np.ndarray],
+    raw: dict[int, np.ndarray],
+    intrinsics: Intrinsics | None,
+    tolerance_px: float = 0.01,
+) -> float:
+    """δ̂ (px): the edge offset minimising the reprojection rms on the inliers (module docstring).
+
+    ``raw``: each marker's contour corners as detected, no offset, not undistorted.
+    """
+    xyz = np.vstack([world[i] for i in inliers])
+
+    def rms(delta: float) -> float:
+        uv = undistort(offset_edges(np.stack([raw[i] for i in inliers]), delta), intrinsics)
+        uv = uv.reshape(-1, 2)
+        try:
+            if intrinsics is None:
+                p = refine_projection(dlt(xyz, uv), xyz, uv)
+            else:
+                p = _pnp_refined(xyz, uv, intrinsics)
+        except (CalibrationError, cv2.error, np.linalg.LinAlgError):
+            return math.inf  # some δ make the fit degenerate
+        error = np.linalg.norm(project(p, xyz) - uv, axis=1)
+        return float(np.sqrt(np.mean(error**2))) if np.all(np.isfinite(error)) else math.inf
+
+    return _golden_section(rms, *EDGE_BIAS_RANGE_PX, tolerance_px)
+
+
+def _golden_section(f, lo: float, hi: float, tolerance: float) -> float:
+    """The minimum of a unimodal f on [lo, hi], to within ``tolerance``."""
+    ratio = (math.sqrt(5) - 1) / 2
+    a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    fa, fb = f(a), f(b)
+    while hi - lo > tolerance:
+        if fa <= fb:
+            hi, b, fb = b, a, fa
+            a = hi - ratio * (hi - lo)
+            fa = f(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + ratio * (hi - lo)
+            fb = f(b)
+    return (lo + hi) / 2
+
+
+def _pnp_refined(xyz: np.ndarray, uv: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """P = K [R | t] by iterative PnP + LM on undistorted points (all of them inliers)."""
+    k, _ = camera_matrix(intrinsics)
+    ok, rvec, tvec = cv2.solvePnP(xyz, uv, k, None)
+    if not ok:
+        raise CalibrationError("PnP found no camera pose")
+    rvec, tvec = cv2.solvePnPRefineLM(xyz, uv, k, None, rvec, tvec)
+    return _kRt(k, rvec, tvec)
+
+
 def calibrate_image(
     image: np.ndarray,
     reference: list[ReferenceMarker],
@@ -409,16 +491,29 @@ def calibrate_image(
     force: bool = False,
     lens_threshold_px: float = LENS_EVIDENT_PX,
 ) -> CameraCalibration:
-    """Detect the reference markers in one image and fit the camera (``fit_calibration``)."""
-    detections = MarkerDetector(vision, intrinsics).detect(image)
+    """Detect the reference markers in one image and fit the camera (``fit_calibration``).
+
+    With the contour refinement the corner bias is measured first (``estimate_edge_bias``) on
+    the inliers of a fit with the default ½ px, then the camera is fitted with it.
+    """
+    found = MarkerDetector(vision, None, edge_bias_px=0.0).detect(image)  # raw, as detected
     height, width = image.shape[:2]
-    return fit_calibration(
-        camera_id,
-        (width, height),
-        detections,
-        reference,
-        intrinsics,
-        inlier_px=inlier_px,
-        force=force,
-        lens_threshold_px=lens_threshold_px,
+
+    def fit(delta: float, **options) -> CameraCalibration:
+        corners = [undistort(offset_edges(d.corners, delta), intrinsics) for d in found]
+        detections = [MarkerDetection(d.marker_id, c) for d, c in zip(found, corners, strict=True)]
+        return fit_calibration(
+            camera_id, (width, height), detections, reference, intrinsics, inlier_px, **options
+        )
+
+    if vision.corner_refinement != "contour":
+        return fit(0.0, force=force, lens_threshold_px=lens_threshold_px)
+    first = fit(CONTOUR_EDGE_BIAS_PX, force=True)
+    world = {m.id: m.corners() for m in reference}
+    raw = {d.marker_id: d.corners for d in found}
+    delta = estimate_edge_bias(first.markers_used, world, raw, intrinsics)
+    calibration = fit(
+        delta, force=force, lens_threshold_px=lens_threshold_px, start_inliers=first.markers_used
     )
+    calibration.edge_bias_px = delta
+    return calibration

@@ -154,7 +154,9 @@ class Localizer:
             scale = coarse_scale
             if scale is None:  # coarse pass only where the markers stay big enough in it
                 scale = 0.5 if 0.5 * self._smallest_marker_px(cal) >= COARSE_MIN_SIDE_PX else 1.0
-            self.detectors[camera_id] = MarkerDetector(lab.vision, cal.intrinsics, scale)
+            self.detectors[camera_id] = MarkerDetector(
+                lab.vision, cal.intrinsics, scale, cal.edge_bias_px
+            )
         self.blobs = {
             c: BlobDetector(lab.vision, cal.intrinsics) for c, cal in self.calibrations.items()
         }

@@ -16,7 +16,7 @@ from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import MarkerDetector, offset_edges
-from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.fitting import calibrate_image, fit_calibration
 from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
 from tests.support.realcam import Sensor, sharp_cameras
@@ -291,3 +291,46 @@ def test_residuals_per_region_are_in_the_file(tmp_path, calibration):
     assert worst == pytest.approx(calibration.max_px, abs=1e-3)
     calibration.save(tmp_path / "left.yaml")
     assert CameraCalibration.load(tmp_path / "left.yaml").residuals == regions
+
+
+# --- corner bias ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("size", "sigma", "low", "high"), [(0.08, 1.0, 0.8, 1.1), (0.04, 1.0, 0.3, 0.6)]
+)
+def test_edge_bias_is_estimated(lab, size, sigma, low, high):
+    """On realistic frames the contour corners lie δ inside, δ growing with blur and size."""
+    layout = reference_layout(lab, lab.cameras[0], size_m=size)
+    reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
+    image = Sensor(sigma, seed=3)(sharp_cameras(lab)[0].render_reference(layout, size_m=size))
+    calibration = calibrate_image(image, reference, lab.vision, "left")
+    fixed = fit_calibration(
+        "left", (1280, 960), MarkerDetector(lab.vision).detect(image), reference
+    )
+    print(
+        f"{100 * size:.0f} cm references, σ {sigma}: δ̂ {calibration.edge_bias_px:.2f} px, "
+        f"rms {fixed.rms_px:.3f} px with 0.5 → {calibration.rms_px:.3f} px"
+    )
+    assert low <= calibration.edge_bias_px <= high
+    if size == 0.08:
+        assert calibration.rms_px <= 0.6 * fixed.rms_px
+
+
+def test_edge_bias_is_in_the_file_and_old_files_load_with_half_a_pixel(tmp_path, calibration):
+    path = tmp_path / "left.yaml"
+    calibration.save(path)
+    data = yaml.safe_load(path.read_text())
+    assert data["corner_refinement"]["edge_bias_px"] == pytest.approx(
+        calibration.edge_bias_px, abs=1e-4
+    )
+    assert CameraCalibration.load(path).edge_bias_px == pytest.approx(
+        calibration.edge_bias_px, abs=1e-4
+    )
+    del data["corner_refinement"]
+    path.write_text(yaml.safe_dump(data))
+    assert CameraCalibration.load(path).edge_bias_px == 0.5
+    data["corner_refinement"] = {"edge_bias_px": "wide"}
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(UserError, match=r"corner_refinement\.edge_bias_px must be a number"):
+        CameraCalibration.load(path)
