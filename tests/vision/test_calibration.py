@@ -19,7 +19,7 @@ from nsblab.vision.detect import MarkerDetector, offset_edges
 from nsblab.vision.fitting import calibrate_image, fit_calibration
 from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
-from tests.support.realcam import Sensor, sharp_cameras
+from tests.support.realcam import realistic_cameras
 
 
 @pytest.fixture(scope="module")
@@ -273,8 +273,7 @@ def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
 
 @pytest.mark.parametrize("sigma", [0.4, 1.5])
 def test_no_lens_passes_the_check(lab, layout, sigma):
-    sharp = sharp_cameras(lab)[0]
-    image = Sensor(sigma, seed=3)(sharp.render_reference(layout))
+    image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout)
     calibration = calibrate_image(image, _reference(lab, layout), lab.vision, "left")
     assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
     assert calibration.warnings == []
@@ -303,7 +302,7 @@ def test_edge_bias_is_estimated(lab, size, sigma, low, high):
     """On realistic frames the contour corners lie δ inside, δ growing with blur and size."""
     layout = reference_layout(lab, lab.cameras[0], size_m=size)
     reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
-    image = Sensor(sigma, seed=3)(sharp_cameras(lab)[0].render_reference(layout, size_m=size))
+    image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout, size_m=size)
     calibration = calibrate_image(image, reference, lab.vision, "left")
     fixed = fit_calibration(
         "left", (1280, 960), MarkerDetector(lab.vision).detect(image), reference

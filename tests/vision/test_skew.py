@@ -1,6 +1,10 @@
 """Cameras that are not synchronised: the right camera captures 35 ms after the left while the
-robots drive at 15 cm/s (issue 11, point 5). Frames are rendered at their own capture instants
-from a world stepped at 5 ms, paired by capture stamp, and located."""
+robots drive at 15 cm/s (issue 11, point 5). The virtual-camera rig captures from a world stepped
+at 5 ms (the paper lab's sensor: 16 ms exposure, so moving markers smear); the frames are paired
+by capture stamp and located.
+
+A frame's light is collected over [stamp − exposure, stamp], so a moving robot appears where it
+was at mid-exposure: the truth is taken there, at t* − exposure / 2."""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ import numpy as np
 import pytest
 
 from nsblab.config import load_config
-from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World
 from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.localizer import Localizer
@@ -36,7 +40,9 @@ OVERLAP = [1, 2, 3, 4]  # robot ids in the band
 
 @pytest.fixture(scope="module")
 def lab():
-    return load_config("paper")
+    lab = load_config("paper")
+    lab.cameras[1].capture_offset_s = SKEW_S
+    return lab
 
 
 @pytest.fixture(scope="module")
@@ -45,26 +51,28 @@ def calibrations(lab):
 
 
 def drive(lab, speed_m_s: float = 0.15) -> tuple[list[list[Frame]], list[np.ndarray]]:
-    """SETS frame sets (left at k·period, right SKEW_S later) and the true poses at each set's
-    later capture."""
-    world = World(lab, np.array(POSES))
-    for i in range(len(POSES)):
-        world.set_wheel_speeds(i, speed_m_s, speed_m_s)
-    cameras = [VirtualCamera(c, lab, seed=40 + k) for k, c in enumerate(lab.cameras)]
+    """SETS frame sets from the rig, and the true poses at each set's mid-exposure of the later
+    capture (from a second world: constant wheel speeds integrate exactly to any instant)."""
+    world, truth_world = World(lab, np.array(POSES)), World(lab, np.array(POSES))
+    for w in (world, truth_world):
+        for i in range(len(POSES)):
+            w.set_wheel_speeds(i, speed_m_s, speed_m_s)
+    rig = VirtualCameraRig(lab, seed=40)
     pairer = FramePairer([c.id for c in lab.cameras], 0.040, max_wait_s=10.0)
-    offsets = {"left": 0.0, "right": SKEW_S}
-    truth = []
-    for k in range(SETS):
-        base = k * lab.period_s
-        for camera in sorted(cameras, key=lambda c: offsets[c.camera.id]):
-            t = base + offsets[camera.camera.id]
-            while world.t < t - 1e-9:
-                world.step(STEP_S)
-            pairer.add(Frame(camera.camera.id, t, camera.render(world, t)), now=t)
-        truth.append(world.poses.copy())
+    end = (SETS - 1) * lab.period_s + SKEW_S
+    while True:
+        for frame in rig.frames(world):
+            pairer.add(Frame(frame.camera_id, frame.stamp, frame.image), now=world.t)
+        if world.t >= end - 1e-9:
+            break
+        world.step(STEP_S)
     sets = []
     while (frames := pairer.pop(now=1e9)) is not None:
         sets.append(frames)
+    truth = []
+    for k in range(SETS):
+        truth_world.advance_to(k * lab.period_s + SKEW_S - lab.cameras[1].sensor.exposure_s / 2)
+        truth.append(truth_world.poses.copy())
     return sets, truth
 
 

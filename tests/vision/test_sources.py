@@ -336,7 +336,8 @@ def test_rig_sources_pull_paired_frames_from_the_virtual_cameras():
 
     stepper = threading.Thread(target=run_world)
     stepper.start()
-    reader = FrameSetReader(rig_sources(VirtualCameraRig(lab, seed=1), world, lock), 0.035)
+    tolerance = lab.vision.pair_tolerance_s
+    reader = FrameSetReader(rig_sources(VirtualCameraRig(lab, seed=1), world, lock), tolerance)
     try:
         reader.start()
         sets = [reader.next_set(timeout=5.0) for _ in range(3)]
@@ -347,7 +348,10 @@ def test_rig_sources_pull_paired_frames_from_the_virtual_cameras():
     for frames in sets:
         assert [f.camera_id for f in frames] == ["left", "right"]
         assert all(f.image is not None and f.image.shape == (240, 320, 3) for f in frames)
-        assert frames[0].stamp == frames[1].stamp  # the rig captures both at one world time
+        # the right camera's capture grid starts capture_offset_s after the left's; the world
+        # steps 10 ms, so a capture lands on the first step at or after its due time
+        skew = frames[1].stamp - frames[0].stamp
+        assert abs(skew - lab.cameras[1].capture_offset_s) <= 0.0101
     assert sets[0][0].stamp < sets[1][0].stamp < sets[2][0].stamp
 
 
