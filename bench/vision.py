@@ -1,6 +1,6 @@
 """Localizer time per pair of frames at 640×480 and 1280×960, split into its stages.
 
-    OMP_NUM_THREADS=1 python bench/vision.py [--scenes 30] [--repeat 8]
+    OMP_NUM_THREADS=1 python bench/vision.py [--scenes 30] [--repeat 8] [--blur-scenes 6]
 
 For each resolution the paper lab's two virtual cameras render random team poses; the cameras
 are calibrated from rendered reference images, as in the tests. Each pair of frames then goes
@@ -13,6 +13,14 @@ Timings on a shared machine are pessimistic; the CPU time per pair (process time
 and the CPU time of each stage on one frame (thread time) are printed too, as they are less
 sensitive to other load: on two idle cores a pair takes about one frame's detection and blob
 plus the fusion.
+
+Then, on the virtual cameras' realistic frames (sensor model: RGGB, shot and read noise, γ 2.2,
+JPEG 90), with 20 robots: the found rate (robots whose whole card is in a camera's view, found
+there once with every corner within 3 px), the position and heading errors and the measured
+corner bias δ̂ against the optical blur σ; a distorting lens (k1 = −0.045) with and without
+intrinsics (the target's error; the calibration's refusal); and cameras 35 ms apart while the
+robots drive at 15 cm/s (the fused overlap robots' disagreement, with and without bringing the
+views to one instant).
 """
 
 from __future__ import annotations
@@ -27,11 +35,19 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2
 import numpy as np
 
+from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
+from nsblab.config.schema import Intrinsics, Lab, SensorModel
 from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.layout import reference_layout
+from nsblab.sim_backend.rig import VirtualCameraRig
+from nsblab.sim_backend.scene import QUIET_ZONE_CELLS, card_side
 from nsblab.sim_backend.world import World, random_start_poses
 from nsblab.system.virtual import calibrate_virtual
+from nsblab.vision.fitting import calibrate_image
 from nsblab.vision.localizer import Localizer
+from nsblab.vision.pairing import FramePairer
+from nsblab.vision.reference import ReferenceMarker
 from nsblab.vision.sources import Frame
 
 GOALS_MS = {(640, 480): 6.0, (1280, 960): 20.0}
@@ -99,7 +115,7 @@ def cpu_per_frame(lab, calibrations, data) -> dict[str, float]:
             for frame in frames:
                 for stage, run_stage in (
                     ("detection", localizer.detectors[frame.camera_id].detect),
-                    ("blob", localizer.blobs.detect),
+                    ("blob", localizer.blobs[frame.camera_id].detect),
                 ):
                     best = math.inf
                     for _ in range(3):
@@ -121,11 +137,196 @@ def report(name: str, times: dict, cpu_ms: float, found: float, goal: float) -> 
     )
 
 
+# --- robustness on realistic frames ---------------------------------------------------------
+
+
+def lab20(width: int = 1280, height: int = 960, sigma: float = 0.9) -> Lab:
+    """The paper lab with 20 robots (marker ids 0–19), the sensor model and blur σ."""
+    lab = lab_at(width, height)
+    base = lab.robots[0]
+    lab.robots = [
+        base.model_copy(update={"id": i + 1, "marker_id": i, "link": f"socket://x:{i}"})
+        for i in range(20)
+    ]
+    for camera in lab.cameras:
+        camera.sensor = camera.sensor or SensorModel()
+        camera.blur_px = sigma
+        camera.noise_std = 0.0
+    return lab
+
+
+def whole_cards(camera: VirtualCamera, lab: Lab, world: World) -> dict[int, np.ndarray]:
+    """Marker id → true corners (px) of every robot whose whole card is in the camera's view."""
+    out = {}
+    for robot, (x, y, theta) in zip(lab.robots, world.poses, strict=True):
+        phi = theta + robot.yaw_offset_rad
+        side = card_side(lab.vision.aruco_dictionary, robot.marker_size_m, QUIET_ZONE_CELLS)
+        if camera.in_view(marker_corners(x, y, robot.marker_height_m, phi, side), 2.0).all():
+            marker = marker_corners(x, y, robot.marker_height_m, phi, robot.marker_size_m)
+            out[robot.marker_id] = camera.project(marker)
+    return out
+
+
+def random_scene(lab: Lab, seed: int) -> World:
+    world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.04))
+    rng = np.random.default_rng(1000 + seed)
+    clearance = lab.target.radius_m + lab.robots[0].body_radius_m + 0.01
+    while True:
+        p = rng.uniform([0.05, 0.05], [lab.arena.width_m - 0.05, lab.arena.height_m - 0.05])
+        if np.min(np.hypot(*(world.poses[:, :2] - p).T)) > clearance:
+            break
+    world.target.position = p
+    return world
+
+
+def blur_line(width: int, height: int, sigma: float, count: int) -> str:
+    """Found rate, pose errors and δ̂ at blur σ on ``count`` scenes of 20 robots."""
+    lab = lab20(width, height, sigma)
+    calibrations = calibrate_virtual(lab, seed=int(100 * sigma))
+    cameras = [VirtualCamera(c, lab, seed=50 + k) for k, c in enumerate(lab.cameras)]
+    found = views = 0
+    position, heading = [], []
+    with Localizer(lab, calibrations) as localizer:
+        for n in range(count):
+            world = random_scene(lab, seed=300 + n)
+            frames = [Frame(c.camera.id, 0.07 * n, c.render(world, 0.07 * n)) for c in cameras]
+            for camera, frame in zip(cameras, frames, strict=True):
+                seen: dict[int, list[np.ndarray]] = {}
+                for d in localizer.detectors[camera.camera.id].detect(frame.image):
+                    seen.setdefault(d.marker_id, []).append(d.corners)
+                for marker_id, truth in whole_cards(camera, lab, world).items():
+                    views += 1
+                    got = seen.get(marker_id, [])
+                    found += len(got) == 1 and np.linalg.norm(got[0] - truth, axis=1).max() < 3
+            poses = localizer.locate(frames)
+            for i, robot in enumerate(lab.robots):
+                pose = poses.robot(robot.id)
+                if pose is not None:
+                    x, y, theta = world.poses[i]
+                    position.append(1000 * math.hypot(pose.x - x, pose.y - y))
+                    heading.append(math.degrees(abs(math.remainder(pose.theta - theta, math.tau))))
+    bias = " / ".join(f"{c.edge_bias_px:.2f}" for c in calibrations.values())
+    return (
+        f"  σ {sigma:3.1f} px  found {100 * found / max(views, 1):5.1f} % of {views}  position "
+        f"median {np.median(position):.2f} p99 {np.percentile(position, 99):.2f} mm  heading p99 "
+        f"{np.percentile(heading, 99):.2f}°  corner bias δ̂ {bias} px  (calibration rms "
+        + " / ".join(f"{c.rms_px:.2f}" for c in calibrations.values())
+        + " px)"
+    )
+
+
+def lens_line(k1: float, count: int) -> str:
+    """Robots and target through a barrel lens with intrinsics; the refusal without them."""
+    lab = lab20()
+    for camera in lab.cameras:
+        f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+        camera.intrinsics = Intrinsics(
+            fx=f, fy=f, cx=(camera.width - 1) / 2, cy=(camera.height - 1) / 2, dist=[k1, 0, 0, 0, 0]
+        )
+    calibrations = calibrate_virtual(lab, seed=3)
+    cameras = [VirtualCamera(c, lab, seed=60 + k) for k, c in enumerate(lab.cameras)]
+    robots, target = [], []
+    with Localizer(lab, calibrations) as localizer:
+        for n in range(count):
+            world = random_scene(lab, seed=400 + n)
+            try:
+                frames = [Frame(c.camera.id, 0.07 * n, c.render(world, 0.07 * n)) for c in cameras]
+            except cv2.error:
+                continue  # the renderer's empty-remap-box fault with a lens
+            poses = localizer.locate(frames)
+            for i, robot in enumerate(lab.robots):
+                pose = poses.robot(robot.id)
+                if pose is not None:
+                    robots.append(
+                        1000 * math.hypot(pose.x - world.poses[i, 0], pose.y - world.poses[i, 1])
+                    )
+            if poses.target is not None:
+                target.append(
+                    1000
+                    * math.hypot(
+                        *(np.array([poses.target.x, poses.target.y]) - world.target.position)
+                    )
+                )
+    camera = lab.cameras[0]
+    layout = reference_layout(lab, camera)
+    image = VirtualCamera(camera, lab, seed=5).render_reference(layout)
+    reference = [ReferenceMarker(i, x, y, z, lab.robots[0].marker_size_m) for i, x, y, z in layout]
+    forced = calibrate_image(image, reference, lab.vision, camera.id, None, force=True)
+    radial = forced.residuals["radial_px_at_corner"]
+    return (
+        f"  lens k1 {k1:+.3f}: with intrinsics robots p99 {np.percentile(robots, 99):.2f} mm, "
+        f"target median {np.median(target):.2f} max {np.max(target):.2f} mm ({len(target)} "
+        f"scenes); without: {'refused' if forced.warnings else 'ACCEPTED'} (radial "
+        f"{abs(radial):.1f} px at the corner; forced rms {forced.rms_px:.2f} px, "
+        f"{len(forced.outliers)} markers dropped)"
+    )
+
+
+SKEW_POSES = [(0.78, 0.35, 1.571), (0.82, 0.62, 1.871), (0.80, 0.90, -1.571), (0.79, 1.18, -1.771)]
+
+
+def skew_line(skew_s: float, speed_m_s: float, sets: int) -> str:
+    """Overlap robots' disagreement with the cameras ``skew_s`` apart, robots at ``speed_m_s``."""
+    lab = load_config("paper")
+    lab.robots = lab.robots[: len(SKEW_POSES)]
+    lab.cameras[0].capture_offset_s, lab.cameras[1].capture_offset_s = 0.0, skew_s
+    world = World(lab, np.array(SKEW_POSES))
+    for i in range(len(SKEW_POSES)):
+        world.set_wheel_speeds(i, speed_m_s, speed_m_s)
+    rig = VirtualCameraRig(lab, seed=40)
+    pairer = FramePairer([c.id for c in lab.cameras], lab.vision.pair_tolerance_s, 10.0)
+    while world.t < (sets - 1) * lab.period_s + skew_s - 1e-9:
+        for frame in rig.frames(world):
+            pairer.add(Frame(frame.camera_id, frame.stamp, frame.image), now=world.t)
+        world.step(0.005)
+    for frame in rig.frames(world):
+        pairer.add(Frame(frame.camera_id, frame.stamp, frame.image), now=world.t)
+    frame_sets = []
+    while (frames := pairer.pop(now=1e9)) is not None:
+        frame_sets.append(frames)
+    calibrations = calibrate_virtual(lab, seed=11)
+    compensated, raw = [], []
+    with Localizer(lab, calibrations) as localizer:
+        for k, frames in enumerate(frame_sets):
+            poses = localizer.locate(frames)
+            if k >= 2:  # two sets give the velocities
+                compensated += [1000 * r.disagreement_m for r in poses.robots if len(r.cameras) > 1]
+            with Localizer(lab, calibrations, threads=False) as fresh:  # no velocity: as seen
+                raw += [
+                    1000 * r.disagreement_m
+                    for r in fresh.locate(frames).robots
+                    if len(r.cameras) > 1
+                ]
+    return (
+        f"  camera skew {1000 * skew_s:.0f} ms, robots at {100 * speed_m_s:.0f} cm/s: overlap "
+        f"disagreement median {np.median(compensated):.2f} max {np.max(compensated):.2f} mm "
+        f"(uncompensated median {np.median(raw):.2f} max {np.max(raw):.2f} mm)"
+    )
+
+
+def robustness(count: int) -> None:
+    print("found / accuracy vs blur (1280×960, 20 robots, sensor RGGB γ2.2 JPEG90):")
+    for sigma in (0.4, 0.8, 1.0, 1.2, 1.5):
+        print(blur_line(1280, 960, sigma, count), flush=True)
+    print("640×480 (4 cm markers ≈ 16 px: too small for blur > 0.5 px):")
+    for sigma in (0.4, 0.7):
+        print(blur_line(640, 480, sigma, count), flush=True)
+    print(lens_line(-0.045, count), flush=True)
+    print(skew_line(0.035, 0.15, 8), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=8)
+    parser.add_argument("--blur-scenes", type=int, default=6, help="scenes per blur level")
+    parser.add_argument(
+        "--robustness-only", action="store_true", help="skip the timing lines (blur, lens, skew)"
+    )
     args = parser.parse_args()
+    if args.robustness_only:
+        robustness(args.blur_scenes)
+        return
     print(
         f"localizer per pair of frames, ms: median / p99 (cores: {os.cpu_count()}, "
         f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')})"
@@ -146,6 +347,7 @@ def main() -> None:
                 label = f"cv2 threads {cv_threads}, {'2 workers' if threads else 'sequential'}"
                 report(label, *run(lab, calibrations, data, args.repeat, threads), goal)
         cv2.setNumThreads(default_threads)
+    robustness(args.blur_scenes)
 
 
 if __name__ == "__main__":
