@@ -138,6 +138,7 @@ class CameraStatus(_Part):
     fps: NonNegative
     markers: Count = 0
     offset_ms: Finite = Field(default=0.0, description="median capture stamp − the set's, ms")
+    edge_bias_px: Finite = Field(default=0.0, description="corner bias applied (calibration), px")
 
 
 class VisionStatus(Message):

@@ -115,9 +115,11 @@ class VisionNode:
         self._status = bus.publisher(bus.keys.vision_status, VisionStatus)
         self.seq = 0
         self.warnings_seen: Counter[str] = Counter()
+        calibrations = self.localizer.calibrations
         self._window = StatusWindow(
             [c.id for c in lab.cameras],
-            [w for cal in self.localizer.calibrations.values() for w in cal.warnings],
+            [w for cal in calibrations.values() for w in cal.warnings],
+            {c: d.edge_bias_px for c, d in self.localizer.detectors.items()},
         )
 
     def start(self) -> None:
@@ -205,9 +207,15 @@ class StatusWindow:
 
     PERIOD_S = 1.0
 
-    def __init__(self, camera_ids: list[str], calibration_warnings: list[str] = ()) -> None:
+    def __init__(
+        self,
+        camera_ids: list[str],
+        calibration_warnings: list[str] = (),
+        edge_bias_px: dict[str, float] | None = None,
+    ) -> None:
         self.camera_ids = camera_ids
         self.calibration_warnings = [w[:200] for w in calibration_warnings][:20]
+        self.edge_bias_px = edge_bias_px or {}
         self._reset(time.monotonic())
 
     def _reset(self, now: float) -> None:
@@ -256,6 +264,7 @@ class StatusWindow:
                     fps=self._frames[c] / span,
                     markers=round(self._markers[c] / sets),
                     offset_ms=1e3 * _median(self._offsets.get(c, [])),
+                    edge_bias_px=self.edge_bias_px.get(c, 0.0),
                 )
                 for c in self.camera_ids
             ],

@@ -120,7 +120,9 @@ def test_fused_overlap_agrees_within_1mm_with_35ms_skew(lab, located):
 
 def test_skew_is_in_vision_status(lab, located):
     results, _ = located
-    window = StatusWindow([c.id for c in lab.cameras], ["camera left: kept with --force"])
+    window = StatusWindow(
+        [c.id for c in lab.cameras], ["camera left: kept with --force"], {"left": 0.61}
+    )
     for result in results:
         window.add([], result, 0.01)
     status = window.status()
@@ -128,3 +130,4 @@ def test_skew_is_in_vision_status(lab, located):
     offsets = {c.camera: c.offset_ms for c in status.cameras}
     assert offsets == pytest.approx({"left": -1e3 * SKEW_S, "right": 0.0}, abs=1e-6)
     assert status.calibration_warnings == ["camera left: kept with --force"]
+    assert [c.edge_bias_px for c in status.cameras] == [0.61, 0.0]
