@@ -184,7 +184,7 @@ def fuse_target(views: Sequence[TargetView]) -> tuple[np.ndarray, list[str], flo
 
 def advance_view(view: MarkerView, velocity: tuple[float, float, float], dt: float) -> MarkerView:
     """The view moved ``dt`` seconds along ``velocity`` (vx, vy in m/s, ω in rad/s)."""
-    if dt == 0:
+    if dt == 0 or not math.isfinite(dt):  # no stamp to go by: the view as seen
         return view
     vx, vy, omega = velocity
     return replace(
@@ -202,7 +202,9 @@ class PoseTrack:
         self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.frames)
 
     def update(self, stamp: float, x: float, y: float, theta: float = 0.0) -> None:
-        """Add a sample (θ unwrapped against the previous one)."""
+        """Add a sample (θ unwrapped against the previous one); one without a stamp is ignored."""
+        if not math.isfinite(stamp):
+            return
         if self._samples:
             t0, x0, y0, theta0 = self._samples[-1]
             dt = stamp - t0

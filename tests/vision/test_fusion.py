@@ -39,3 +39,13 @@ def test_advance_view_moves_along_the_velocity():
     moved = advance_view(view, (0.15, 0.0, 1.0), 0.035)
     assert (moved.x, moved.y) == pytest.approx((0.5 + 0.15 * 0.035, 0.5))
     assert moved.theta == pytest.approx(-math.pi + 0.025)  # wrapped
+
+
+def test_a_sample_or_a_view_without_a_stamp_changes_nothing():
+    track = PoseTrack(frames=3)
+    track.update(0.0, 0.0, 0.0)
+    track.update(0.07, 0.01, 0.0)
+    track.update(float("nan"), 5.0, 5.0)
+    assert track.velocity() == pytest.approx((0.01 / 0.07, 0.0, 0.0))
+    view = MarkerView(1, "left", 0.5, 0.5, 0.0, 100.0, 1.0)
+    assert advance_view(view, (0.1, 0.1, 0.1), float("nan")) == view
