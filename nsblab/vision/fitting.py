@@ -16,8 +16,8 @@ Corner bias: the contour refinement's edges lie inside the true ones by δ px, a
 the blur, the gamma and the marker's size. The reference markers' known size measures it: δ̂
 minimises the reprojection rms of P refitted (DLT + LM, or PnP + LM) to the inliers' corners
 with every edge moved out by δ (``estimate_edge_bias``; golden-section search on [−0.5, 2] px).
-Measured on realistic frames: 8 cm references at σ 1.0 px give δ̂ ≈ 0.95 px and the rms falls
-from 0.68 px (δ = 0.5) to 0.29 px.
+Measured on the virtual cameras' sensor frames: 8 cm references at σ 1.0 px give δ̂ ≈ 1.0 px
+and the rms falls from 0.7–0.9 px (δ = 0.5) to 0.3 px; 4 cm references give δ̂ ≈ 0.5–0.6 px.
 """
 
 from __future__ import annotations
@@ -107,6 +107,10 @@ def fit_calibration(
     )
     calibration.residuals = residual_regions(calibration, inliers, world, image)
     calibration.residuals["radial_px_at_corner"] = round(check.displacement_px, 3)
+    calibration.residuals["all_markers_rms_px"] = {
+        "plain": round(check.rms_plain, 4),
+        "with_radial_term": round(check.rms_radial, 4),
+    }
     _judge_lens(calibration, check, len(ids), lens_threshold_px, force)
     return calibration
 

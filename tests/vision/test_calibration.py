@@ -271,6 +271,16 @@ def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
     assert loaded.warnings == calibration.warnings
 
 
+def test_intrinsics_that_miss_the_lens_are_a_warning(lab):
+    lens, image, reference = _lensed(lab, -0.045)
+    pinhole = lens.cameras[0].intrinsics.model_copy(update={"dist": [0.0] * 5})
+    calibration = calibrate_image(image, reference, lens.vision, "left", pinhole)
+    assert len(calibration.warnings) == 1
+    assert "the configured intrinsics do not fit this lens" in calibration.warnings[0]
+    fit = calibration.residuals["all_markers_rms_px"]
+    assert fit["with_radial_term"] < 0.5 * fit["plain"]
+
+
 @pytest.mark.parametrize("sigma", [0.4, 1.5])
 def test_no_lens_passes_the_check(lab, layout, sigma):
     image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout)
