@@ -22,7 +22,7 @@ coverage averages light, not display values), vignetting, blur and the lens act 
 the frame is kept as the sensor's linear mosaic, and the sensor adds shot and read noise, the
 gamma and the demosaic, then ``render`` round-trips the camera's JPEG. Moving things are smeared
 over the exposure: a robot whose image speed is w px/s is drawn at
-M = clip(⌈w·exposure_s / 0.5 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
+M = clip(⌈w·exposure_s / 1 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
 extrapolated along its arc from the wheel speeds; the target along its velocity) and the instants
 are averaged in linear light. With a rolling shutter each moving object is drawn as it is when
 the row of its centre is read, t + row/H · rolling_shutter_s; the stamp stays the readout start.
@@ -65,9 +65,10 @@ from nsblab.sim_backend.sensor import SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
-SMEAR_STEP_PX = 0.5  # motion blur: one drawn instant per this much image travel
+# Motion blur: one drawn instant per this much image travel (1 px, not finer: each instant
+# costs a redraw of the region, and the lens blur smooths the steps).
+SMEAR_STEP_PX = 1.0
 MAX_INSTANTS = 8
-SMEAR_SUPERSAMPLE = 2
 TEXEL_SPLIT = 4
 
 
@@ -112,6 +113,7 @@ class VirtualCamera(CameraGeometry):
         self._static = self._to_image(self._static_canvas)
         if self.sensor is not None:  # the frame is kept as the sensor's linear mosaic
             self._static = self.sensor.mosaic(self._static)
+            self.sensor.prepare_static(self._static)
         self._noise = self._noise_fields()
 
     # --- the canvas -------------------------------------------------------------------------
@@ -311,7 +313,7 @@ class VirtualCamera(CameraGeometry):
         frame = self._static.copy()
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
-        redrawn = []
+        redrawn, written = [], []
         for (x0, y0, x1, y1), inner, members in self._clusters(groups):
             if not nonempty(inner):
                 continue  # the items' blur margin reaches into the image, the items do not
@@ -320,24 +322,27 @@ class VirtualCamera(CameraGeometry):
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
-                self._put(frame, part, ix0, iy0)
+                written.append(self._put(frame, part, ix0, iy0))
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
-                self._put(frame, self._to_image(canvas, box), box[0], box[1])
+                written.append(self._put(frame, self._to_image(canvas, box), box[0], box[1]))
         if self.sensor is not None:
-            return self.sensor.develop(frame, t)
+            return self.sensor.develop_over_static(frame, written, t)
         self._add_noise(frame, t)
         return frame
 
-    def _put(self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int) -> None:
-        """Write an image region into the frame (mosaiced, with a sensor model)."""
+    def _put(
+        self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int
+    ) -> tuple[int, int, int, int]:
+        """Write an image region into the frame (mosaiced, with a sensor model); its box."""
         h, w = part.shape[:2]
         frame[y0 : y0 + h, x0 : x0 + w] = (
             part if self.sensor is None else self.sensor.mosaic(part, x0, y0)
         )
+        return x0, y0, x0 + w, y0 + h
 
     def _light(self, bgr: np.ndarray) -> np.ndarray:
         """What the optics act on: display values, or linear light with a sensor model."""
@@ -351,13 +356,12 @@ class VirtualCamera(CameraGeometry):
         ``members`` are objects as lists of instants (each a list of items); the region is
         drawn at the most instants of any member, and the drawings are averaged.
         """
-        count = max(len(m) for m in members)
-        # Smeared instants average out aliasing, so they need less supersampling.
-        s = SUPERSAMPLE if count == 1 else SMEAR_SUPERSAMPLE
+        s = SUPERSAMPLE
         background = cv2.resize(
             self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
         )
         to_canvas = _Projector(self, x0, y0, s)
+        count = max(len(m) for m in members)
         total = None
         for k in range(count):
             canvas = background.copy()
