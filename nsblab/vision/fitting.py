@@ -9,8 +9,12 @@ kept). So P is refitted on *all* seen markers with one radial term about the ima
     u_d = c + (u − c)(1 + k ρ²),   ρ = |u − c| / (half the image diagonal),
 robustly (soft-L1, 1 px scale: one misplaced marker cannot pose as a lens). k × half-diagonal is
 the radial displacement at the image corners (px): ≤ 0.2 px without a lens, 6 px for k1 = −0.01,
-26 px for k1 = −0.045. Above ``LENS_EVIDENT_PX`` and without intrinsics the calibration is
-refused (``LensError``) unless forced; with intrinsics it only warns that they do not fit.
+26 px for k1 = −0.045. A lens is evident when it exceeds ``LENS_EVIDENT_PX`` and
+``LENS_SIGNIFICANCE`` standard errors (from the fit's Jacobian): with only 4–6 markers seen the
+term is loosely determined (± 2–7 px measured) and must not pass for a lens, while real ones
+stand 20–100 standard errors out. An evident lens without intrinsics is refused (``LensError``)
+unless forced; with intrinsics it only warns that they do not fit. Markers too few to rule out
+a lens of twice the threshold are a warning.
 
 Corner bias: the contour refinement's edges lie inside the true ones by δ px, and δ depends on
 the blur, the gamma and the marker's size. The reference markers' known size measures it: δ̂
@@ -44,6 +48,7 @@ from nsblab.vision.reference import ReferenceMarker
 
 LOOSE = 4.0  # RANSAC: a sample's model proposes inliers within LOOSE × the inlier threshold
 LENS_EVIDENT_PX = 2.0  # radial displacement at the image corners that counts as a lens
+LENS_SIGNIFICANCE = 4.0  # ... and by this many standard errors
 RINGS = (("inner", 0.0, 0.35), ("middle", 0.35, 0.6), ("outer", 0.6, math.inf))  # ρ bounds
 
 
@@ -107,6 +112,7 @@ def fit_calibration(
     )
     calibration.residuals = residual_regions(calibration, inliers, world, image)
     calibration.residuals["radial_px_at_corner"] = round(check.displacement_px, 3)
+    calibration.residuals["radial_px_standard_error"] = round(check.standard_error_px, 3)
     calibration.residuals["all_markers_rms_px"] = {
         "plain": round(check.rms_plain, 4),
         "with_radial_term": round(check.rms_radial, 4),
@@ -117,11 +123,13 @@ def fit_calibration(
 
 @dataclass(frozen=True)
 class LensCheck:
-    """Radial displacement at the image corners (px) and the rms without and with it (px)."""
+    """Radial displacement at the image corners and its standard error (px), and the rms
+    without and with the radial term (px)."""
 
     displacement_px: float
     rms_plain: float
     rms_radial: float
+    standard_error_px: float = 0.0
 
 
 def radial_check(
@@ -149,7 +157,11 @@ def radial_check(
         result = least_squares(residuals, start, args=(radial,), loss="soft_l1", f_scale=1.0)
         fits.append(result)
     rms = [_robust_rms(r.fun[:-1]) for r in fits]
-    return LensCheck(float(fits[1].x[12] * half), rms[0], rms[1])
+    radial = fits[1]
+    dof = max(radial.fun.size - radial.x.size, 1)
+    covariance = np.linalg.pinv(radial.jac.T @ radial.jac) * float(radial.fun @ radial.fun) / dof
+    se = math.sqrt(max(float(covariance[12, 12]), 0.0)) * half
+    return LensCheck(float(radial.x[12] * half), rms[0], rms[1], se)
 
 
 def _robust_rms(residuals: np.ndarray) -> float:
@@ -196,9 +208,18 @@ def _judge_lens(
     calibration: CameraCalibration, check: LensCheck, seen: int, threshold_px: float, force: bool
 ) -> None:
     """Refuse (or, forced, warn about) a lens the calibration has no intrinsics for."""
-    if abs(check.displacement_px) <= threshold_px:
-        return
     camera = calibration.camera_id
+    size, se = abs(check.displacement_px), check.standard_error_px
+    hidden = LENS_SIGNIFICANCE * se  # a lens smaller than this would not stand out
+    if hidden > 2 * threshold_px and size <= threshold_px + hidden:
+        calibration.warnings.append(
+            f"camera {camera}: {seen} reference markers cannot show whether there is a lens "
+            f"(radial {check.displacement_px:+.1f} ± {se:.1f} px at the image corners): spread "
+            "more of them towards the image corners"
+        )
+        return
+    if size <= threshold_px or size <= LENS_SIGNIFICANCE * se:
+        return
     if calibration.intrinsics is not None:
         calibration.warnings.append(
             f"camera {camera}: the undistorted reference markers still show lens distortion "

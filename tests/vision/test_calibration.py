@@ -343,3 +343,18 @@ def test_edge_bias_is_in_the_file_and_old_files_load_with_half_a_pixel(tmp_path,
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(UserError, match=r"corner_refinement\.edge_bias_px must be a number"):
         CameraCalibration.load(path)
+
+
+def test_too_few_markers_to_judge_a_lens_are_a_warning_not_a_refusal(lab, layout, reference_image):
+    """Four markers near the middle: the radial term is loosely determined, never a lens."""
+    centre = np.mean([(x, y) for _, x, y, _ in layout], axis=0)
+    by_height: dict[float, list] = {}
+    for row in sorted(layout, key=lambda r: math.hypot(r[1] - centre[0], r[2] - centre[1])):
+        by_height.setdefault(round(row[3], 3), []).append(row)
+    middle = [row for rows in by_height.values() for row in rows[:2]]
+    size = lab.robots[0].marker_size_m
+    reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in middle]
+    calibration = calibrate_image(reference_image, reference, lab.vision, "left")
+    assert len(calibration.markers_used) == 4
+    assert calibration.residuals["radial_px_standard_error"] > 1.0
+    assert any("cannot show whether there is a lens" in w for w in calibration.warnings)

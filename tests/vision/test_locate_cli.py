@@ -231,19 +231,17 @@ def test_the_console_script_runs_locate(calibrated):
     assert len(json.loads(done.stdout)["robots"]) == 6
 
 
-def test_calibrate_refuses_a_lens_without_intrinsics_unless_forced(shots, lab, tmp_path, capsys):
-    folder, _ = shots
+def test_calibrate_refuses_a_lens_without_intrinsics_unless_forced(lab, tmp_path, capsys):
     lens = lab.model_copy(deep=True)
     camera = lens.cameras[0]
     f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
     camera.intrinsics = Intrinsics(
         fx=f, fy=f, cx=(camera.width - 1) / 2, cy=(camera.height - 1) / 2, dist=[-0.045, 0, 0, 0, 0]
     )
-    image = tmp_path / "lens-ref.png"
-    cv2.imwrite(
-        str(image),
-        VirtualCamera(camera, lens, seed=4).render_reference(reference_layout(lens, camera)),
-    )
+    layout = reference_layout(lens, camera)
+    image, ref = tmp_path / "lens-ref.png", tmp_path / "lens-ref.yaml"
+    cv2.imwrite(str(image), VirtualCamera(camera, lens, seed=4).render_reference(layout))
+    ref.write_text(yaml.safe_dump([{"id": i, "x": x, "y": y, "z": z} for i, x, y, z in layout]))
     out = tmp_path / "left.yaml"
     args = [
         "calibrate",
@@ -254,7 +252,7 @@ def test_calibrate_refuses_a_lens_without_intrinsics_unless_forced(shots, lab, t
         "--image",
         str(image),
         "--reference",
-        str(folder / "left-ref.yaml"),
+        str(ref),
         "--out",
         str(out),
     ]
