@@ -57,6 +57,8 @@ def load_calibrations(
             if not path.is_absolute() and config_dir is not None:
                 path = config_dir / path
             calibrations[camera.id] = CameraCalibration.load(path)
+            for warning in calibrations[camera.id].warnings:
+                event(log, "calibration kept with a warning", logging.WARNING, warning=warning)
         elif camera.source.startswith("sim://") and camera.mount is not None:
             if fit_virtual is None:
                 raise UserError(
@@ -113,7 +115,12 @@ class VisionNode:
         self._status = bus.publisher(bus.keys.vision_status, VisionStatus)
         self.seq = 0
         self.warnings_seen: Counter[str] = Counter()
-        self._window = StatusWindow([c.id for c in lab.cameras])
+        calibrations = self.localizer.calibrations
+        self._window = StatusWindow(
+            [c.id for c in lab.cameras],
+            [w for cal in calibrations.values() for w in cal.warnings],
+            {c: d.edge_bias_px for c, d in self.localizer.detectors.items()},
+        )
 
     def start(self) -> None:
         for source in self.sources:
@@ -195,12 +202,20 @@ class VisionNode:
 
 
 class StatusWindow:
-    """Per-camera frame rates and detections over about a second, for ``vision/status``."""
+    """Per-camera frame rates and detections over about a second, for ``vision/status``;
+    ``calibration_warnings`` (a calibration kept with ``--force``) go in every status."""
 
     PERIOD_S = 1.0
 
-    def __init__(self, camera_ids: list[str]) -> None:
+    def __init__(
+        self,
+        camera_ids: list[str],
+        calibration_warnings: list[str] = (),
+        edge_bias_px: dict[str, float] | None = None,
+    ) -> None:
         self.camera_ids = camera_ids
+        self.calibration_warnings = [w[:200] for w in calibration_warnings][:20]
+        self.edge_bias_px = edge_bias_px or {}
         self._reset(time.monotonic())
 
     def _reset(self, now: float) -> None:
@@ -213,6 +228,8 @@ class StatusWindow:
         self._missing: list[int] = []
         self._warnings: list[str] = []
         self._times: list[float] = []
+        self._skews: list[float] = []
+        self._offsets: dict[str, list[float]] = {c: [] for c in self.camera_ids}
 
     def add(self, frames, located: Localization, seconds: float) -> None:
         for frame in frames:
@@ -227,6 +244,9 @@ class StatusWindow:
         self._missing = list(located.missing)
         self._warnings = [w[:200] for w in located.warnings][:20]
         self._times.append(seconds)
+        self._skews.append(located.skew_s)
+        for camera, offset in located.offsets_s.items():
+            self._offsets.setdefault(camera, []).append(offset)
 
     def due(self) -> bool:
         return time.monotonic() - self._start >= self.PERIOD_S
@@ -243,6 +263,8 @@ class StatusWindow:
                     camera=c,
                     fps=self._frames[c] / span,
                     markers=round(self._markers[c] / sets),
+                    offset_ms=1e3 * _median(self._offsets.get(c, [])),
+                    edge_bias_px=self.edge_bias_px.get(c, 0.0),
                 )
                 for c in self.camera_ids
             ],
@@ -251,6 +273,14 @@ class StatusWindow:
             missing=self._missing,
             locate_ms=1e3 * times[len(times) // 2] if times else 0.0,
             warnings=self._warnings,
+            calibration_warnings=self.calibration_warnings,
+            skew_ms=1e3 * _median(self._skews),
         )
         self._reset(now)
         return message
+
+
+def _median(values: list[float]) -> float:
+    """The median of the finite values, 0 if there are none."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.median(finite)) if finite else 0.0

@@ -10,15 +10,16 @@ import yaml
 
 from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
-from nsblab.config.schema import Intrinsics
+from nsblab.config.schema import Intrinsics, Lab
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
-from nsblab.vision.calibration import CalibrationError, CameraCalibration
+from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import MarkerDetector, offset_edges
-from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.fitting import calibrate_image, fit_calibration
 from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
+from tests.support.realcam import realistic_cameras
 
 
 @pytest.fixture(scope="module")
@@ -228,3 +229,132 @@ def test_reference_files(tmp_path):
 def test_a_virtual_camera_without_a_file_needs_a_fit(lab):
     with pytest.raises(UserError, match=r"cameras\[left\]\.calibration: required \(.*no fit"):
         load_calibrations(lab, None)
+
+
+# --- lens check -----------------------------------------------------------------------------
+
+
+def _lensed(lab, k1: float) -> tuple[Lab, np.ndarray, list[ReferenceMarker]]:
+    """The lab with a barrel lens (k1) on the left camera, and that camera's reference image."""
+    lens = lab.model_copy(deep=True)
+    camera = lens.cameras[0]
+    f = (camera.width / 2) / math.tan(math.radians(camera.fov_deg) / 2)
+    camera.intrinsics = Intrinsics(
+        fx=f, fy=f, cx=(camera.width - 1) / 2, cy=(camera.height - 1) / 2, dist=[k1, 0, 0, 0, 0]
+    )
+    layout = reference_layout(lens, camera)
+    image = VirtualCamera(camera, lens, seed=5).render_reference(layout)
+    return lens, image, _reference(lens, layout)
+
+
+def test_a_lens_without_intrinsics_is_refused(lab):
+    lens, image, reference = _lensed(lab, -0.045)
+    with pytest.raises(LensError) as info:
+        calibrate_image(image, reference, lens.vision, "left")
+    message = str(info.value)
+    assert "\n" not in message
+    assert "camera left: the reference markers show lens distortion" in message
+    assert "--charuco" in message and "cameras[left].intrinsics" in message
+    assert "--force" in message
+    calibration = calibrate_image(image, reference, lens.vision, "left", lens.cameras[0].intrinsics)
+    assert calibration.warnings == []  # with the lens's intrinsics it is accepted
+    assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
+
+
+def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
+    lens, image, reference = _lensed(lab, -0.045)
+    calibration = calibrate_image(image, reference, lens.vision, "left", force=True)
+    assert len(calibration.warnings) == 1 and "lens distortion" in calibration.warnings[0]
+    assert calibration.residuals["radial_px_at_corner"] < -10  # barrel: corners pulled in
+    calibration.save(tmp_path / "left.yaml")
+    loaded = CameraCalibration.load(tmp_path / "left.yaml")
+    assert loaded.warnings == calibration.warnings
+
+
+def test_intrinsics_that_miss_the_lens_are_a_warning(lab):
+    lens, image, reference = _lensed(lab, -0.045)
+    pinhole = lens.cameras[0].intrinsics.model_copy(update={"dist": [0.0] * 5})
+    calibration = calibrate_image(image, reference, lens.vision, "left", pinhole)
+    assert len(calibration.warnings) == 1
+    assert "the configured intrinsics do not fit this lens" in calibration.warnings[0]
+    fit = calibration.residuals["all_markers_rms_px"]
+    assert fit["with_radial_term"] < 0.5 * fit["plain"]
+
+
+@pytest.mark.parametrize("sigma", [0.4, 1.5])
+def test_no_lens_passes_the_check(lab, layout, sigma):
+    image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout)
+    calibration = calibrate_image(image, _reference(lab, layout), lab.vision, "left")
+    assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
+    assert calibration.warnings == []
+
+
+def test_residuals_per_region_are_in_the_file(tmp_path, calibration):
+    regions = calibration.residuals
+    assert set(regions["rings"]) == {"inner", "middle", "outer"}
+    assert set(regions["quadrants"]) == {"tl", "tr", "bl", "br"}
+    corners = sum(r["corners"] for r in regions["rings"].values())
+    assert corners == 4 * len(calibration.markers_used)
+    assert sum(q["corners"] for q in regions["quadrants"].values()) == corners
+    worst = max(r["max_px"] for r in regions["rings"].values() if r["corners"])
+    assert worst == pytest.approx(calibration.max_px, abs=1e-3)
+    calibration.save(tmp_path / "left.yaml")
+    assert CameraCalibration.load(tmp_path / "left.yaml").residuals == regions
+
+
+# --- corner bias ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("size", "sigma", "low", "high"), [(0.08, 1.0, 0.8, 1.1), (0.04, 1.0, 0.3, 0.6)]
+)
+def test_edge_bias_is_estimated(lab, size, sigma, low, high):
+    """On realistic frames the contour corners lie δ inside, δ growing with blur and size."""
+    layout = reference_layout(lab, lab.cameras[0], size_m=size)
+    reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
+    image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout, size_m=size)
+    calibration = calibrate_image(image, reference, lab.vision, "left")
+    fixed = fit_calibration(
+        "left", (1280, 960), MarkerDetector(lab.vision).detect(image), reference
+    )
+    print(
+        f"{100 * size:.0f} cm references, σ {sigma}: δ̂ {calibration.edge_bias_px:.2f} px, "
+        f"rms {fixed.rms_px:.3f} px with 0.5 → {calibration.rms_px:.3f} px"
+    )
+    assert low <= calibration.edge_bias_px <= high
+    if size == 0.08:
+        assert calibration.rms_px <= 0.6 * fixed.rms_px
+
+
+def test_edge_bias_is_in_the_file_and_old_files_load_with_half_a_pixel(tmp_path, calibration):
+    path = tmp_path / "left.yaml"
+    calibration.save(path)
+    data = yaml.safe_load(path.read_text())
+    assert data["corner_refinement"]["edge_bias_px"] == pytest.approx(
+        calibration.edge_bias_px, abs=1e-4
+    )
+    assert CameraCalibration.load(path).edge_bias_px == pytest.approx(
+        calibration.edge_bias_px, abs=1e-4
+    )
+    del data["corner_refinement"]
+    path.write_text(yaml.safe_dump(data))
+    assert CameraCalibration.load(path).edge_bias_px == 0.5
+    data["corner_refinement"] = {"edge_bias_px": "wide"}
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(UserError, match=r"corner_refinement\.edge_bias_px must be a number"):
+        CameraCalibration.load(path)
+
+
+def test_too_few_markers_to_judge_a_lens_are_a_warning_not_a_refusal(lab, layout, reference_image):
+    """Four markers near the middle: the radial term is loosely determined, never a lens."""
+    centre = np.mean([(x, y) for _, x, y, _ in layout], axis=0)
+    by_height: dict[float, list] = {}
+    for row in sorted(layout, key=lambda r: math.hypot(r[1] - centre[0], r[2] - centre[1])):
+        by_height.setdefault(round(row[3], 3), []).append(row)
+    middle = [row for rows in by_height.values() for row in rows[:2]]
+    size = lab.robots[0].marker_size_m
+    reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in middle]
+    calibration = calibrate_image(reference_image, reference, lab.vision, "left")
+    assert len(calibration.markers_used) == 4
+    assert calibration.residuals["radial_px_standard_error"] > 1.0
+    assert any("cannot show whether there is a lens" in w for w in calibration.warnings)
