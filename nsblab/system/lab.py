@@ -120,6 +120,9 @@ class EmulatedLab:
       (what a lab machine runs under systemd) instead of this process's supervisor; the daemon
       then claims the lab's address, otherwise this process does (as ``owner``), so the lab's
       commands on this machine reach it by its name alone.
+    - ``claim=False``: nobody claims the address; the lab is reached through its lab file's
+      endpoints (an emulator standing in for a lab's hardware, which ``nsblab check`` or a later
+      ``nsblab run`` of the same lab file then uses).
     """
 
     def __init__(
@@ -137,6 +140,7 @@ class EmulatedLab:
         hub_overrides: dict[str, Any] | None = None,
         via_daemon: bool = False,
         owner: str = "emulated lab",
+        claim: bool = True,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -150,7 +154,7 @@ class EmulatedLab:
         self.nodes = list(nodes)
         self.claim = (
             None
-            if via_daemon
+            if via_daemon or not claim
             else address.claim(self.lab.lab, self.endpoint, owner, str(self.lab_path))
         )
         self._log = (self.run_dir / "nodes.log").open("a", encoding="utf-8")
