@@ -34,6 +34,10 @@ Marker convention (the renderer draws it, the localizer reads it)
   c3 = C − s/2 (u + r) with u = (cos φ, sin φ), r = (sin φ, −cos φ) (r: the marker's right).
 - A reference marker for calibration has its "up" along floor +y (φ = 90°) unless its REF entry
   gives another ``direction``: it reads upright in a top view.
+- Cards (printed by ``nsblab markers``, drawn by the virtual cameras): the marker's n+2 cells
+  (black border included) span ``marker_size_m``; a white quiet zone of ``QUIET_ZONE_CELLS``
+  cells surrounds a robot's marker, ``REFERENCE_QUIET_ZONE_CELLS`` a reference's, so the card
+  side is s·(n + 2 + 2q)/(n + 2) (``card_side``). Reference ids start at ``REFERENCE_FIRST_ID``.
 """
 
 from __future__ import annotations
@@ -45,6 +49,10 @@ import numpy as np
 
 from nsblab.config.schema import Camera, Intrinsics
 from nsblab.errors import UserError
+
+QUIET_ZONE_CELLS = 1  # white margin round a robot's marker, in marker cells
+REFERENCE_QUIET_ZONE_CELLS = 2  # printed reference cards have room for a wider margin
+REFERENCE_FIRST_ID = 20  # reference markers take ids from here up, skipping the robots'
 
 
 def marker_corners(x: float, y: float, z: float, phi: float, size_m: float) -> np.ndarray:
@@ -69,6 +77,12 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
         known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
         raise UserError(f"vision.aruco_dictionary: unknown dictionary {name!r} (known: {known})")
     return cv2.aruco.getPredefinedDictionary(code)
+
+
+def card_side(dictionary: str, marker_size_m: float, quiet_cells: int) -> float:
+    """Side (m) of a card: the marker's cells plus ``quiet_cells`` of white on every side."""
+    cells = aruco_dictionary(dictionary).markerSize + 2
+    return marker_size_m * (cells + 2 * quiet_cells) / cells
 
 
 def camera_matrix(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

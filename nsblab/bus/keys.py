@@ -13,6 +13,7 @@ Every key lives under ``nsblab/{lab}/`` so two labs (or two test runs) on one ne
 | ``sim/camera/{cam}``          | virtual cameras → vision       | CameraFrame                   |
 | ``sim/truth``                 | emulator → tests, recorder     | SimTruth                      |
 | ``sim/fault`` (query)         | tests ⇄ emulator               | SimFault → SimFault           |
+| ``sim/scene`` (query)         | tests ⇄ emulator               | SimScene → SimScene           |
 | ``node/{node}/stats`` (query) | anyone ⇄ every node            | (empty) → NodeStats           |
 | ``alive/{node}`` (liveliness) | every node                     | (token only)                  |
 
@@ -55,6 +56,7 @@ class Keys:
         self.camera_all = f"{self.prefix}/sim/camera/*"
         self.truth = f"{self.prefix}/sim/truth"  # the emulator's true world (emulated labs)
         self.sim_fault = f"{self.prefix}/sim/fault"  # fault injection into the emulated robots
+        self.sim_scene = f"{self.prefix}/sim/scene"  # hardware steps staged for the virtual cameras
         self.stats_all = f"{self.prefix}/node/*/stats"
         self.alive_all = f"{self.prefix}/alive/*"
 

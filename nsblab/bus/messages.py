@@ -339,7 +339,8 @@ class SimFault(Message):
     """Query payload (and reply) of ``sim/fault``: inject a fault into one emulated robot now.
 
     ``disconnect_for_s`` unplugs its radio link for that long (the robot keeps its last speed,
-    as a real one does); ``reboot`` power-cycles it. The reply echoes what was applied.
+    as a real one does); ``reboot`` power-cycles it; ``reconnect`` plugs the link back in now,
+    ending a disconnect early. The reply echoes what was applied.
     """
 
     KIND: ClassVar[str] = "sim_fault"
@@ -347,6 +348,37 @@ class SimFault(Message):
     robot: Count
     disconnect_for_s: NonNegative | None = None
     reboot: bool = False
+    by: Name = "operator"
+    reconnect: bool = False
+
+
+class RefCard(_Part):
+    """A reference card staged in the emulated arena: marker id, centre and face height (m)."""
+
+    id: Count
+    x: Finite
+    y: Finite
+    z: NonNegative
+    size: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = Field(
+        description="marker side, m"
+    )
+
+
+class SimScene(Message):
+    """Query payload (and reply) of ``sim/scene``: the hardware steps staged for the cameras.
+
+    Each query replaces the whole staging (``SimScene()`` is the clean lab): reference cards
+    laid out for calibration, robots whose marker is covered, robots lifted out of view, cameras
+    that deliver near-black frames (``dark``) or none at all (``silent``).
+    """
+
+    KIND: ClassVar[str] = "sim_scene"
+    kind: Literal["sim_scene"] = "sim_scene"
+    references: list[RefCard] = Field([], max_length=200)
+    covered: list[Count] = Field([], max_length=200)
+    robots_visible: bool = True
+    dark: list[Name] = Field([], max_length=32)
+    silent: list[Name] = Field([], max_length=32)
     by: Name = "operator"
 
 
@@ -480,6 +512,7 @@ JSON_KINDS: tuple[type[Message], ...] = (
     SimFault,
     SimTruth,
     VisionStatus,
+    SimScene,
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {m.KIND: m for m in (*JSON_KINDS, CameraFrame)}
 _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
@@ -494,7 +527,8 @@ _JSON_ADAPTER: TypeAdapter[Any] = TypeAdapter(
         | NodeStats
         | SimFault
         | SimTruth
-        | VisionStatus,
+        | VisionStatus
+        | SimScene,
         Field(discriminator="kind"),
     ]
 )

@@ -26,28 +26,27 @@ from collections.abc import Iterable, Sequence
 import cv2
 import numpy as np
 
-from nsblab.camera_model import CameraGeometry, aruco_dictionary
+from nsblab.camera_model import QUIET_ZONE_CELLS, CameraGeometry, aruco_dictionary, card_side
 from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
 from nsblab.sim_backend.scene import (
-    BLOCK_SIDE,
     BODY_HEIGHT_M,
     BODY_SIDE,
     BODY_TOP,
     HEADING_CUE,
     LAB_FLOOR,
-    QUIET_ZONE_CELLS,
-    REFERENCE_QUIET_ZONE_CELLS,
     TARGET_SIDE,
     TARGET_TOP,
     Card,
     Prism,
-    card_side,
+    RefPlacement,
+    Staging,
     card_texture,
     circle,
     floor_texture,
     nonempty,
     obstacles,
+    reference_groups,
     walls,
 )
 from nsblab.sim_backend.world import World
@@ -158,13 +157,19 @@ class VirtualCamera(CameraGeometry):
 
     # --- rendering --------------------------------------------------------------------------
 
-    def render(self, world: World, t: float | None = None) -> np.ndarray:
+    def render(
+        self, world: World, t: float | None = None, staging: Staging | None = None
+    ) -> np.ndarray:
         """The camera's view of the world as it is now, HxWx3 uint8 BGR.
 
         ``t`` is the capture time (default ``world.t``); the sensor noise is a function of the
         camera seed and t, so the same world rendered at the same t gives the same image.
+        ``staging`` adds what a test staged in the lab (reference cards, covered markers).
         """
-        return self._compose(self._world_groups(world), world.t if t is None else t)
+        groups = self._world_groups(world)
+        if staging is not None:
+            groups = staging.restage(groups, world.robots, self.dictionary)
+        return self._compose(groups, world.t if t is None else t)
 
     def render_reference(
         self,
@@ -174,16 +179,8 @@ class VirtualCamera(CameraGeometry):
     ) -> np.ndarray:
         """The bare floor with reference markers (id, x, y, z of the face), up along floor +y."""
         size = self.lab.robots[0].marker_size_m if size_m is None else size_m
-        side = card_side(self.dictionary, size, REFERENCE_QUIET_ZONE_CELLS)
-        groups = []
-        for marker_id, x, y, z in markers:
-            texture = card_texture(self.dictionary, int(marker_id), REFERENCE_QUIET_ZONE_CELLS)
-            card = Card(texture, x, y, z, math.pi / 2, side)
-            items: list = [card]
-            if z > 0:
-                items.insert(0, Prism(card.points()[:, :2], 0.0, z, BLOCK_SIDE, BLOCK_SIDE))
-            groups.append(items)
-        return self._compose(groups, t)
+        cards = [RefPlacement(int(i), x, y, z, size) for i, x, y, z in markers]
+        return self._compose(reference_groups(cards, self.dictionary), t)
 
     def _world_groups(self, world: World) -> list[list]:
         """Drawable items of the moving scene, grouped per object: each robot, the target."""

@@ -145,6 +145,11 @@ class RobotPort:
             self._disconnected_until = max(self._disconnected_until, time.monotonic() + seconds)
             self.counters.disconnects += 1
 
+    def reconnect(self) -> None:
+        """Plug the link back in now, ending any disconnect."""
+        with self._lock:
+            self._disconnected_until = 0.0
+
     def reboot(self) -> None:
         """Power-cycle now (the caller holds the World lock): stopped, zeroed, deaf, then banner."""
         self.firmware.reboot()
@@ -421,15 +426,19 @@ class Emulator:
         *,
         disconnect_for_s: float | None = None,
         reboot: bool = False,
+        reconnect: bool = False,
         **link_settings: float,
     ) -> LinkSettings:
         """Inject faults now; returns the link settings in force.
 
         Link settings: ``drop_reply``, ``corrupt_byte``, ``stall_probability``, ``stall_s``,
-        ``latency_mean_s``, ``latency_jitter_s``, ``baud``; plus a disconnect and a reboot.
+        ``latency_mean_s``, ``latency_jitter_s``, ``baud``; plus a disconnect and a reboot, or
+        a reconnect (first, so a fault can be undone and another injected in one call).
         """
         port = self._port(robot_id)
         settings = port.link.update(**link_settings) if link_settings else port.link.settings
+        if reconnect:
+            port.reconnect()
         if disconnect_for_s is not None:
             port.disconnect(disconnect_for_s)
         if reboot:

@@ -7,12 +7,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from nsblab.camera_model import CameraGeometry
+from nsblab.camera_model import (
+    REFERENCE_FIRST_ID,
+    REFERENCE_QUIET_ZONE_CELLS,
+    CameraGeometry,
+    card_side,
+)
 from nsblab.config.schema import Camera, Lab
 from nsblab.errors import UserError
-from nsblab.sim_backend.scene import REFERENCE_QUIET_ZONE_CELLS, card_side
 
-REFERENCE_IDS = tuple(range(20, 40))
+REFERENCE_IDS = tuple(range(REFERENCE_FIRST_ID, REFERENCE_FIRST_ID + 20))
 
 
 def reference_layout(

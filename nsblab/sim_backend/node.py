@@ -19,12 +19,20 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_frame_data
+from nsblab.bus.messages import (
+    CameraFrame,
+    SimFault,
+    SimScene,
+    SimTruth,
+    Telemetry,
+    raw_frame_data,
+)
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.logs import event
 from nsblab.sim_backend.emulator import Emulator
 from nsblab.sim_backend.rig import VirtualCameraRig
+from nsblab.sim_backend.staging import staging_of
 from nsblab.sim_backend.world import World
 
 log = logging.getLogger("nsblab.emulator")
@@ -77,6 +85,7 @@ class EmulatorNode:
         self._unix_offset = time.time() - self.emulator.now()
         self.bus.subscribe(self.bus.keys.telemetry, Telemetry, self._on_telemetry)
         self.bus.serve(self.bus.keys.sim_fault, SimFault, self._on_fault)
+        self.bus.serve(self.bus.keys.sim_scene, SimScene, self._on_scene)
         for robot_id, url in self.emulator.urls.items():
             event(log, "robot endpoint", robot=robot_id, url=url)
 
@@ -181,7 +190,10 @@ class EmulatorNode:
     def _on_fault(self, fault: SimFault) -> SimFault:
         """Inject a fault into one emulated robot now (KeyError names an unknown robot)."""
         self.emulator.inject(
-            fault.robot, disconnect_for_s=fault.disconnect_for_s, reboot=fault.reboot
+            fault.robot,
+            disconnect_for_s=fault.disconnect_for_s,
+            reboot=fault.reboot,
+            reconnect=fault.reconnect,
         )
         event(
             log,
@@ -190,9 +202,18 @@ class EmulatorNode:
             robot=fault.robot,
             disconnect_for_s=fault.disconnect_for_s,
             reboot=fault.reboot,
+            reconnect=fault.reconnect,
             by=fault.by,
         )
         return fault
+
+    def _on_scene(self, scene: SimScene) -> SimScene:
+        """Stage hardware steps for the virtual cameras (the whole staging, replaced)."""
+        staging = staging_of(scene, self.lab)
+        for rig in self.rigs:
+            rig.staging = staging
+        event(log, "scene staged", logging.WARNING, **scene.model_dump(exclude={"v", "kind"}))
+        return scene
 
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
         """Move the target as the mission asks: off towards its goal once the escort begins."""

@@ -10,6 +10,7 @@ import numpy as np
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.scene import Staging, darken
 from nsblab.sim_backend.world import World
 
 
@@ -48,6 +49,7 @@ class VirtualCameraRig:
         self._next: list[float | None] = [None] * len(mounted)
         self._seq = [0] * len(mounted)
         self._late: list[tuple[float, RenderedFrame]] = []  # (delivery time, frame)
+        self.staging = Staging()  # what a test staged in the lab (EmulatorNode's sim/scene)
 
     def camera(self, camera_id: str) -> VirtualCamera:
         for cam in self.cameras:
@@ -69,12 +71,23 @@ class VirtualCameraRig:
                 out.append(RenderedFrame(config.id, now, None, self._seq[k]))
                 continue
             late = self._rng.random() < config.late_frame
-            frame = RenderedFrame(config.id, now, cam.render(world, now), self._seq[k], late)
+            image = self._staged_view(cam, world, now)
+            if image is None:
+                continue
+            frame = RenderedFrame(config.id, now, image, self._seq[k], late)
             if late:
                 self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
             else:
                 out.append(frame)
         return sorted(out, key=lambda f: (f.stamp, f.camera_id))
+
+    def _staged_view(self, cam: VirtualCamera, world: World, now: float) -> np.ndarray | None:
+        """The camera's frame with the staging applied; None when the camera is staged silent."""
+        staging, camera_id = self.staging, cam.camera.id
+        if camera_id in staging.silent:
+            return None
+        image = cam.render(world, now, staging)
+        return darken(image, self._rng) if camera_id in staging.dark else image
 
     def _due(self, k: int, now: float) -> bool:
         """Whether camera k captures at ``now``; advances its capture clock if so."""

@@ -25,21 +25,26 @@ the renderer's floor → canvas-pixel projection (``ToCanvas``).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-from nsblab.camera_model import aruco_dictionary, marker_corners
-from nsblab.config.schema import Lab
+from nsblab.camera_model import (
+    REFERENCE_QUIET_ZONE_CELLS,
+    aruco_dictionary,
+    card_side,
+    marker_corners,
+)
+from nsblab.config.schema import Lab, Robot
 
 BODY_HEIGHT_M = 0.03  # top of a Khepera II's body
 WALL_HEIGHT_M = 0.05
 WALL_THICKNESS_M = 0.02
 OBSTACLE_HEIGHT_M = 0.08
-QUIET_ZONE_CELLS = 1  # white margin round a robot's marker, in marker cells
-REFERENCE_QUIET_ZONE_CELLS = 2  # printed reference cards have room for a wider margin
 TEXELS_PER_CELL = 8  # card texture resolution: coarser than the supersampled canvas on purpose
 FLOOR_TEXEL_M = 0.002
 FLOOR_MARGIN_M = 0.8  # floor drawn beyond the arena on every side
@@ -82,11 +87,6 @@ def card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarra
         marker, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=CARD_WHITE
     )
     return cv2.cvtColor(card, cv2.COLOR_GRAY2BGR)
-
-
-def card_side(dictionary: str, marker_size_m: float, quiet_cells: int) -> float:
-    cells = aruco_dictionary(dictionary).markerSize + 2
-    return marker_size_m * (cells + 2 * quiet_cells) / cells
 
 
 def circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
@@ -244,3 +244,77 @@ def obstacles(lab: Lab) -> list[Prism]:
         for o in lab.arena.obstacles
         if o.radius_m > 0
     ]
+
+
+# --- staging: what a person in the lab would set up for a test ------------------------------
+
+
+@dataclass(frozen=True)
+class RefPlacement:
+    """A reference card laid out in the arena: marker id, centre (x, y), face height z, side."""
+
+    id: int
+    x: float
+    y: float
+    z: float
+    size_m: float
+
+
+@dataclass(frozen=True)
+class Staging:
+    """The hardware steps staged on the emulated lab (``sim/scene``); the default is a clean lab.
+
+    ``references`` are cards placed for calibration, ``covered`` robots wear a blank card (their
+    marker hidden), ``robots_visible=False`` lifts every robot out of view; cameras in ``dark``
+    deliver near-black frames (lens cap, lights off) and those in ``silent`` deliver none.
+    """
+
+    references: tuple[RefPlacement, ...] = ()
+    covered: frozenset[int] = frozenset()
+    robots_visible: bool = True
+    dark: frozenset[str] = frozenset()
+    silent: frozenset[str] = frozenset()
+
+    def restage(self, groups: list[list], robots: Sequence[Robot], dictionary: str) -> list[list]:
+        """A camera's drawable groups (one per robot, in ``robots`` order, then the rest) staged."""
+        robot_groups, rest = groups[: len(robots)], groups[len(robots) :]
+        if not self.robots_visible:
+            robot_groups = []
+        else:
+            robot_groups = [
+                [blank(i) if r.id in self.covered else i for i in g]
+                for r, g in zip(robots, robot_groups, strict=True)
+            ]
+        return robot_groups + rest + reference_groups(self.references, dictionary)
+
+
+def blank(item: object) -> object:
+    """A card with its marker covered (same white card, no marker); other items unchanged."""
+    if not isinstance(item, Card):
+        return item
+    texture = np.full_like(item.texture, CARD_WHITE)
+    return Card(texture, item.x, item.y, item.z, item.phi, item.side_m)
+
+
+def reference_groups(references: Sequence[RefPlacement], dictionary: str) -> list[list]:
+    """Reference cards (up along floor +y), each on a grey block when its face is above floor."""
+    groups = []
+    for ref in references:
+        side = card_side(dictionary, ref.size_m, REFERENCE_QUIET_ZONE_CELLS)
+        texture = card_texture(dictionary, ref.id, REFERENCE_QUIET_ZONE_CELLS)
+        card = Card(texture, ref.x, ref.y, ref.z, math.pi / 2, side)
+        items: list = [card]
+        if ref.z > 0:
+            items.insert(0, Prism(card.points()[:, :2], 0.0, ref.z, BLOCK_SIDE, BLOCK_SIDE))
+        groups.append(items)
+    return groups
+
+
+DARK_GAIN = 0.02  # a capped lens or a dark room still leaks a little light
+DARK_NOISE_STD = 1.5  # grey levels of sensor noise left in a dark frame
+
+
+def darken(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a camera with its lens capped delivers instead of ``image``."""
+    noise = rng.normal(0.0, DARK_NOISE_STD, image.shape)
+    return np.clip(image * DARK_GAIN + 2.0 + noise, 0, 255).astype(np.uint8)
