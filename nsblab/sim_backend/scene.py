@@ -311,10 +311,19 @@ def reference_groups(references: Sequence[RefPlacement], dictionary: str) -> lis
 
 
 DARK_GAIN = 0.02  # a capped lens or a dark room still leaks a little light
-DARK_NOISE_STD = 1.5  # grey levels of sensor noise left in a dark frame
+DARK_NOISE_LEVELS = 5  # sensor noise left in a dark frame: 0..4 grey levels, std √2
 
 
 def darken(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """What a camera with its lens capped delivers instead of ``image``."""
-    noise = rng.normal(0.0, DARK_NOISE_STD, image.shape)
-    return np.clip(image * DARK_GAIN + 2.0 + noise, 0, 255).astype(np.uint8)
+    """What a camera with its lens capped delivers instead of ``image``.
+
+    The sensor noise is uniform over ``DARK_NOISE_LEVELS`` grey levels, drawn per 4×4 block
+    and kept in 8 bits: per pixel in float64 it took 0.23 s a frame, which halved the rate of
+    every camera of the emulator (they share one loop).
+    """
+    h, w = image.shape[:2]
+    blocks = rng.integers(0, DARK_NOISE_LEVELS, ((h + 3) // 4, (w + 3) // 4), dtype=np.uint8)
+    noise = cv2.resize(blocks, (w, h), interpolation=cv2.INTER_NEAREST)
+    if image.ndim == 3:
+        noise = cv2.merge([noise] * image.shape[2])
+    return cv2.add(cv2.convertScaleAbs(image, alpha=DARK_GAIN), noise)
