@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("nsblab.sim_backend.render_command", "write the virtual cameras' views as PNG"),
     "calibrate": ("nsblab.vision.commands", "fit a camera's image→floor mapping"),
     "locate": ("nsblab.vision.commands", "the floor poses seen in still images, as JSON"),
+    "markers": ("nsblab.vision.markers", "print-ready marker cards and the reference layout"),
     "router": ("nsblab.bus.commands", "run a Zenoh router joining the lab's machines"),
     "estop": ("nsblab.bus.commands", "stop every robot of the lab (latched until --reset)"),
     "mission": ("nsblab.bus.mission_command", "start, pause, resume, stop or read the mission"),
