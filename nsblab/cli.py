@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("nsblab.vision.commands", "fit a camera's image→floor mapping"),
     "locate": ("nsblab.vision.commands", "the floor poses seen in still images, as JSON"),
     "markers": ("nsblab.vision.markers", "print-ready marker cards and the reference layout"),
+    "capture": ("nsblab.vision.capture", "a still (or the mean of N frames) from one camera"),
     "router": ("nsblab.bus.commands", "run a Zenoh router joining the lab's machines"),
     "estop": ("nsblab.bus.commands", "stop every robot of the lab (latched until --reset)"),
     "mission": ("nsblab.bus.mission_command", "start, pause, resume, stop or read the mission"),

@@ -184,6 +184,24 @@ class Intrinsics(Strict):
     dist: list[float] = []
 
 
+class CaptureSettings(Strict):
+    """What ``nsblab capture`` asks of a real camera (OpenCV/V4L2); None leaves the camera's own.
+
+    Each is set with ``cv2.VideoCapture.set`` and read back; a camera that ignores one is
+    reported, not an error. Units are the driver's (V4L2 ``exposure``: 100 µs).
+    """
+
+    fourcc: str | None = Field(None, pattern=r"^[A-Z0-9]{4}$")  # MJPG: 1280×960 at 15 fps on USB 2
+    fps: PositiveFloat | None = None
+    auto_exposure: bool | None = None  # V4L2 CAP_PROP_AUTO_EXPOSURE: 1 manual, 3 auto
+    exposure: float | None = None
+    gain: NonNegativeFloat | None = None
+    auto_white_balance: bool | None = None
+    white_balance_k: Annotated[int, Field(ge=2000, le=10000)] | None = None
+    autofocus: bool | None = None  # off for a fixed overhead camera
+    focus: NonNegativeFloat | None = None
+
+
 class Camera(Strict):
     """One camera: its source string and, for the virtual camera, how it is mounted."""
 
@@ -202,6 +220,7 @@ class Camera(Strict):
     vignetting: Probability = 0.25
     drop_frame: Probability = 0.0
     late_frame: Probability = 0.0
+    capture: CaptureSettings = CaptureSettings()  # real cameras: exposure, format (nsblab capture)
 
 
 class HsvRange(Strict):
