@@ -341,7 +341,7 @@ def check_cameras(
     watches = [CameraWatch(c) for c in lab.cameras]
     stop = threading.Event()
     window_end = time.monotonic() + window_s
-    readers = [start_watch(w, bus, config_dir, stop) for w in watches]
+    readers = [start_watch(w, lab, bus, config_dir, stop) for w in watches]
     calibrations = {c.id: load_calibration(lab, c, config_dir) for c in lab.cameras}
     time.sleep(max(0.0, window_end - time.monotonic()))
     stop.set()
@@ -362,17 +362,17 @@ def check_cameras(
 
 
 def start_watch(
-    watch: CameraWatch, bus: Bus | None, config_dir: Path, stop: threading.Event
+    watch: CameraWatch, lab: Lab, bus: Bus | None, config_dir: Path, stop: threading.Event
 ) -> threading.Thread:
-    """Collect the camera's frames until ``stop``: a virtual camera's from its bus key, a real
-    one's from its source, in a thread of its own."""
-    reader = _read_bus if watch.camera.source.startswith("sim://") else _read_source
-    thread = threading.Thread(
-        target=reader,
-        args=(watch, bus if reader is _read_bus else config_dir, stop),
-        name=f"check-{watch.camera.id}",
-        daemon=True,
-    )
+    """Collect the camera's frames until ``stop``, in a thread of its own: a virtual camera's
+    from its bus key (decoding only the newest at the end), a real one's from its source with
+    the lab file's capture settings, as ``nsblab capture`` opens it."""
+    if watch.camera.source.startswith("sim://"):
+        target, args = _read_bus, (watch, bus, stop)
+    else:
+        target, args = _read_source, (watch, lab, config_dir, stop)
+    thread = threading.Thread(target=target, args=args, name=f"check-{watch.camera.id}")
+    thread.daemon = True  # a device hung in its grab must not hold the process
     thread.start()
     return thread
 
@@ -387,11 +387,11 @@ def _read_bus(watch: CameraWatch, bus: Bus | None, stop: threading.Event) -> Non
     subscriber.close()
 
 
-def _read_source(watch: CameraWatch, config_dir: Path, stop: threading.Event) -> None:
-    from nsblab.vision.sources import open_source
+def _read_source(watch: CameraWatch, lab: Lab, config_dir: Path, stop: threading.Event) -> None:
+    from nsblab.vision.capture import open_live
 
     try:
-        source = open_source(watch.camera, config_dir)
+        source = open_live(watch.camera, lab, None, config_dir)
     except UserError as exc:
         watch.error = str(exc)
         return

@@ -27,6 +27,7 @@ from nsblab.system import check
 from nsblab.system.lab import EmulatedLab, free_port
 from nsblab.system.supervisor import nsblab_command
 from nsblab.system.virtual import calibrate_virtual
+from tests.support.probe import wait_until
 
 CHECK_BUDGET_S = 15.0  # the bound on one check
 
@@ -44,6 +45,8 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedLab]:
     )
     write_calibrations(emulated.lab_path)
     with emulated:
+        links = [Path(r.link) for r in emulated.lab.robots]
+        wait_until(lambda: all(link.exists() for link in links), 30, "the emulator's links")
         yield emulated
 
 
