@@ -58,6 +58,7 @@ from nsblab.bus.session import Bus
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Camera, Lab, Robot
 from nsblab.errors import UserError
+from nsblab.system.nodes import parse_robot_ids
 
 Status = Literal["ok", "FAIL", "skip"]
 SECTIONS = ("zenoh", "links", "cameras", "markers", "estop")
@@ -101,16 +102,22 @@ def skip(item: str, detail: str) -> Line:
 
 
 def run_check(
-    lab: Lab, config_dir: Path, window_s: float = 3.0, only: Iterable[str] | None = None
+    lab: Lab,
+    config_dir: Path,
+    window_s: float = 3.0,
+    only: Iterable[str] | None = None,
+    robots: list[int] | None = None,
 ) -> list[Line]:
-    """Every line of the check (see the module docstring); UserError if the lab is running."""
+    """Every line of the check (see the module docstring); UserError if the lab is running.
+
+    ``robots``: the links (and e-stop) of these robots only, e.g. a Bluetooth gateway's."""
     sections = expand_sections(only)
     bus, session_line = open_check_bus(lab)
     lines = [session_line]
     try:
         if bus is not None:
             refuse_if_running(lab, bus)
-        links = LinkProbes(lab) if "links" in sections else None
+        links = LinkProbes(lab, robots) if "links" in sections else None
         endpoints = Background(lambda: zenoh_endpoint_lines(lab)) if "zenoh" in sections else None
         cameras = []
         if "cameras" in sections:
@@ -120,7 +127,7 @@ def run_check(
         link_lines = links.lines() if links is not None else []
         lines += link_lines + cameras
         if "estop" in sections:
-            lines.append(estop_line(lab, bus, green_robots(link_lines)))
+            lines.append(estop_line(lab, bus, link_lines))
     finally:
         if bus is not None:
             bus.close()
@@ -138,8 +145,9 @@ def expand_sections(only: Iterable[str] | None) -> set[str]:
     return asked | {need for s in asked for need in NEEDS.get(s, ())}
 
 
-def green_robots(link_lines: list[Line]) -> list[int]:
-    return [int(line.item.split()[-1]) for line in link_lines if line.status == "ok"]
+def robots_of(link_lines: list[Line], green: bool) -> list[int]:
+    """The robots whose link line is (``green``) or is not ok."""
+    return [int(line.item.split()[-1]) for line in link_lines if (line.status == "ok") == green]
 
 
 # --- zenoh ----------------------------------------------------------------------------------
@@ -242,13 +250,13 @@ class LinkProbes:
     """Every robot's link probed at once, each in a daemon thread: a probe still blocked in
     ``open()`` at the deadline is reported and left behind (the process does not join it)."""
 
-    def __init__(self, lab: Lab) -> None:
-        self.robots = lab.robots
+    def __init__(self, lab: Lab, robot_ids: list[int] | None = None) -> None:
+        self.robots = [r for r in lab.robots if robot_ids is None or r.id in robot_ids]
         self.deadline = time.monotonic() + LINK_DEADLINE_S
         self.results: dict[int, Line] = {}
         self._threads = [
             threading.Thread(target=self._run, args=(r,), name=f"check-robot-{r.id}", daemon=True)
-            for r in lab.robots
+            for r in self.robots
         ]
         for thread in self._threads:
             thread.start()
@@ -586,10 +594,10 @@ def _arena(lab: Lab) -> str:
 # --- e-stop ---------------------------------------------------------------------------------
 
 
-def estop_line(lab: Lab, bus: Bus | None, robots: list[int]) -> Line:
-    """The driver's code drives the green robots; an e-stop is sent; each must acknowledge it
-    on its state and be at rest (``E`` = 0,0)."""
-    left_out = [r.id for r in lab.robots if r.id not in robots]
+def estop_line(lab: Lab, bus: Bus | None, link_lines: list[Line]) -> Line:
+    """The driver's code drives the robots whose link is green; an e-stop is sent; each must
+    acknowledge it on its state and be at rest (``E`` = 0,0)."""
+    robots, left_out = robots_of(link_lines, green=True), robots_of(link_lines, green=False)
     if bus is None:
         return skip("e-stop", "not judged: no zenoh session (see its line)")
     if not robots:
@@ -773,6 +781,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "links; e.g. links,estop on a Bluetooth gateway, cameras,markers on the camera PC)",
     )
     check.add_argument(
+        "--robots",
+        help="check these robots' links (and the e-stop) only, comma-separated ids, e.g. the "
+        "ones a Bluetooth gateway owns (default: every robot)",
+    )
+    check.add_argument(
         "--window", type=float, default=3.0, help="seconds of frames measured per camera (3)"
     )
     check.set_defaults(func=run_check_command)
@@ -784,10 +797,11 @@ def run_check_command(args: argparse.Namespace) -> int:
         raise UserError(f"--window {args.window}: must be 0.5..10 s")
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     lab = load_config(args.config)
+    robots = parse_robot_ids(args.robots, lab)
     config_dir = resolve_config_path(args.config).resolve().parent
     # The in-process driver's warnings (e-stop engaged, robot stopped) are the check's lines.
     logging.getLogger("nsblab.driver").setLevel(logging.ERROR)
-    lines = run_check(lab, config_dir, args.window, only)
+    lines = run_check(lab, config_dir, args.window, only, robots)
     seconds = time.perf_counter() - started
     if args.json:
         print(as_json(lab, lines, seconds))

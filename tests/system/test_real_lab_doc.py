@@ -92,7 +92,9 @@ SCENARIO: dict[str, Expect] = {
     + f"sheets/references.yaml --charuco {CHARUCO_BOARDS} --board 7x5 --square 0.04 "
     "--marker 0.03": Expect(says=("intrinsics from 10 ChArUco image(s)",)),
     "nsblab check --config lab.yaml": Expect(says=("all ok",)),
-    "nsblab check --config lab.yaml --only links,estop": Expect(says=("e-stop ", "all ok")),
+    "nsblab check --config lab.yaml --only links,estop --robots 1,2,3": Expect(
+        says=("acknowledged by robot(s) 1, 2, 3 in", "all ok")
+    ),
     "nsblab check --config lab.yaml --only cameras,markers": Expect(says=("target ", "all ok")),
     "nsblab run --config lab.yaml": Expect(background=True),
     "nsblab monitor --config lab.yaml --once": Expect(says=("seen by both",)),
