@@ -18,7 +18,9 @@ detail names that line), so one fault turns one line red:
 - ``camera ID``: frames over the window at ≥ ``FPS_FRACTION`` of the camera's rate (capture
   stamps: fps = (n − 1)/(t_last − t_first)), no gap of ``MAX_GAP_PERIODS`` periods, the
   configured size, a mean grey level in ``GREY_RANGE`` and a spread (std) ≥ ``MIN_CONTRAST``;
-- ``calibration ID``: the file loads and ``vision.calibration.judge`` finds nothing wrong;
+- ``calibration ID``: the file loads, was fitted for this camera at its size, its residuals
+  are within ``CALIBRATION_LIMITS`` with ``MIN_CALIBRATION_MARKERS`` used and no outlier, and it
+  is not older than ``MAX_CALIBRATION_AGE_DAYS`` (its ``created`` stamp);
 - ``marker robot N``: in the newest frame of each usable camera (camera and calibration green),
   seen by at least one, not twice in one image, the cameras agreeing within
   ``vision.disagreement_warn_m``, inside the arena (+ ``leave_margin_m``);
@@ -34,6 +36,7 @@ Exit code 0 when every line is ok, 1 otherwise, 2 for bad input (``UserError``).
 from __future__ import annotations
 
 import argparse
+import datetime
 import errno
 import json
 import logging
@@ -49,6 +52,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import yaml
 
 from nsblab.bus import address
 from nsblab.bus.connection import BusError
@@ -73,6 +77,15 @@ FPS_FRACTION = 0.8
 MAX_GAP_PERIODS = 3.0
 GREY_RANGE = (20.0, 235.0)
 MIN_CONTRAST = 8.0
+# What a good calibration is (docs/real-lab.md, section 7): about 3× the emulator's own fit.
+CALIBRATION_LIMITS = {
+    "rms_px": (1.0, "px"),
+    "max_px": (2.5, "px"),
+    "rms_mm": (2.0, "mm"),
+    "max_mm": (5.0, "mm"),
+}
+MIN_CALIBRATION_MARKERS = 8
+MAX_CALIBRATION_AGE_DAYS = 180.0  # a camera's mount settles and drifts: calibrate twice a year
 DRIVER_UP_S = 3.0  # the in-process driver's links up again after the probes closed them
 ESTOP_ACK_S = 1.5
 
@@ -487,10 +500,14 @@ def load_calibration(lab: Lab, camera: Camera, config_dir: Path) -> CalibrationR
         calibration = CameraCalibration.load(path)
     except UserError as exc:
         return None, [str(exc)]
-    return calibration, calibration_problems(lab, camera, calibration)
+    problems = calibration_problems(camera, calibration)
+    age = calibration_age_days(path)
+    if age is not None and age > MAX_CALIBRATION_AGE_DAYS:
+        problems.append(f"stale: calibrated {age:.0f} days ago (max {MAX_CALIBRATION_AGE_DAYS:g})")
+    return calibration, problems
 
 
-def calibration_problems(lab: Lab, camera: Camera, calibration: Any) -> list[str]:
+def calibration_problems(camera: Camera, calibration: Any) -> list[str]:
     """What is wrong with a loaded calibration for this camera (empty: good)."""
     problems = []
     if calibration.camera_id != camera.id:
@@ -498,7 +515,30 @@ def calibration_problems(lab: Lab, camera: Camera, calibration: Any) -> list[str
     if tuple(calibration.image_size) != (camera.width, camera.height):
         w, h = calibration.image_size
         problems.append(f"fitted at {w}×{h}, camera is {camera.width}×{camera.height}")
+    for figure, (limit, unit) in CALIBRATION_LIMITS.items():
+        value = getattr(calibration, figure)
+        if value > limit:
+            problems.append(f"{figure.replace('_', ' ')} {value:.2f} > {limit:g} {unit}")
+    if len(calibration.markers_used) < MIN_CALIBRATION_MARKERS:
+        used = len(calibration.markers_used)
+        problems.append(f"{used} reference markers used (at least {MIN_CALIBRATION_MARKERS})")
+    if calibration.outliers:
+        refs = ", ".join(str(i) for i in calibration.outliers)
+        problems.append(f"outliers: re-measure ref {refs}")
     return problems
+
+
+def calibration_age_days(path: Path) -> float | None:
+    """Days since the file's ``created`` stamp (None when it has none, or not ISO 8601)."""
+    try:
+        created = yaml.safe_load(path.read_text(encoding="utf-8")).get("created")
+        when = datetime.datetime.fromisoformat(str(created))
+    except (OSError, ValueError, AttributeError, yaml.YAMLError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    return (now - when).total_seconds() / 86400
 
 
 def calibration_lines_of(camera: Camera, result: CalibrationResult) -> Line:

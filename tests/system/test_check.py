@@ -8,6 +8,7 @@ as a user would, and puts the staging back in a ``finally``.
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import socket
@@ -190,6 +191,25 @@ def test_covered_marker_turns_only_its_line_red(lab: EmulatedLab) -> None:
 
 
 @pytest.mark.slow
+def test_stale_calibration_turns_only_its_line_red(lab: EmulatedLab) -> None:
+    path = lab.run_dir / "left.yaml"
+    fresh = path.read_text(encoding="utf-8")
+    data = yaml.safe_load(fresh)
+    old = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(days=400)
+    data["created"] = old.isoformat(timespec="seconds")
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    try:
+        result = report(lab.lab_path)
+    finally:
+        path.write_text(fresh, encoding="utf-8")
+    assert not_ok(result) == {"calibration left": "FAIL"}, result
+    assert "stale: calibrated 400 days ago (max 180)" in line(result, "calibration left")["detail"]
+    assert all(
+        "seen by right" in line(result, f"marker robot {r.id}")["detail"] for r in lab.lab.robots
+    )
+
+
+@pytest.mark.slow
 def test_check_refuses_a_running_lab(lab: EmulatedLab) -> None:
     token = lab.bus.session.liveliness().declare_token(lab.bus.keys.alive("driver"))
     try:
@@ -257,6 +277,21 @@ def test_probe_past_the_deadline_is_pending_not_hung(
     (result,) = check.LinkProbes(lab).lines()
     assert time.monotonic() - started < 0.6
     assert result.status == "FAIL" and "Bluetooth connect still pending" in result.detail
+
+
+def test_calibration_over_its_limits_names_each_problem(tmp_path: Path) -> None:
+    lab = load_config("paper")
+    camera = lab.cameras[0]
+    calibration = calibrate_virtual(lab)[camera.id]
+    assert check.calibration_problems(camera, calibration) == []
+    calibration.rms_px, calibration.outliers = 1.8, [27]
+    calibration.markers_used = calibration.markers_used[:5]
+    assert check.calibration_problems(camera.model_copy(update={"width": 640}), calibration) == [
+        "fitted at 1280×960, camera is 640×960",
+        "rms px 1.80 > 1 px",
+        "5 reference markers used (at least 8)",
+        "outliers: re-measure ref 27",
+    ]
 
 
 def test_only_adds_what_a_section_judges_on() -> None:
