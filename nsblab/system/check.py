@@ -127,6 +127,9 @@ def run_check(
     sections = expand_sections(only)
     bus, session_line = open_check_bus(lab)
     lines = [session_line]
+    # Without the lab's session, the e-stop line still runs the driver on a local one: what it
+    # checks (the driver's code, the links) does not need the network.
+    local = bus or local_bus(lab)
     try:
         if bus is not None:
             refuse_if_running(lab, bus)
@@ -140,10 +143,10 @@ def run_check(
         link_lines = links.lines() if links is not None else []
         lines += link_lines + cameras
         if "estop" in sections:
-            lines.append(estop_line(lab, bus, link_lines))
+            lines.append(estop_line(lab, local, link_lines))
     finally:
-        if bus is not None:
-            bus.close()
+        if local is not None:
+            local.close()
     return lines
 
 
@@ -185,6 +188,22 @@ def open_check_bus(lab: Lab) -> tuple[Bus | None, Line]:
         return None, fail("zenoh session", str(exc))
     where = ", ".join(lab.zenoh.connect) or "no endpoint (this machine only)"
     return bus, ok("zenoh session", f"{lab.zenoh.mode} session opened, connecting to {where}")
+
+
+def local_bus(lab: Lab) -> Bus | None:
+    """A session of this process alone (a peer with no endpoints), or None if even that fails."""
+    try:
+        return Bus(
+            lab,
+            f"check-{os.getpid()}",
+            announce=False,
+            mode="peer",
+            connect=[],
+            listen=[],
+            replace_endpoints=True,
+        )
+    except BusError:
+        return None
 
 
 def refuse_if_running(lab: Lab, bus: Bus) -> None:
@@ -347,6 +366,7 @@ class CameraWatch:
     stamps: list[float] = field(default_factory=list)
     last: Any = None  # the newest frame, decoded at the end (a CameraFrame or an image)
     error: str | None = None  # the source could not be opened
+    unjudged: str | None = None  # why the camera could not be watched at all (a skip)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def add(self, stamp: float, last: Any) -> None:
@@ -400,7 +420,7 @@ def start_watch(
 
 def _read_bus(watch: CameraWatch, bus: Bus | None, stop: threading.Event) -> None:
     if bus is None:
-        watch.error = "no zenoh session to receive sim:// frames on (see its line)"
+        watch.unjudged = "not judged: no zenoh session to receive sim:// frames on (see its line)"
         return
     key = bus.keys.camera(watch.camera.id)
     subscriber = bus.subscribe(key, CameraFrame, lambda f, _k: watch.add(f.stamp, f))
@@ -436,6 +456,8 @@ def newest_image(watch: CameraWatch) -> np.ndarray | None:
 def camera_line(watch: CameraWatch, image: np.ndarray | None, window_s: float) -> Line:
     camera = watch.camera
     item = f"camera {camera.id}"
+    if watch.unjudged is not None:
+        return skip(item, watch.unjudged)
     if watch.error is not None:
         return fail(item, watch.error)
     stamps = sorted(watch.stamps)
@@ -639,7 +661,7 @@ def estop_line(lab: Lab, bus: Bus | None, link_lines: list[Line]) -> Line:
     acknowledge it on its state and be at rest (``E`` = 0,0)."""
     robots, left_out = robots_of(link_lines, green=True), robots_of(link_lines, green=False)
     if bus is None:
-        return skip("e-stop", "not judged: no zenoh session (see its line)")
+        return skip("e-stop", "not judged: no zenoh session, not even a local one (see its line)")
     if not robots:
         return skip("e-stop", "not judged: no robot's link is green")
     line = _estop_round(lab, bus, robots)

@@ -210,6 +210,27 @@ def test_stale_calibration_turns_only_its_line_red(lab: EmulatedLab) -> None:
 
 
 @pytest.mark.slow
+def test_router_down_fails_the_zenoh_lines_and_skips_what_needs_it(lab: EmulatedLab) -> None:
+    """A client lab whose router is down: the links and the e-stop are still judged (on a
+    session of the check alone), the virtual cameras cannot be, and say so."""
+    data = yaml.safe_load(lab.lab_path.read_text(encoding="utf-8"))
+    router = f"tcp/127.0.0.1:{free_port()}"
+    data["zenoh"] = {"mode": "client", "connect": [router], "listen": []}
+    client_lab = lab.run_dir / "client-lab.yaml"
+    client_lab.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    result = report(client_lab)
+    statuses = not_ok(result)
+    assert {k: v for k, v in statuses.items() if v == "FAIL"} == {
+        "zenoh session": "FAIL",
+        f"zenoh {router}": "FAIL",
+    }
+    assert set(statuses) == {"zenoh session", f"zenoh {router}", "camera left", "camera right"} | {
+        f"marker robot {r.id}" for r in lab.lab.robots
+    } | {"target"}
+    assert line(result, "e-stop")["status"] == "ok"
+
+
+@pytest.mark.slow
 def test_check_refuses_a_running_lab(lab: EmulatedLab) -> None:
     token = lab.bus.session.liveliness().declare_token(lab.bus.keys.alive("driver"))
     try:
