@@ -212,7 +212,17 @@ class EmulatorNode:
         staging = staging_of(scene, self.lab)
         for rig in self.rigs:
             rig.staging = staging
-        event(log, "scene staged", logging.WARNING, **scene.model_dump(exclude={"v", "kind"}))
+        event(
+            log,
+            "scene staged",
+            logging.WARNING,
+            references=len(scene.references),
+            covered=scene.covered,
+            robots_visible=scene.robots_visible,
+            dark=scene.dark,
+            silent=scene.silent,
+            by=scene.by,
+        )
         return scene
 
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:

@@ -23,6 +23,7 @@ import os
 import queue
 import re
 import threading
+import time
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -192,9 +193,9 @@ def _pusher(source: SimSource):
 def watch(
     source: CameraSource, frames: int, keep: int = 1, timeout_s: float = DEFAULT_TIMEOUT_S
 ) -> tuple[list[Frame], CaptureReport]:
-    """Read ``frames`` frames with an image (waiting up to ``timeout_s`` for each); the last
-    ``keep`` of them and the report. Reads run in a thread, so a device that hangs in its
-    grab cannot hang the caller."""
+    """Read ``frames`` frames with an image (waiting up to ``timeout_s`` for each, or until the
+    source ends); the last ``keep`` of them and the report. Reads run in a thread, so a device
+    that hangs in its grab cannot hang the caller."""
     got: queue.Queue[Frame] = queue.Queue()
     stop = threading.Event()
 
@@ -208,12 +209,16 @@ def watch(
     reader.start()
     images: list[Frame] = []
     failed = 0
+    deadline = time.monotonic() + timeout_s
     try:
         while len(images) < frames:
             try:
-                frame = got.get(timeout=timeout_s)
+                frame = got.get(timeout=0.05)
             except queue.Empty:
-                break
+                if not reader.is_alive() or time.monotonic() > deadline:
+                    break  # the source ended, or went quiet for timeout_s
+                continue
+            deadline = time.monotonic() + timeout_s
             if frame.image is None:
                 failed += 1
             else:

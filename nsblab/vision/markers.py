@@ -130,7 +130,7 @@ def arena_layout(
     """
     robot = lab.robots[0]
     heights = (0.0, robot.marker_height_m) if heights is None else tuple(heights)
-    ids = reference_ids(lab, cols * rows, hint=f"--grid smaller than {cols}x{rows}")
+    ids = reference_ids(lab, cols * rows, hint=f"--grid {smaller_grid(lab, cols, rows)}")
     xs = (
         np.linspace(gap_m, lab.arena.width_m - gap_m, cols) if cols > 1 else [lab.arena.width_m / 2]
     )
@@ -150,6 +150,19 @@ def arena_layout(
         )
         for k, ((j, y), (i, x)) in enumerate(cells)
     ]
+
+
+def smaller_grid(lab: Lab, cols: int, rows: int) -> str:
+    """The largest grid, shrinking columns and rows in turn, whose ids the dictionary holds."""
+    size = aruco_dictionary(lab.vision.aruco_dictionary).bytesList.shape[0]
+    robots = {r.marker_id for r in lab.robots}
+    free = sum(1 for i in range(REFERENCE_FIRST_ID, size) if i not in robots)
+    while cols * rows > free and cols * rows > 1:
+        if cols >= rows:
+            cols -= 1
+        else:
+            rows -= 1
+    return f"{cols}x{rows}"
 
 
 def grid_name(lab: Lab, marker: ReferenceMarker, cols: int, rows: int, gap_m: float) -> str:
@@ -255,22 +268,21 @@ def reference_cards(
 
 
 def check_cards_fit(lab: Lab, paper: str) -> None:
-    """UserError naming the robot (or the reference size) whose card cannot fit the page."""
+    """UserError naming the robot whose card (or the reference card) cannot fit the page."""
     width, height = PAPERS[paper]
     room_w, room_h = width - 2 * MARGIN_MM, height - 2 * MARGIN_MM
     dictionary = lab.vision.aruco_dictionary
-    for k, robot in enumerate(lab.robots):
-        for quiet, what in ((QUIET_ZONE_CELLS, "card"), (REFERENCE_QUIET_ZONE_CELLS, "ref card")):
-            if k > 0 and quiet == REFERENCE_QUIET_ZONE_CELLS:
-                continue  # references take the first robot's size
-            side_mm = card_side(dictionary, robot.marker_size_m, quiet) * 1000
-            if side_mm > room_w or side_mm + TITLE_MM + GAP_Y_MM + RULER_MM > room_h:
-                raise UserError(
-                    f"robots[{k}].marker_size_m: a {robot.marker_size_m:.3f} m marker makes a "
-                    f"{side_mm / 1000:.3f} m {what} (quiet zone included), too big for the "
-                    f"{room_w:.0f} × {room_h:.0f} mm printable area of {_paper_name(paper)}; "
-                    "use --paper letter, a smaller marker or print elsewhere"
-                )
+    cards = [(k, r.marker_size_m, QUIET_ZONE_CELLS, "card") for k, r in enumerate(lab.robots)]
+    cards.append((0, lab.robots[0].marker_size_m, REFERENCE_QUIET_ZONE_CELLS, "reference card"))
+    for k, size_m, quiet, what in cards:
+        side_mm = card_side(dictionary, size_m, quiet) * 1000
+        if side_mm > room_w or side_mm + TITLE_MM + GAP_Y_MM + RULER_MM > room_h:
+            raise UserError(
+                f"robots[{k}].marker_size_m: a {size_m:.3f} m marker makes a "
+                f"{side_mm / 1000:.3f} m {what} (quiet zone included), too big for the "
+                f"{room_w:.0f} × {room_h:.0f} mm printable area of {_paper_name(paper)}; "
+                "use --paper letter, a smaller marker or print elsewhere"
+            )
 
 
 def marker_bits(dictionary: str, marker_id: int) -> np.ndarray:
@@ -554,7 +566,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Write print-ready sheets at true scale (PDF, and PNG at --dpi): every "
         "robot's marker card, reference cards for calibration (ids that cannot clash with the "
         "robots'), a map of where the references go, and references.yaml, the REF file of "
-        "that layout for nsblab calibrate. Print at 100 %% and check the ruler.",
+        "that layout for nsblab calibrate. Print at 100 % and check the ruler.",
     )
     markers.add_argument("--config", required=True, help="lab file or built-in name")
     markers.add_argument("--out", required=True, type=Path, help="folder to write the sheets to")

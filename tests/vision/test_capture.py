@@ -15,6 +15,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -99,8 +100,6 @@ class FakeCapture:
         self.values: dict[int, float] = {}
 
     def set(self, prop: int, value: float) -> bool:
-        import cv2
-
         if prop != cv2.CAP_PROP_FOCUS:
             self.values[prop] = value
         return True
@@ -135,6 +134,23 @@ def capture_error(capsys, config: Path, out: Path, *more: str) -> str:
     assert err.count("\n") == 1, err
     assert not out.exists()
     return err
+
+
+def test_capture_from_a_replayed_folder_ends_with_the_folder(tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, grey in enumerate((90, 100, 110)):
+        cv2.imwrite(str(folder / f"f{k}.png"), np.full((48, 64, 3), grey, np.uint8))
+    config = lab_with_left_source(tmp_path, f"file://{folder}?period=0.1")
+    out = tmp_path / "left.png"
+    started = time.monotonic()
+    argv = ["capture", "--config", str(config), "--camera", "left", "--out", str(out)]
+    assert main([*argv, "--frames", "3", "--json"]) == 0
+    assert time.monotonic() - started < 4  # not the 5 s timeout: the replay ended
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == 3 and report["averaged"] == 3 and report["size"] == [64, 48]
+    assert report["fps"] == pytest.approx(10.0)
+    assert np.asarray(Image.open(out))[0, 0].tolist() == [100, 100, 100]
 
 
 def test_missing_device_says_which_and_why(tmp_path, capsys):
