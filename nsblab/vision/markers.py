@@ -268,10 +268,18 @@ def reference_cards(
 
 
 def check_cards_fit(lab: Lab, paper: str) -> None:
-    """UserError naming the robot whose card (or the reference card) cannot fit the page."""
+    """UserError naming the robot whose marker is not in the dictionary, or whose card (or the
+    reference card) cannot fit the page."""
     width, height = PAPERS[paper]
     room_w, room_h = width - 2 * MARGIN_MM, height - 2 * MARGIN_MM
     dictionary = lab.vision.aruco_dictionary
+    size = aruco_dictionary(dictionary).bytesList.shape[0]
+    for k, robot in enumerate(lab.robots):
+        if robot.marker_id >= size:
+            raise UserError(
+                f"robots[{k}].marker_id: {robot.marker_id} is not in {dictionary} "
+                f"(ids 0..{size - 1})"
+            )
     cards = [(k, r.marker_size_m, QUIET_ZONE_CELLS, "card") for k, r in enumerate(lab.robots)]
     cards.append((0, lab.robots[0].marker_size_m, REFERENCE_QUIET_ZONE_CELLS, "reference card"))
     for k, size_m, quiet, what in cards:

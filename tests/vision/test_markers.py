@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import re
 from pathlib import Path
@@ -13,7 +15,7 @@ import yaml
 from PIL import Image
 
 from nsblab.cli import main
-from nsblab.config import deep_merge, load_config, resolve_config_path
+from nsblab.config import load_config, resolve_config_path
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.vision.detect import MarkerDetector
@@ -26,7 +28,6 @@ from nsblab.vision.markers import (
     reference_ids,
     robot_cards,
     write_pages,
-    write_sheets,
 )
 from nsblab.vision.reference import load_reference
 
@@ -39,10 +40,18 @@ def lab():
 
 
 @pytest.fixture(scope="module")
-def sheets(lab, tmp_path_factory) -> Path:
+def printed(tmp_path_factory) -> tuple[Path, list[str]]:
+    """``nsblab markers`` on the paper lab at 300 DPI: the folder and the lines it printed."""
     out = tmp_path_factory.mktemp("sheets")
-    write_sheets(lab, out, dpi=DPI)
-    return out
+    lines = io.StringIO()
+    with contextlib.redirect_stdout(lines):
+        assert main(["markers", "--config", "paper", "--out", str(out), "--dpi", str(DPI)]) == 0
+    return out, lines.getvalue().splitlines()
+
+
+@pytest.fixture(scope="module")
+def sheets(printed) -> Path:
+    return printed[0]
 
 
 def detected(lab, path: Path) -> dict[int, np.ndarray]:
@@ -126,9 +135,10 @@ def test_dictionary_exhausted_is_one_line(lab):
 
 
 def lab_file(folder: Path, edit) -> Path:
+    """The paper lab's file, edited by ``edit(data)``, written to ``folder``."""
     data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
     path = folder / "lab.yaml"
-    path.write_text(yaml.safe_dump(deep_merge(data, {}) if edit is None else edit(data)))
+    path.write_text(yaml.safe_dump(edit(data)))
     return path
 
 
@@ -140,9 +150,11 @@ def one_line_error(capsys, *argv: str) -> str:
 
 
 def test_unknown_dictionary_one_line(tmp_path, capsys):
-    path = lab_file(
-        tmp_path, lambda d: {**d, "vision": {**d.get("vision", {}), "aruco_dictionary": "DICT_9X9"}}
-    )
+    def unknown(data):
+        data.setdefault("vision", {})["aruco_dictionary"] = "DICT_9X9"
+        return data
+
+    path = lab_file(tmp_path, unknown)
     err = one_line_error(capsys, "markers", "--config", str(path), "--out", str(tmp_path / "o"))
     assert "vision.aruco_dictionary: unknown dictionary 'DICT_9X9'" in err
 
@@ -157,6 +169,28 @@ def test_marker_too_big_for_the_page_one_line(tmp_path, capsys):
     assert "robots[1].marker_size_m: a 0.200 m marker makes a 0.267 m card" in err
     assert "186 × 273 mm printable area of A4" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_marker_outside_the_dictionary_one_line(tmp_path, capsys):
+    def outside(data):
+        data["robots"][2]["marker_id"] = 60
+        return data
+
+    path = lab_file(tmp_path, outside)
+    err = one_line_error(capsys, "markers", "--config", str(path), "--out", str(tmp_path / "o"))
+    assert "robots[2].marker_id: 60 is not in DICT_4X4_50 (ids 0..49)" in err
+
+
+def test_command_lists_its_files_and_each_camera_coverage(printed):
+    folder, lines = printed
+    assert lines[0] == f"{folder / 'robots.pdf'} (+ png): 6 robot cards on 1 page(s)"
+    assert lines[1].endswith("30 reference cards on 5 page(s)")
+    assert lines[-2:] == [
+        "camera left: 20 references fully in view, 10 on blocks",
+        "camera right: 20 references fully in view, 10 on blocks",
+    ]
+    pngs = sorted(p.name for p in folder.glob("*.png"))
+    assert pngs == ["layout.png", *(f"references-{k}.png" for k in range(1, 6)), "robots.png"]
 
 
 @pytest.mark.parametrize(
