@@ -21,7 +21,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from nsblab.bus.messages import SimScene
+from nsblab.bus.messages import RefCard, SimScene
 from nsblab.cli import main
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Camera, CaptureSettings
@@ -36,6 +36,9 @@ from nsblab.vision.capture import (
     watch,
     write_still,
 )
+from nsblab.vision.detect import MarkerDetector
+from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.markers import arena_layout
 from nsblab.vision.sources import Frame, SimSource
 
 
@@ -232,5 +235,40 @@ def test_dark_camera_is_captured_dark_and_silent_one_names_the_key(lab, tmp_path
             silent.stderr
         )
         assert not (tmp_path / "silent.png").exists()
+    finally:
+        stage(lab, SimScene(by="test"))
+
+
+def test_staged_references_are_captured_and_calibrate(lab, tmp_path):
+    layout = arena_layout(lab.lab)
+    cards = [RefCard(id=m.id, x=m.x, y=m.y, z=m.z, size=m.size) for m in layout]
+    try:
+        stage(lab, SimScene(references=cards, robots_visible=False, by="test"))
+        time.sleep(0.3)
+        done = capture(lab, tmp_path / "left.png", "--frames", "4")
+        assert done.returncode == 0, done.stderr
+    finally:
+        stage(lab, SimScene(by="test"))
+    image = cv2.imread(str(tmp_path / "left.png"))
+    cal = calibrate_image(image, layout, lab.lab.vision, "left")
+    assert cal.outliers == [] and len(cal.markers_used) >= 8
+    assert cal.rms_px < 1.0 and cal.rms_mm < 2.0
+    robot_ids = {r.marker_id for r in lab.lab.robots}
+    assert not robot_ids & {d.marker_id for d in MarkerDetector(lab.lab.vision).detect(image)}
+
+
+def test_covered_marker_is_missing_from_the_capture(lab, tmp_path):
+    def seen(name: str) -> set[int]:
+        done = capture(lab, tmp_path / name)
+        assert done.returncode == 0, done.stderr
+        image = cv2.imread(str(tmp_path / name))
+        return {d.marker_id for d in MarkerDetector(lab.lab.vision).detect(image)}
+
+    before = seen("before.png")
+    robot = next(r for r in lab.lab.robots if r.marker_id in before)
+    try:
+        stage(lab, SimScene(covered=[robot.id], by="test"))
+        time.sleep(0.3)
+        assert seen("covered.png") == before - {robot.marker_id}
     finally:
         stage(lab, SimScene(by="test"))
