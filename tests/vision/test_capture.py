@@ -15,12 +15,13 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
 from PIL import Image
 
-from nsblab.bus.messages import SimScene
+from nsblab.bus.messages import RefCard, SimScene
 from nsblab.cli import main
 from nsblab.config import load_config, resolve_config_path
 from nsblab.config.schema import Camera, CaptureSettings
@@ -35,6 +36,9 @@ from nsblab.vision.capture import (
     watch,
     write_still,
 )
+from nsblab.vision.detect import MarkerDetector
+from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.markers import arena_layout
 from nsblab.vision.sources import Frame, SimSource
 
 
@@ -99,8 +103,6 @@ class FakeCapture:
         self.values: dict[int, float] = {}
 
     def set(self, prop: int, value: float) -> bool:
-        import cv2
-
         if prop != cv2.CAP_PROP_FOCUS:
             self.values[prop] = value
         return True
@@ -135,6 +137,23 @@ def capture_error(capsys, config: Path, out: Path, *more: str) -> str:
     assert err.count("\n") == 1, err
     assert not out.exists()
     return err
+
+
+def test_capture_from_a_replayed_folder_ends_with_the_folder(tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, grey in enumerate((90, 100, 110)):
+        cv2.imwrite(str(folder / f"f{k}.png"), np.full((48, 64, 3), grey, np.uint8))
+    config = lab_with_left_source(tmp_path, f"file://{folder}?period=0.1")
+    out = tmp_path / "left.png"
+    started = time.monotonic()
+    argv = ["capture", "--config", str(config), "--camera", "left", "--out", str(out)]
+    assert main([*argv, "--frames", "3", "--json"]) == 0
+    assert time.monotonic() - started < 4  # not the 5 s timeout: the replay ended
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == 3 and report["averaged"] == 3 and report["size"] == [64, 48]
+    assert report["fps"] == pytest.approx(10.0)
+    assert np.asarray(Image.open(out))[0, 0].tolist() == [100, 100, 100]
 
 
 def test_missing_device_says_which_and_why(tmp_path, capsys):
@@ -216,5 +235,40 @@ def test_dark_camera_is_captured_dark_and_silent_one_names_the_key(lab, tmp_path
             silent.stderr
         )
         assert not (tmp_path / "silent.png").exists()
+    finally:
+        stage(lab, SimScene(by="test"))
+
+
+def test_staged_references_are_captured_and_calibrate(lab, tmp_path):
+    layout = arena_layout(lab.lab)
+    cards = [RefCard(id=m.id, x=m.x, y=m.y, z=m.z, size=m.size) for m in layout]
+    try:
+        stage(lab, SimScene(references=cards, robots_visible=False, by="test"))
+        time.sleep(0.3)
+        done = capture(lab, tmp_path / "left.png", "--frames", "4")
+        assert done.returncode == 0, done.stderr
+    finally:
+        stage(lab, SimScene(by="test"))
+    image = cv2.imread(str(tmp_path / "left.png"))
+    cal = calibrate_image(image, layout, lab.lab.vision, "left")
+    assert cal.outliers == [] and len(cal.markers_used) >= 8
+    assert cal.rms_px < 1.0 and cal.rms_mm < 2.0
+    robot_ids = {r.marker_id for r in lab.lab.robots}
+    assert not robot_ids & {d.marker_id for d in MarkerDetector(lab.lab.vision).detect(image)}
+
+
+def test_covered_marker_is_missing_from_the_capture(lab, tmp_path):
+    def seen(name: str) -> set[int]:
+        done = capture(lab, tmp_path / name)
+        assert done.returncode == 0, done.stderr
+        image = cv2.imread(str(tmp_path / name))
+        return {d.marker_id for d in MarkerDetector(lab.lab.vision).detect(image)}
+
+    before = seen("before.png")
+    robot = next(r for r in lab.lab.robots if r.marker_id in before)
+    try:
+        stage(lab, SimScene(covered=[robot.id], by="test"))
+        time.sleep(0.3)
+        assert seen("covered.png") == before - {robot.marker_id}
     finally:
         stage(lab, SimScene(by="test"))
