@@ -11,7 +11,7 @@ detail names that line), so one fault turns one line red:
 
 - ``zenoh session`` and one line per Zenoh endpoint of the lab file (a TCP connect within
   ``ZENOH_CONNECT_TIMEOUT_S``; a listen endpoint must be free to bind);
-- ``link robot N``: the link opens and answers ``B`` within ``link_timeout_s`` (3 tries), then
+- ``link robot N``: the link opens and answers ``B`` within ``LINK_TIMEOUT_S`` (3 tries), then
   ``H`` (the position counters: both 0 after a power-up) and ``D,0,0`` — never a move. The probes
   run concurrently in daemon threads with a hard deadline (a Bluetooth ``open()`` of a robot that
   is off blocks for the page timeout, about 5 s);
@@ -78,12 +78,7 @@ MAX_GAP_PERIODS = 3.0
 GREY_RANGE = (20.0, 235.0)
 MIN_CONTRAST = 8.0
 # What a good calibration is (docs/real-lab.md, section 7): about 3× the emulator's own fit.
-CALIBRATION_LIMITS = {
-    "rms_px": (1.0, "px"),
-    "max_px": (2.5, "px"),
-    "rms_mm": (2.0, "mm"),
-    "max_mm": (5.0, "mm"),
-}
+CALIBRATION_LIMITS = {"rms_px": 1.0, "max_px": 2.5, "rms_mm": 2.0, "max_mm": 5.0}
 MIN_CALIBRATION_MARKERS = 8
 MAX_CALIBRATION_AGE_DAYS = 180.0  # a camera's mount settles and drifts: calibrate twice a year
 DRIVER_UP_S = 3.0  # the in-process driver's links up again after the probes closed them
@@ -182,11 +177,12 @@ def session_overrides(lab: Lab) -> dict[str, Any]:
 
 
 def open_check_bus(lab: Lab) -> tuple[Bus | None, Line]:
+    overrides = session_overrides(lab)
     try:
-        bus = Bus(lab, f"check-{os.getpid()}", announce=False, **session_overrides(lab))
+        bus = Bus(lab, f"check-{os.getpid()}", announce=False, **overrides)
     except BusError as exc:
         return None, fail("zenoh session", str(exc))
-    where = ", ".join(lab.zenoh.connect) or "no endpoint (this machine only)"
+    where = ", ".join(overrides["connect"]) or "no endpoint (this machine only)"
     return bus, ok("zenoh session", f"{lab.zenoh.mode} session opened, connecting to {where}")
 
 
@@ -383,14 +379,14 @@ def check_cameras(
     stop = threading.Event()
     window_end = time.monotonic() + window_s
     readers = [start_watch(w, lab, bus, config_dir, stop) for w in watches]
-    calibrations = {c.id: load_calibration(lab, c, config_dir) for c in lab.cameras}
+    calibrations = {c.id: load_calibration(c, config_dir) for c in lab.cameras}
     time.sleep(max(0.0, window_end - time.monotonic()))
     stop.set()
     for reader in readers:
         reader.join(2.0)
     images = {w.camera.id: newest_image(w) for w in watches}
     camera_lines = [camera_line(w, images[w.camera.id], window_s) for w in watches]
-    calibration_lines = [calibration_lines_of(c, calibrations[c.id]) for c in lab.cameras]
+    calibration_lines = [calibration_line(c, calibrations[c.id]) for c in lab.cameras]
     lines = [*camera_lines, *calibration_lines]
     if markers:
         usable = [
@@ -511,7 +507,7 @@ def _exposure_problem(grey: float, contrast: float) -> str:
 CalibrationResult = tuple[Any, list[str]]  # (the CameraCalibration or None, its problems)
 
 
-def load_calibration(lab: Lab, camera: Camera, config_dir: Path) -> CalibrationResult:
+def load_calibration(camera: Camera, config_dir: Path) -> CalibrationResult:
     from nsblab.vision.calibration import CameraCalibration
 
     if camera.calibration is None:
@@ -537,10 +533,11 @@ def calibration_problems(camera: Camera, calibration: Any) -> list[str]:
     if tuple(calibration.image_size) != (camera.width, camera.height):
         w, h = calibration.image_size
         problems.append(f"fitted at {w}×{h}, camera is {camera.width}×{camera.height}")
-    for figure, (limit, unit) in CALIBRATION_LIMITS.items():
+    for figure, limit in CALIBRATION_LIMITS.items():
         value = getattr(calibration, figure)
         if value > limit:
-            problems.append(f"{figure.replace('_', ' ')} {value:.2f} > {limit:g} {unit}")
+            name, unit = figure.split("_")
+            problems.append(f"{name} {value:.2f} {unit} > {limit:g}")
     if len(calibration.markers_used) < MIN_CALIBRATION_MARKERS:
         used = len(calibration.markers_used)
         problems.append(f"{used} reference markers used (at least {MIN_CALIBRATION_MARKERS})")
@@ -563,7 +560,7 @@ def calibration_age_days(path: Path) -> float | None:
     return (now - when).total_seconds() / 86400
 
 
-def calibration_lines_of(camera: Camera, result: CalibrationResult) -> Line:
+def calibration_line(camera: Camera, result: CalibrationResult) -> Line:
     calibration, problems = result
     item = f"calibration {camera.id}"
     if problems:
@@ -601,7 +598,12 @@ def locate(lab: Lab, usable: list[str], calibrations: dict[str, Any], images: di
 
 def marker_line(lab: Lab, robot: Robot, located, usable: list[str], unusable: list[str]) -> Line:
     item = f"marker robot {robot.id}"
-    about = [w for w in located.warnings if w.startswith(f"robot {robot.id}:")]
+    # Two markers with one id far apart: the localizer drops the robot and says why.
+    about = [
+        w
+        for w in located.warnings
+        if w.startswith(f"robot {robot.id}:") and w.endswith("robot not located")
+    ]
     twice = [w for w in located.warnings if f"marker {robot.marker_id} seen" in w]
     if twice:
         return fail(item, twice[0])

@@ -28,6 +28,7 @@ from nsblab.system import check
 from nsblab.system.lab import EmulatedLab, free_port
 from nsblab.system.supervisor import nsblab_command
 from nsblab.system.virtual import calibrate_virtual
+from nsblab.vision.localizer import Localization, LocatedRobot
 from tests.support.probe import wait_until
 
 CHECK_BUDGET_S = 15.0  # the bound on one check
@@ -309,10 +310,26 @@ def test_calibration_over_its_limits_names_each_problem(tmp_path: Path) -> None:
     calibration.markers_used = calibration.markers_used[:5]
     assert check.calibration_problems(camera.model_copy(update={"width": 640}), calibration) == [
         "fitted at 1280×960, camera is 640×960",
-        "rms px 1.80 > 1 px",
+        "rms 1.80 px > 1",
         "5 reference markers used (at least 8)",
         "outliers: re-measure ref 27",
     ]
+
+
+def test_marker_outside_the_arena_or_seen_apart_is_red() -> None:
+    lab = load_config("paper")
+    robot = lab.robots[0]
+
+    def judged(x: float, apart_m: float, warnings: list[str] = ()) -> check.Line:
+        seen = LocatedRobot(robot.id, x, 0.6, 0.0, ["left", "right"], 1.0, apart_m)
+        located = Localization(0.0, [seen] if x >= 0 else [], None, [], {}, list(warnings), {})
+        return check.marker_line(lab, robot, located, ["left", "right"], [])
+
+    assert judged(0.5, 0.002).status == "ok"
+    assert judged(1.72, 0.002).detail == "at (1.72, 0.60) m: outside the 1.6 × 1.5 m arena"
+    assert judged(0.5, 0.023).detail.startswith("left and right disagree by 23 mm")
+    apart = "robot 1: cameras left and right see marker 1 80 mm apart: two markers with one id; "
+    assert judged(-1, 0, [apart + "robot not located"]).detail.startswith("cameras left and right")
 
 
 def test_only_adds_what_a_section_judges_on() -> None:
