@@ -301,6 +301,19 @@ def test_probe_past_the_deadline_is_pending_not_hung(
     assert result.status == "FAIL" and "Bluetooth connect still pending" in result.detail
 
 
+def test_missing_camera_device_says_which_and_why(tmp_path: Path) -> None:
+    lab = load_config("paper")
+    camera = lab.cameras[0].model_copy(update={"source": "/dev/video99", "calibration": None})
+    lines = check.check_cameras(
+        lab.model_copy(update={"cameras": [camera]}), tmp_path, None, 0.5, markers=True
+    )
+    by_item = {x.item: x for x in lines}
+    assert by_item["camera left"].status == "FAIL"
+    assert "/dev/video99: no such device" in by_item["camera left"].detail
+    assert by_item["calibration left"].detail.startswith("no calibration file")
+    assert by_item["marker robot 1"].status == "skip" and by_item["target"].status == "skip"
+
+
 def test_calibration_over_its_limits_names_each_problem(tmp_path: Path) -> None:
     lab = load_config("paper")
     camera = lab.cameras[0]
