@@ -35,13 +35,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2
 import numpy as np
 
-from nsblab.camera_model import marker_corners
+from nsblab.camera_model import QUIET_ZONE_CELLS, card_side, marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics, Lab, SensorModel
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.rig import VirtualCameraRig
-from nsblab.sim_backend.scene import QUIET_ZONE_CELLS, card_side
 from nsblab.sim_backend.world import World, random_start_poses
 from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.fitting import calibrate_image

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from nsblab.camera_model import marker_corners
+from nsblab.camera_model import QUIET_ZONE_CELLS, card_side, marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Lab, SensorModel
 from nsblab.sim_backend.cameras import VirtualCamera
-from nsblab.sim_backend.scene import QUIET_ZONE_CELLS, card_side
 from nsblab.sim_backend.world import World, random_start_poses
 
 
