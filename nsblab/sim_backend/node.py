@@ -20,19 +20,27 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from nsblab.bus.messages import CameraFrame, SimFault, SimTruth, Telemetry, raw_frame_data
+from nsblab.bus.messages import (
+    CameraFrame,
+    SimFault,
+    SimScene,
+    SimTruth,
+    Telemetry,
+    raw_frame_data,
+)
 from nsblab.bus.session import Bus
-from nsblab.config.schema import Lab
+from nsblab.config.schema import Camera, Lab
 from nsblab.lifecycle import thread_fifo
 from nsblab.logs import event
 from nsblab.sim_backend.emulator import Emulator
 from nsblab.sim_backend.rig import VirtualCameraRig
+from nsblab.sim_backend.staging import staging_of
 from nsblab.sim_backend.world import World
 
 log = logging.getLogger("nsblab.emulator")
 
 TRUTH_PERIOD_S = 0.02
-JPEG_QUALITY = 95
+JPEG_QUALITY = 95  # for a camera without a sensor model (or one that does not compress)
 FRAME_ENCODINGS = ("raw", "jpeg")
 CAPTURE_QUEUE = 3  # world snapshots waiting to be rendered; beyond that an instant is lost
 CAPTURE_FIFO = 5  # the capture thread only copies arrays: real-time where permitted
@@ -58,12 +66,16 @@ class EmulatorNode:
         mounted = [c for c in lab.cameras if c.mount is not None] if cameras else []
         # One rig per camera, so the cameras render in parallel threads (OpenCV releases the
         # GIL) and each frame leaves as soon as it is rendered, not after the other camera's.
+        # Sent as JPEG, a sensor model's compression is the bus encoding (encoded once).
         self.rigs = [
             VirtualCameraRig(
-                lab.model_copy(update={"cameras": [c]}), seed=None if seed is None else seed + k
+                lab.model_copy(update={"cameras": [c]}),
+                seed=None if seed is None else seed + k,
+                compress=frame_encoding == "raw",
             )
             for k, c in enumerate(mounted)
         ]
+        self._jpeg_quality = {c.id: _jpeg_quality(c) for c in mounted}
         self._pool = ThreadPoolExecutor(len(self.rigs), "camera") if self.rigs else None
         self._truth = bus.publisher(bus.keys.truth, SimTruth)
         self._frames = {
@@ -82,6 +94,7 @@ class EmulatorNode:
         self._unix_offset = time.time() - self.emulator.now()
         self.bus.subscribe(self.bus.keys.telemetry, Telemetry, self._on_telemetry)
         self.bus.serve(self.bus.keys.sim_fault, SimFault, self._on_fault)
+        self.bus.serve(self.bus.keys.sim_scene, SimScene, self._on_scene)
         for robot_id, url in self.emulator.urls.items():
             event(log, "robot endpoint", robot=robot_id, url=url)
 
@@ -135,28 +148,31 @@ class EmulatorNode:
             capture.join(1.0)
 
     def _capture_loop(self, stop: threading.Event, snapshots: queue.Queue[World]) -> None:
-        """A snapshot of the world at each instant ``start + k·T`` of the fastest camera."""
+        """A snapshot of the world at each capture instant of any camera: ``start + offset + k·T``
+        on every camera's own grid (the rigs render the cameras due at the snapshot's time)."""
         thread_fifo(CAPTURE_FIFO)
-        period = min(c.camera.period_s for rig in self.rigs for c in rig.cameras)
+        grids = [
+            (c.camera.period_s, c.camera.capture_offset_s) for rig in self.rigs for c in rig.cameras
+        ]
         start = self.emulator.now()
-        k = 0
+        instant = start
         streak = 0
         while not stop.is_set():
-            instant = start + k * period
             while not stop.is_set() and (wait := instant - self.emulator.now()) > 0:
                 stop.wait(wait)
-            k += 1
             try:
                 snapshots.put_nowait(self._world_view())
                 streak = 0
             except queue.Full:
                 self._lost_instant(streak)
                 streak += 1
-            behind = math.floor((self.emulator.now() - instant) / period)
-            for _ in range(max(behind, 0)):  # this thread itself was held up: instants passed
+            following = next_capture(start, instant, grids)
+            now = self.emulator.now()
+            while following <= now:  # this thread itself was held up: instants passed
                 self._lost_instant(streak)
                 streak += 1
-            k += max(behind, 0)
+                following = next_capture(start, following, grids)
+            instant = following
 
     def _lost_instant(self, streak: int) -> None:
         self.frames_skipped += 1
@@ -204,7 +220,7 @@ class EmulatorNode:
         if self.frame_encoding == "raw":
             data = raw_frame_data(frame.image)
         else:
-            params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+            params = [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality[frame.camera_id]]
             ok, encoded = cv2.imencode(".jpg", frame.image, params)
             if not ok:
                 log.error("camera %s: JPEG encoding failed", frame.camera_id)
@@ -224,7 +240,10 @@ class EmulatorNode:
     def _on_fault(self, fault: SimFault) -> SimFault:
         """Inject a fault into one emulated robot now (KeyError names an unknown robot)."""
         self.emulator.inject(
-            fault.robot, disconnect_for_s=fault.disconnect_for_s, reboot=fault.reboot
+            fault.robot,
+            disconnect_for_s=fault.disconnect_for_s,
+            reboot=fault.reboot,
+            reconnect=fault.reconnect,
         )
         event(
             log,
@@ -233,9 +252,28 @@ class EmulatorNode:
             robot=fault.robot,
             disconnect_for_s=fault.disconnect_for_s,
             reboot=fault.reboot,
+            reconnect=fault.reconnect,
             by=fault.by,
         )
         return fault
+
+    def _on_scene(self, scene: SimScene) -> SimScene:
+        """Stage hardware steps for the virtual cameras (the whole staging, replaced)."""
+        staging = staging_of(scene, self.lab)
+        for rig in self.rigs:
+            rig.staging = staging
+        event(
+            log,
+            "scene staged",
+            logging.WARNING,
+            references=len(scene.references),
+            covered=scene.covered,
+            robots_visible=scene.robots_visible,
+            dark=scene.dark,
+            silent=scene.silent,
+            by=scene.by,
+        )
+        return scene
 
     def _on_telemetry(self, telemetry: Telemetry, key: str) -> None:
         """Move the target as the mission asks: off towards its goal once the escort begins."""
@@ -269,3 +307,19 @@ class EmulatorNode:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
         self.emulator.stop()
+
+
+def _jpeg_quality(camera: Camera) -> int:
+    """The quality a camera's frames are sent at: its sensor model's, if that compresses."""
+    if camera.sensor is not None and camera.sensor.jpeg_quality > 0:
+        return camera.sensor.jpeg_quality
+    return JPEG_QUALITY
+
+
+def next_capture(start: float, after: float, grids: list[tuple[float, float]]) -> float:
+    """The first capture instant later than ``after`` on any grid ``start + offset + k·period``."""
+    instants = []
+    for period, offset in grids:
+        k = math.floor((after - start - offset) / period + 1e-9) + 1
+        instants.append(start + offset + max(k, 0) * period)
+    return min(instants)

@@ -10,6 +10,7 @@ import numpy as np
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.scene import Staging, darken
 from nsblab.sim_backend.world import World
 
 
@@ -32,10 +33,12 @@ class VirtualCameraRig:
     skipped by a caller that steps too coarsely are lost, as on a busy camera). With probability
     ``drop_frame`` a capture is lost (a RenderedFrame with image None, so the loss is visible)
     and with probability ``late_frame`` it is held back and delivered on a later call, between ½
-    and 1½ periods after its capture, still with its true capture stamp.
+    and 1½ periods after its capture, still with its true capture stamp. Camera k's capture grid
+    starts ``capture_offset_s`` after the first call, so unsynchronised cameras can be modelled.
+    ``compress`` False leaves the camera's JPEG to the caller (who sends it; see ``render``).
     """
 
-    def __init__(self, lab: Lab, seed: int | None = None) -> None:
+    def __init__(self, lab: Lab, seed: int | None = None, compress: bool = True) -> None:
         mounted = [c for c in lab.cameras if c.mount is not None]
         if not mounted:
             raise UserError("cameras: no camera has a mount, so there is nothing to simulate")
@@ -44,10 +47,12 @@ class VirtualCameraRig:
             VirtualCamera(c, lab, seed=int(s.generate_state(1)[0]))
             for c, s in zip(mounted, streams, strict=False)
         ]
+        self.compress = compress
         self._rng = np.random.default_rng(streams[-1])
         self._next: list[float | None] = [None] * len(mounted)
         self._seq = [0] * len(mounted)
         self._late: list[tuple[float, RenderedFrame]] = []  # (delivery time, frame)
+        self.staging = Staging()  # what a test staged in the lab (EmulatorNode's sim/scene)
 
     def camera(self, camera_id: str) -> VirtualCamera:
         for cam in self.cameras:
@@ -69,18 +74,29 @@ class VirtualCameraRig:
                 out.append(RenderedFrame(config.id, now, None, self._seq[k]))
                 continue
             late = self._rng.random() < config.late_frame
-            frame = RenderedFrame(config.id, now, cam.render(world, now), self._seq[k], late)
+            image = self._staged_view(cam, world, now)
+            if image is None:
+                continue
+            frame = RenderedFrame(config.id, now, image, self._seq[k], late)
             if late:
                 self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
             else:
                 out.append(frame)
         return sorted(out, key=lambda f: (f.stamp, f.camera_id))
 
+    def _staged_view(self, cam: VirtualCamera, world: World, now: float) -> np.ndarray | None:
+        """The camera's frame with the staging applied; None when the camera is staged silent."""
+        staging, camera_id = self.staging, cam.camera.id
+        if camera_id in staging.silent:
+            return None
+        image = cam.render(world, now, compress=self.compress, staging=staging)
+        return darken(image, self._rng) if camera_id in staging.dark else image
+
     def _due(self, k: int, now: float) -> bool:
         """Whether camera k captures at ``now``; advances its capture clock if so."""
         period = self.cameras[k].camera.period_s
         if self._next[k] is None:
-            self._next[k] = now
+            self._next[k] = now + self.cameras[k].camera.capture_offset_s
         if now + 1e-9 < self._next[k]:
             return False
         skipped = math.floor((now - self._next[k]) / period + 1e-9)

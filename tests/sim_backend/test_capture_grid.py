@@ -94,3 +94,12 @@ def test_instants_lost_to_a_full_queue_are_counted(monkeypatch):
         steps = grid_steps(stamps[camera.id], camera.period_s)
         np.testing.assert_allclose(steps, np.round(steps), atol=0.15)  # still on the grid
         assert steps.max() >= 2
+
+
+def test_capture_instants_cover_every_camera_s_offset_grid() -> None:
+    grids = [(0.07, 0.0), (0.07, 0.035)]  # the second camera 35 ms behind the first
+    instants, after = [], -1.0
+    for _ in range(6):
+        after = emulator_node.next_capture(10.0, after if instants else 9.99, grids)
+        instants.append(round(after - 10.0, 6))
+    assert instants == [0.0, 0.035, 0.07, 0.105, 0.14, 0.175]

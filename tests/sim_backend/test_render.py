@@ -16,7 +16,7 @@ import yaml
 from nsblab.camera_model import CameraGeometry, aruco_dictionary, marker_corners
 from nsblab.cli import main
 from nsblab.config import load_config
-from nsblab.config.schema import Intrinsics
+from nsblab.config.schema import Intrinsics, SensorModel
 from nsblab.errors import UserError
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
@@ -29,15 +29,30 @@ def lab():
     return load_config("paper")
 
 
+# Today's display-space renderer (no sensor model, the Camera defaults): for the exact-edge tests.
+PLAIN = {"sensor": None, "blur_px": 0.6}
+
+
 @pytest.fixture(scope="module")
 def cameras(lab):
+    """The paper lab's cameras as configured (with their sensor model)."""
     return [VirtualCamera(c, lab, seed=3) for c in lab.cameras]
 
 
-def detect(image: np.ndarray) -> dict[int, np.ndarray]:
-    """ArUco corners (4, 2) by id, sub-pixel refined."""
+@pytest.fixture(scope="module")
+def plain_cameras(lab):
+    return [VirtualCamera(c.model_copy(update=PLAIN), lab, seed=3) for c in lab.cameras]
+
+
+def detect(image: np.ndarray, blurred: bool = False) -> dict[int, np.ndarray]:
+    """ArUco corners (4, 2) by id, sub-pixel refined; ``blurred``: cells read in their middle
+    (what a realistic camera's frames need, see design 11 §3)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    if blurred:
+        params.minGroupDistance = 0.05
+        params.perspectiveRemoveIgnoredMarginPerCell = 0.35
+        params.perspectiveRemovePixelPerCell = 10
     detector = cv2.aruco.ArucoDetector(aruco_dictionary("DICT_4X4_50"), params)
     corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
     if ids is None:
@@ -112,12 +127,12 @@ def test_every_marker_in_the_arena_is_fully_seen_by_a_camera_and_the_middle_by_b
 # --- rendered markers -----------------------------------------------------------------------
 
 
-def test_detected_marker_corners_land_where_project_says(lab, cameras):
+def test_detected_marker_corners_land_where_project_says(lab, plain_cameras):
     centre_errors, corner_errors = [], []
     for seed in range(4):
         world = World(lab, poses=random_start_poses(lab, seed))
         found = set()
-        for cam in cameras:
+        for cam in plain_cameras:
             markers = detect(cam.render(world))
             for k, robot in enumerate(world.robots):
                 if robot.marker_id not in markers:
@@ -155,7 +170,8 @@ def test_edges_are_unbiased_in_a_clean_frame(lab):
     Each pixel holds the area fraction it sees, so along a row crossing an edge from level A to
     level B, the edge lies at  a − ½ + Σ_u (I_u − B) / (A − B)  (window starting at pixel a).
     """
-    camera = lab.cameras[0].model_copy(update={"blur_px": 0.0, "noise_std": 0.0, "vignetting": 0})
+    clean = {"sensor": None, "blur_px": 0.0, "noise_std": 0.0, "vignetting": 0}
+    camera = lab.cameras[0].model_copy(update=clean)
     cam = VirtualCamera(camera, lab)
     errors = []
     for dy in np.linspace(0.0, 0.002, 5):  # sub-pixel shifts of the marker
@@ -177,14 +193,21 @@ def test_edges_are_unbiased_in_a_clean_frame(lab):
 # --- the rest of the scene ------------------------------------------------------------------
 
 
-def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras):
+@pytest.mark.parametrize("sensor", [False, True])
+def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras, plain_cameras, sensor):
     world = World(lab)
-    cam = cameras[0]
+    cam = (cameras if sensor else plain_cameras)[0]
     hsv = cv2.cvtColor(cam.render(world), cv2.COLOR_BGR2HSV)
     vision = lab.vision.target_hsv
     mask = cv2.inRange(hsv, np.array(vision.lower), np.array(vision.upper))
     count, _, stats, centroids = cv2.connectedComponentsWithStats(mask)
-    assert count == 2  # background and one blob: nothing else in the frame is yellow
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    if sensor:  # demosaic fringes at other colour edges may be yellow-ish: a few pixels
+        assert count == 2 or np.sort(areas)[-2] < 10
+        order = np.argsort(areas)[::-1] + 1
+        stats, centroids = stats[[0, *order]], centroids[[0, *order]]
+    else:
+        assert count == 2  # background and one blob: nothing else in the frame is yellow
     tx, ty = world.target.position
     ring = np.array(
         [
@@ -202,21 +225,22 @@ def test_target_disc_is_the_yellow_blob_where_the_target_is(lab, cameras):
     assert np.linalg.norm(centroids[1] - centre) < 0.3
 
 
-def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab, cameras):
+def test_same_world_and_time_give_the_same_frame_and_noise_changes_with_time(lab, plain_cameras):
     world = World(lab)
-    cam = cameras[1]
+    cam = plain_cameras[1]
     a, b, c = cam.render(world, 0.07), cam.render(world, 0.07), cam.render(world, 0.14)
     assert np.array_equal(a, b)
     diff = a.astype(int) - c
     assert 1.0 < diff.std() < 2 * math.sqrt(2) * lab.cameras[1].noise_std
 
 
-def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras):
-    cam = cameras[0]
+@pytest.mark.parametrize("sensor", [False, True])
+def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras, plain_cameras, sensor):
+    cam = (cameras if sensor else plain_cameras)[0]
     world = World(lab)
-    before = cam.render(world, 0.0)
+    before = cam.render(world, 0.0, compress=False)  # (JPEG spreads a change over its blocks)
     world.poses[0, 0] += 0.05
-    after = cam.render(world, 0.0)
+    after = cam.render(world, 0.0, compress=False)
     changed = np.argwhere(np.any(before != after, axis=2))
     x, y, _ = world.poses[0]
     corners = cam.project(np.array([[x - 0.1, y - 0.1, 0], [x + 0.1, y + 0.1, 0.05]]))
@@ -225,9 +249,9 @@ def test_moving_a_robot_changes_only_its_neighbourhood(lab, cameras):
     assert np.all((changed[:, ::-1] >= lo) & (changed[:, ::-1] <= hi))
 
 
-def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
+def test_reference_markers_lie_in_view_and_render_where_projected(lab, plain_cameras):
     robot_ids = {r.marker_id for r in lab.robots}
-    for cam in cameras:
+    for cam in plain_cameras:
         layout = reference_layout(lab, cam.camera)
         ids = [m[0] for m in layout]
         assert len(layout) >= 12 and len(set(ids)) == len(ids) and not set(ids) & robot_ids
@@ -242,7 +266,7 @@ def test_reference_markers_lie_in_view_and_render_where_projected(lab, cameras):
 def test_a_distorting_lens_bends_the_view_as_opencv_models_it(lab):
     """Undistorting the frame with OpenCV gives the pinhole camera's frame; markers still land
     where project() (lens included, as cv2.projectPoints) puts them."""
-    clean = {"noise_std": 0.0, "vignetting": 0.0}
+    clean = {**PLAIN, "noise_std": 0.0, "vignetting": 0.0}
     pinhole = VirtualCamera(lab.cameras[0].model_copy(update=clean), lab)
     fx, fy, cx, cy = pinhole.K[0, 0], pinhole.K[1, 1], pinhole.K[0, 2], pinhole.K[1, 2]
     intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.001, -0.0005, 0.0])
@@ -299,11 +323,11 @@ def test_nsblab_render_writes_views_and_reference_files(tmp_path, lab, capsys):
     for camera in lab.cameras:
         view = cv2.imread(str(tmp_path / f"{camera.id}.png"))
         assert view.shape == (camera.height, camera.width, 3)
-        assert detect(view)  # it shows markers
+        assert detect(view, blurred=True)  # it shows markers
         reference = yaml.safe_load((tmp_path / f"{camera.id}-reference.yaml").read_text())
         assert all(set(m) == {"id", "x", "y", "z"} for m in reference)
         image = cv2.imread(str(tmp_path / f"{camera.id}-reference.png"))
-        assert sorted(detect(image)) == sorted(m["id"] for m in reference)
+        assert sorted(detect(image, blurred=True)) == sorted(m["id"] for m in reference)
     assert str(tmp_path / "left.png") in capsys.readouterr().out
 
 
@@ -332,3 +356,103 @@ def test_items_whose_blur_margin_alone_reaches_the_image_are_skipped(lab, size):
         for camera in cameras:
             frame = camera.render(world)
             assert frame.shape == (height, width, 3)
+
+
+# --- the sensor model's time: motion blur and rolling shutter --------------------------------
+
+STILL_SENSOR = {"full_well_e": 1e12, "read_noise_e": 0.0, "jpeg_quality": 0, "bayer": "none"}
+
+
+def sensor_camera(lab, fov_deg: float = 70.0, **sensor) -> VirtualCamera:
+    """Camera left with a noiseless, uncompressed sensor, no lens blur and no vignetting."""
+    model = SensorModel(**{**STILL_SENSOR, **sensor})
+    update = {"sensor": model, "blur_px": 0.0, "vignetting": 0.0, "fov_deg": fov_deg}
+    return VirtualCamera(lab.cameras[0].model_copy(update=update), lab, seed=1)
+
+
+def edge_spread(linear: np.ndarray, cam: VirtualCamera, world: World, along: np.ndarray):
+    """Mean and variance (px, px²) of the line spread of robot 0's marker edge crossed by a
+    line along the unit image direction ``along``, from the white quiet cell into the black
+    border: the derivative of the linear-light profile, sampled at 0.25 px."""
+    robot = world.robots[0]
+    x, y, theta = world.poses[0]
+    corners = cam.project(marker_corners(x, y, robot.marker_height_m, theta, robot.marker_size_m))
+    centre = corners.mean(axis=0)
+    cell = np.linalg.norm(corners[1] - corners[0]) / 6
+    normal = -along
+    edge = centre + normal * 3 * cell  # where the line crosses the marker's outline
+    s = np.arange(-0.85 * cell, 0.85 * cell, 0.25)
+    pts = (edge[None, :] + s[:, None] * -normal).astype(np.float32)  # outside → inside
+    profile = cv2.remap(linear, pts[:, 0:1], pts[:, 1:2], cv2.INTER_LINEAR)[:, 0]
+    spread = np.clip(-np.gradient(profile), 0, None)
+    mean = np.sum(spread * s) / spread.sum()
+    return mean, np.sum(spread * (s - mean) ** 2) / spread.sum()
+
+
+def test_motion_blur_smears_along_the_velocity(lab):
+    """A marker moving at v during an exposure T is a box of v·T (in px) convolved with its
+    still image: the edge's line spread gains variance (vT)²/12 along the motion and none
+    across it, and is centred where the robot was at mid-exposure, (vT)/2 behind."""
+    cam = sensor_camera(lab, fov_deg=30.0, exposure_s=0.02)
+    speed = 0.10
+    world = World(lab)
+    world.poses[0] = [0.6, 0.6, math.pi / 2]
+    x, y, _ = world.poses[0]
+    z = world.robots[0].marker_height_m
+    start, end = cam.project(np.array([[x, y, z], [x, y + speed * 0.02, z]]))
+    along = (end - start) / np.linalg.norm(end - start)
+    across = np.array([-along[1], along[0]])
+    smear_px = np.linalg.norm(end - start)
+    spreads = {}
+    for moving in (False, True):
+        world.wheel_speeds[0] = [speed, speed] if moving else [0.0, 0.0]
+        image = cam.render(world).astype(np.float32)
+        linear = cv2.cvtColor((image / 255.0) ** 2.2, cv2.COLOR_BGR2GRAY)
+        spreads[moving] = [edge_spread(linear, cam, world, d) for d in (along, -along, across)]
+    (m0, v0), (m0b, v0b), (_, v0c) = spreads[False]
+    (m1, v1), (m1b, v1b), (_, v1c) = spreads[True]
+    measured = math.sqrt(12 * (v1 - v0)), math.sqrt(12 * (v1b - v0b))
+    assert smear_px > 3.0  # the test means something
+    assert measured == pytest.approx((smear_px, smear_px), abs=0.5)
+    assert abs(v1c - v0c) < 0.05  # nothing across the motion
+    # Both edges along the motion move back by half the smear (the stamp ends the exposure).
+    assert (m1 - m0) == pytest.approx(-smear_px / 2, abs=0.25)
+    assert (m1b - m0b) == pytest.approx(smear_px / 2, abs=0.25)
+
+
+def test_rolling_shutter_shifts_lower_rows_later(lab):
+    """Read out top to bottom over 30 ms, a robot is drawn as it is when its row is read:
+    lower in the image, further along its path; the stamp stays the readout start."""
+    readout = 0.03
+    cam = sensor_camera(lab, exposure_s=0.0, rolling_shutter_s=readout)
+    speed = 0.15
+    shifts = []
+    for row in (120, 840):
+        world = World(lab)
+        x, y = cam.pixel_to_floor(np.array([[640.0, row]]), world.robots[0].marker_height_m)[0]
+        world.poses[0] = [x, y, 0.3]
+        still = detect(cam.render(world))[world.robots[0].marker_id].mean(axis=0)
+        world.wheel_speeds[0] = [speed, speed]
+        moved = detect(cam.render(world))[world.robots[0].marker_id].mean(axis=0)
+        z = world.robots[0].marker_height_m
+        later = readout * row / cam.height  # approximately: the centre's row
+        ahead = [x + speed * later * math.cos(0.3), y + speed * later * math.sin(0.3), z]
+        expected = cam.project(np.array([ahead]))[0] - cam.project(np.array([[x, y, z]]))[0]
+        shifts.append(np.linalg.norm(moved - still))
+        assert np.linalg.norm(moved - still - expected) < 0.15
+    assert shifts[1] > 5 * shifts[0]
+
+
+def test_a_distorting_lens_with_the_sensor_model_puts_markers_where_projected(lab, cameras):
+    """The lens remap runs on the linear canvas: markers land where project() says."""
+    base = cameras[0]
+    fx, fy, cx, cy = base.K[0, 0], base.K[1, 1], base.K[0, 2], base.K[1, 2]
+    intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.0, 0.0, 0.0])
+    lens = VirtualCamera(lab.cameras[0].model_copy(update={"intrinsics": intrinsics}), lab, seed=3)
+    world = World(lab, poses=random_start_poses(lab, 0))
+    markers = detect(lens.render(world), blurred=True)
+    seen = [k for k, r in enumerate(world.robots) if r.marker_id in markers]
+    assert len(seen) >= 3
+    for k in seen:
+        centre = markers[world.robots[k].marker_id].mean(axis=0)
+        assert np.linalg.norm(centre - true_corners(lens, world, k).mean(axis=0)) < 0.3
