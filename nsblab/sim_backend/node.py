@@ -122,11 +122,7 @@ class EmulatorNode:
             for shot in shots:
                 shot.result()
             now = self.emulator.now()
-            # Next capture instant of any camera on its offset + k·period grid since start.
-            due = min(
-                start + offset + (math.floor((now - start - offset) / p) + 1) * p
-                for p, offset in grids
-            )
+            due = next_capture(start, now, grids)
             stop.wait(max(0.0, due - now + 1e-4))
 
     def _world_view(self) -> World:
@@ -234,3 +230,12 @@ def _jpeg_quality(camera: Camera) -> int:
     if camera.sensor is not None and camera.sensor.jpeg_quality > 0:
         return camera.sensor.jpeg_quality
     return JPEG_QUALITY
+
+
+def next_capture(start: float, now: float, grids: list[tuple[float, float]]) -> float:
+    """The next capture instant after ``now`` of any camera on its grid, start + offset + k·period
+    (``grids``: (period, offset) per camera)."""
+    return min(
+        start + offset + (math.floor((now - start - offset) / period) + 1) * period
+        for period, offset in grids
+    )

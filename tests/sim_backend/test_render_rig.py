@@ -7,6 +7,7 @@ import pytest
 
 from nsblab.config import load_config
 from nsblab.errors import UserError
+from nsblab.sim_backend.node import next_capture
 from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World
 
@@ -103,3 +104,10 @@ def test_capture_offset_shifts_one_camera_grid():
     assert n >= 13
     np.testing.assert_allclose(stamps["right"][:n], stamps["left"][:n] + 0.035, atol=1e-9)
     assert all(delivered == f.stamp for delivered, f in got)  # each at its own capture time
+
+
+def test_the_emulator_node_wakes_for_each_camera_on_its_offset_grid():
+    grids = [(0.07, 0.0), (0.07, 0.035)]
+    assert next_capture(10.0, 10.0, grids) == pytest.approx(10.035)
+    assert next_capture(10.0, 10.035, grids) == pytest.approx(10.07)
+    assert next_capture(10.0, 10.071, grids) == pytest.approx(10.105)
