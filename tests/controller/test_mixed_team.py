@@ -90,6 +90,7 @@ def test_each_robot_is_held_to_its_own_limits(mixed_lab: Lab, method: str, space
         np.testing.assert_allclose(wheels, dense.wheel_speeds, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_mixed_escort_offline(mixed_lab: Lab) -> None:
     result = simulate(prepare(mixed_lab))
     states = [str(s) for s in result.trace["state_names"][result.trace["state"]]]

@@ -23,6 +23,8 @@ from nsblab.driver.node import HOLD_LIMIT_S, RobotWorker
 from nsblab.lifecycle import children_normal, os_priority, thread_fifo
 from nsblab.sim_backend.emulator import Emulator
 
+pytestmark = pytest.mark.slow  # real processes, image sheets or wall-clock waits
+
 QUIET = {"robot_defaults": {"emulation": {"ir_noise": 0.0}}}
 SLACK_S = 0.25  # "at its instant": a write this late would be a bug, not load
 UNIT_M_S = 0.008  # one speed unit of the Khepera II

@@ -51,6 +51,7 @@ def test_compare_writes_a_table_with_every_method_and_a_figure(compare_run):
     assert (out / "compare.png").stat().st_size > 20_000
 
 
+@pytest.mark.slow
 def test_none_really_saturates_where_sequential_keeps_the_limits(compare_run):
     _, runs = compare_run
     raw, operational, actuator = (
@@ -187,6 +188,7 @@ def test_bad_input_through_the_real_command(tmp_path):
     assert done.stdout == ""
 
 
+@pytest.mark.slow
 def test_sim_runs_a_mission_file_in_place_of_the_labs(tmp_path: Path, capsys) -> None:
     mission = Path(__file__).resolve().parents[2] / "examples/rendezvous_obstacle/mission.yaml"
     out = tmp_path / "run"

@@ -251,6 +251,7 @@ def test_position_mode_follows_the_j_trapezoid_and_stops_on_target(emulator):
     assert emu.snapshot().robots[1].wheel_speeds == (0.0, 0.0)
 
 
+@pytest.mark.slow
 def test_position_mode_over_a_pty_reaches_the_target(emulator, serial_link):
     emu = emulator(QUIET, robots=1)
     port = serial_link(emu.urls[1])

@@ -263,6 +263,7 @@ def test_reference_markers_lie_in_view_and_render_where_projected(lab, plain_cam
             assert np.linalg.norm(markers[marker_id].mean(axis=0) - truth.mean(axis=0)) < 0.15
 
 
+@pytest.mark.slow
 def test_a_distorting_lens_bends_the_view_as_opencv_models_it(lab):
     """Undistorting the frame with OpenCV gives the pinhole camera's frame; markers still land
     where project() (lens included, as cv2.projectPoints) puts them."""

@@ -16,6 +16,8 @@ from nsblab.experiments import offline
 from nsblab.experiments.metrics import pair_distances_min
 from tests.support.examples import example
 
+pytestmark = pytest.mark.slow  # real processes, image sheets or wall-clock waits
+
 TIMINGS = {"controller_step_us", "config", "phases"}
 
 

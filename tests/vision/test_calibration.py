@@ -247,6 +247,7 @@ def _lensed(lab, k1: float) -> tuple[Lab, np.ndarray, list[ReferenceMarker]]:
     return lens, image, _reference(lens, layout)
 
 
+@pytest.mark.slow
 def test_a_lens_without_intrinsics_is_refused(lab):
     lens, image, reference = _lensed(lab, -0.045)
     with pytest.raises(LensError) as info:
@@ -261,6 +262,7 @@ def test_a_lens_without_intrinsics_is_refused(lab):
     assert abs(calibration.residuals["radial_px_at_corner"]) < 1.0
 
 
+@pytest.mark.slow
 def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
     lens, image, reference = _lensed(lab, -0.045)
     calibration = calibrate_image(image, reference, lens.vision, "left", force=True)
@@ -271,6 +273,7 @@ def test_force_keeps_it_with_a_warning_in_the_file(lab, tmp_path):
     assert loaded.warnings == calibration.warnings
 
 
+@pytest.mark.slow
 def test_intrinsics_that_miss_the_lens_are_a_warning(lab):
     lens, image, reference = _lensed(lab, -0.045)
     pinhole = lens.cameras[0].intrinsics.model_copy(update={"dist": [0.0] * 5})
@@ -308,6 +311,7 @@ def test_residuals_per_region_are_in_the_file(tmp_path, calibration):
 @pytest.mark.parametrize(
     ("size", "sigma", "low", "high"), [(0.08, 1.0, 0.8, 1.1), (0.04, 1.0, 0.3, 0.6)]
 )
+@pytest.mark.slow
 def test_edge_bias_is_estimated(lab, size, sigma, low, high):
     """On realistic frames the contour corners lie δ inside, δ growing with blur and size."""
     layout = reference_layout(lab, lab.cameras[0], size_m=size)

@@ -41,6 +41,8 @@ from nsblab.vision.fitting import calibrate_image
 from nsblab.vision.markers import arena_layout
 from nsblab.vision.sources import Frame, SimSource
 
+pytestmark = pytest.mark.slow  # real processes, image sheets or wall-clock waits
+
 
 def nsblab(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run(

@@ -239,6 +239,7 @@ def test_a_distorting_lens_is_undistorted_with_the_configured_intrinsics(lab):
     assert ignored.max() > 5.0  # the same frames with the lens ignored: far off at the edges
 
 
+@pytest.mark.slow
 def test_large_markers_are_found_coarse_to_fine(lab):
     """Markers 7 cm wide (~56 px): detection runs at half resolution, measurement at full."""
     big = lab.model_copy(deep=True)

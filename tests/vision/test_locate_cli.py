@@ -218,6 +218,7 @@ def test_calibrate_errors_are_one_line(calibrated, tmp_path, capsys):
     assert f"{bad_ref}: markers[0]: missing y, z" in _error(args, capsys)
 
 
+@pytest.mark.slow
 def test_the_console_script_runs_locate(calibrated):
     """The installed ``nsblab`` entry point, as a user runs it."""
     done = subprocess.run(
@@ -231,6 +232,7 @@ def test_the_console_script_runs_locate(calibrated):
     assert len(json.loads(done.stdout)["robots"]) == 6
 
 
+@pytest.mark.slow
 def test_calibrate_refuses_a_lens_without_intrinsics_unless_forced(lab, tmp_path, capsys):
     lens = lab.model_copy(deep=True)
     camera = lens.cameras[0]

@@ -31,6 +31,8 @@ from nsblab.vision.markers import (
 )
 from nsblab.vision.reference import load_reference
 
+pytestmark = pytest.mark.slow  # real processes, image sheets or wall-clock waits
+
 DPI = 300
 
 
