@@ -257,7 +257,8 @@ class Camera(Strict):
     vignetting: Probability = 0.25
     drop_frame: Probability = 0.0
     late_frame: Probability = 0.0
-    # Exposure → stamp (e.g. a USB camera's 30–100 ms); the controller's horizon covers it.
+    # Exposure → grab of a live camera (a USB camera: 30–100 ms): taken off its frames' stamps, so a
+    # pose set is stamped at the exposure and the controller's horizon covers the latency.
     latency_s: Annotated[float, Field(ge=0, le=0.5)] = 0.0
     # None: the display-space renderer; set: blur and vignetting in linear light, then the
     # sensor model (which makes its own noise: noise_std is ignored, and refused if changed).

@@ -84,7 +84,7 @@ class SettingsCaptureSource(CaptureSource):
     """A ``CaptureSource`` with the lab file's capture settings applied and read back."""
 
     def __init__(self, camera: Camera, target: int | str) -> None:
-        super().__init__(camera.id, target, camera.width, camera.height)
+        super().__init__(camera.id, target, camera.width, camera.height, camera.latency_s)
         self.settings = apply_settings(self._capture, camera.capture, camera.width, camera.height)
 
 

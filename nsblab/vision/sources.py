@@ -84,9 +84,17 @@ class CameraSource(ABC):
 class CaptureSource(CameraSource):
     """A USB camera (index or /dev/videoN) or a network stream, through ``cv2.VideoCapture``."""
 
-    def __init__(self, camera_id: str, target: int | str, width: int = 0, height: int = 0) -> None:
+    def __init__(
+        self,
+        camera_id: str,
+        target: int | str,
+        width: int = 0,
+        height: int = 0,
+        latency_s: float = 0.0,
+    ) -> None:
         super().__init__(camera_id)
         self.target = target
+        self.latency_s = latency_s  # exposure → grab, from the lab file (cameras[].latency_s)
         self._capture = cv2.VideoCapture(target)
         if not self._capture.isOpened():
             raise UserError(f"camera {camera_id}: cannot open source {target!r}")
@@ -108,7 +116,8 @@ class CaptureSource(CameraSource):
                 self._failures += 1
                 return None
             self._failures = 0
-            stamp = time.time()  # right after the grab: the closest we get to capture time
+            # Right after the grab, less the camera's own latency: the exposure instant.
+            stamp = time.time() - self.latency_s
             ok, image = self._capture.retrieve()
         if not ok or image is None:
             return Frame(self.camera_id, stamp, None, error="frame could not be decoded")
@@ -304,11 +313,11 @@ def open_source(camera: Camera, base_dir: str | Path | None = None) -> CameraSou
     """
     spec = camera.source.strip()
     if spec.isdigit():
-        return CaptureSource(camera.id, int(spec), camera.width, camera.height)
+        return CaptureSource(camera.id, int(spec), camera.width, camera.height, camera.latency_s)
     if spec.startswith("/dev/"):
-        return CaptureSource(camera.id, spec, camera.width, camera.height)
+        return CaptureSource(camera.id, spec, camera.width, camera.height, camera.latency_s)
     if re.match(r"^(rtsp|rtsps|http|https|udp|tcp)://", spec):
-        return CaptureSource(camera.id, spec)
+        return CaptureSource(camera.id, spec, latency_s=camera.latency_s)
     if spec.startswith("file://"):
         return _file_source(camera, spec[len("file://") :], base_dir)
     if spec.startswith("sim://"):

@@ -179,6 +179,22 @@ def test_capture_source_reads_a_video_stream(tmp_path):
     assert source.read() is None and source.ended
 
 
+def test_a_live_camera_s_latency_is_taken_off_its_stamps(tmp_path):
+    """cameras[].latency_s (exposure → grab) makes the stamp the exposure instant."""
+    path = str(tmp_path / "clip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG")
+    writer.write(_image(40))
+    writer.release()
+    source = CaptureSource("left", path, latency_s=0.08)
+    before = time.time()
+    frame = source.read()
+    after = time.time()
+    source.close()
+    assert before - 0.08 <= frame.stamp <= after - 0.08
+
+
 def test_read_image_handles_grey_16_bit_and_garbage(tmp_path):
     grey = tmp_path / "grey.png"
     cv2.imwrite(str(grey), np.full((4, 5), 77, np.uint8))
