@@ -26,6 +26,7 @@ from nsblab.bus.connection import BusError, open_session
 from nsblab.bus.keys import Keys, check_chunk
 from nsblab.bus.messages import FRAME_HEADER, RAW_HEADER, Message, MessageError, NodeStats, decode
 from nsblab.config.schema import Lab
+from nsblab.errors import UserError
 
 log = logging.getLogger("nsblab.bus")
 
@@ -320,6 +321,12 @@ class Bus:
                 return
             try:
                 reply = handler(request)
+            except (UserError, KeyError, ValueError) as exc:  # a request it refuses, and why
+                self.stats.count_dropped(
+                    kind.KIND, key, MessageError(kind.KIND, "request", str(exc))
+                )
+                query.reply_err(f"{kind.KIND}: {exc}")
+                return
             except Exception:  # a node's bug must not kill the Zenoh thread
                 self.stats.count_handler_error(kind.KIND, key)
                 query.reply_err(f"{kind.KIND}: the handler failed")

@@ -186,6 +186,24 @@ def test_mission_queryable_answers_commands(pair: tuple[Bus, Bus], wait_for) -> 
     assert b.stats.dropped["mission_command"] == 1
 
 
+def test_a_refused_request_is_answered_with_the_handler_s_reason(
+    pair: tuple[Bus, Bus], wait_for
+) -> None:
+    a, b = pair
+
+    def on_command(command: MissionCommand) -> MissionState:
+        if command.action != "state":
+            raise ValueError(f"{command.action} refused: no such robot 9")
+        return MissionState(state="waiting", stamp=NOW)
+
+    b.serve(b.keys.mission, MissionCommand, on_command)
+    assert wait_for(lambda: _answers(a))
+    with pytest.raises(BusError, match="mission_command: pause refused: no such robot 9"):
+        a.request(a.keys.mission, MissionCommand(action="pause"), MissionState)
+    assert b.stats.dropped["mission_command"] == 1
+    assert b.stats.handler_errors == {}  # a refusal, not a bug
+
+
 def test_a_payload_over_its_bound_is_dropped_undecoded_and_counted(
     pair: tuple[Bus, Bus], wait_for, caplog: pytest.LogCaptureFixture
 ) -> None:
