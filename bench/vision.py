@@ -28,12 +28,16 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import cv2
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.realcam
 
 from nsblab.camera_model import QUIET_ZONE_CELLS, card_side, marker_corners
 from nsblab.config import load_config
@@ -48,6 +52,7 @@ from nsblab.vision.localizer import Localizer
 from nsblab.vision.pairing import FramePairer
 from nsblab.vision.reference import ReferenceMarker
 from nsblab.vision.sources import Frame
+from tests.support.realcam import random_world
 
 GOALS_MS = {(640, 480): 6.0, (1280, 960): 20.0}
 STAGES = ("detection", "blob", "fusion", "total")
@@ -166,18 +171,6 @@ def whole_cards(camera: VirtualCamera, lab: Lab, world: World) -> dict[int, np.n
     return out
 
 
-def random_scene(lab: Lab, seed: int) -> World:
-    world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.04))
-    rng = np.random.default_rng(1000 + seed)
-    clearance = lab.target.radius_m + lab.robots[0].body_radius_m + 0.01
-    while True:
-        p = rng.uniform([0.05, 0.05], [lab.arena.width_m - 0.05, lab.arena.height_m - 0.05])
-        if np.min(np.hypot(*(world.poses[:, :2] - p).T)) > clearance:
-            break
-    world.target.position = p
-    return world
-
-
 def blur_line(width: int, height: int, sigma: float, count: int) -> str:
     """Found rate, pose errors and δ̂ at blur σ on ``count`` scenes of 20 robots."""
     lab = lab20(width, height, sigma)
@@ -187,7 +180,7 @@ def blur_line(width: int, height: int, sigma: float, count: int) -> str:
     position, heading = [], []
     with Localizer(lab, calibrations) as localizer:
         for n in range(count):
-            world = random_scene(lab, seed=300 + n)
+            world = random_world(lab, seed=300 + n)
             frames = [Frame(c.camera.id, 0.07 * n, c.render(world, 0.07 * n)) for c in cameras]
             for camera, frame in zip(cameras, frames, strict=True):
                 seen: dict[int, list[np.ndarray]] = {}
@@ -227,7 +220,7 @@ def lens_line(k1: float, count: int) -> str:
     robots, target = [], []
     with Localizer(lab, calibrations) as localizer:
         for n in range(count):
-            world = random_scene(lab, seed=400 + n)
+            world = random_world(lab, seed=400 + n)
             try:
                 frames = [Frame(c.camera.id, 0.07 * n, c.render(world, 0.07 * n)) for c in cameras]
             except cv2.error:

@@ -15,10 +15,10 @@ import pytest
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics
 from nsblab.sim_backend.cameras import VirtualCamera
-from nsblab.sim_backend.world import World, random_start_poses
 from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import Frame
+from tests.support.realcam import random_world
 
 
 def lens_lab(k1: float):
@@ -31,19 +31,6 @@ def lens_lab(k1: float):
     return lab
 
 
-def scene(lab, seed: int) -> World:
-    """Random robots and the target clear of them, anywhere on the arena (corners included)."""
-    world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.04))
-    rng = np.random.default_rng(1000 + seed)
-    clearance = lab.target.radius_m + lab.robots[0].body_radius_m + 0.01
-    while True:
-        p = rng.uniform([0.05, 0.05], [lab.arena.width_m - 0.05, lab.arena.height_m - 0.05])
-        if np.min(np.hypot(*(world.poses[:, :2] - p).T)) > clearance:
-            break
-    world.target.position = p
-    return world
-
-
 @pytest.mark.slow
 def test_target_through_a_distorting_lens():
     lab = lens_lab(-0.045)
@@ -52,7 +39,7 @@ def test_target_through_a_distorting_lens():
     errors = []
     with Localizer(lab, calibrations) as localizer:
         for n in range(10):
-            world = scene(lab, seed=200 + n)
+            world = random_world(lab, seed=200 + n)
             try:
                 frames = [Frame(c.camera.id, 0.07 * n, c.render(world, 0.07 * n)) for c in cameras]
             except cv2.error:
