@@ -295,6 +295,32 @@ class Task:
         return step
 
 
+class MemberPositionsTask(Task):
+    """A task on the members' own positions, written on the dense default path:
+
+        σ = (p_{a_1}; …; p_{a_μ}) ∈ R^{2μ} (m),   J = [0 … I₂ … 0] per member (its own columns),
+
+    and per robot ‖σ̃_j‖ (m) in telemetry, 0 for the robots that are not members. Subclasses
+    give ``desired`` (and ``desired_rate``, or ``error``) only.
+    """
+
+    error_unit = "m"
+
+    def value(self, f: Formation) -> np.ndarray:
+        return f.points[self.members(f)].reshape(-1)
+
+    def jacobian(self, f: Formation) -> np.ndarray:
+        rows = self.members(f)
+        jac = np.zeros((2 * len(rows), 2 * f.size))
+        jac[np.arange(2 * len(rows)), robot_columns(rows).ravel()] = 1.0
+        return jac
+
+    def robot_errors(self, f: Formation, error: np.ndarray) -> np.ndarray:
+        out = np.zeros(f.size)
+        out[self.members(f)] = np.hypot(*error.reshape(-1, 2).T)
+        return out
+
+
 class MatrixStep(TaskStep):
     """A task given by its Jacobian as a matrix: the default path of a written task.
 

@@ -18,15 +18,14 @@ from __future__ import annotations
 import numpy as np
 
 from nsblab.config.tasks import FlockingParams
-from nsblab.controller.tasks.base import Formation, Task, robot_columns
+from nsblab.controller.tasks.base import Formation, MemberPositionsTask
 
 VANISHING = 1e-9  # a heading sum shorter than this (per member) has no direction
 
 
-class FlockingTask(Task):
+class FlockingTask(MemberPositionsTask):
     type_name = "flocking"
     Params = FlockingParams
-    error_unit = "m"
     title = "flocking"
 
     def _cohesion(self, p: np.ndarray) -> np.ndarray:
@@ -47,9 +46,6 @@ class FlockingTask(Task):
         speed = float(np.hypot(*f.target_velocity))
         return f.target_velocity / speed if speed > 0 else np.zeros(2)
 
-    def value(self, f: Formation) -> np.ndarray:
-        return f.points[self.members(f)].reshape(-1)
-
     def desired(self, f: Formation) -> np.ndarray:
         p = f.points[self.members(f)]
         return (p + self._cohesion(p)).reshape(-1)
@@ -59,14 +55,3 @@ class FlockingTask(Task):
 
     def desired_rate(self, f: Formation) -> np.ndarray:
         return np.tile(self.params.speed_m_s * self.heading(f), len(self.members(f)))
-
-    def jacobian(self, f: Formation) -> np.ndarray:
-        rows = self.members(f)
-        jac = np.zeros((2 * len(rows), 2 * f.size))
-        jac[np.arange(2 * len(rows)), robot_columns(rows).ravel()] = 1.0
-        return jac
-
-    def robot_errors(self, f: Formation, error: np.ndarray) -> np.ndarray:
-        out = np.zeros(f.size)
-        out[self.members(f)] = np.hypot(*error.reshape(-1, 2).T)
-        return out

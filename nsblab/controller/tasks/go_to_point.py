@@ -11,7 +11,8 @@ The command of eq. (8), q*_k = J_k^# (σ̇_d + Λ σ̃) of the members' own Jaco
 embedded with zeros for the other robots, is exactly the damped pseudo-inverse of the embedded
 J above: its rows touch only the members' columns, so the other robots get 0 (eq. 9).
 
-Written on the dense default path only (value and Jacobian), as a user task would be.
+Written on the dense default path only (value and Jacobian: ``MemberPositionsTask``), as a user
+task would be.
 """
 
 from __future__ import annotations
@@ -19,13 +20,12 @@ from __future__ import annotations
 import numpy as np
 
 from nsblab.config.tasks import GoToPointParams
-from nsblab.controller.tasks.base import Formation, Task, robot_columns
+from nsblab.controller.tasks.base import Formation, MemberPositionsTask
 
 
-class GoToPointTask(Task):
+class GoToPointTask(MemberPositionsTask):
     type_name = "go_to_point"
     Params = GoToPointParams
-    error_unit = "m"
     title = "go to point"
 
     def setup(self) -> None:
@@ -35,9 +35,6 @@ class GoToPointTask(Task):
         else:
             points = goal if isinstance(goal, list) else [goal]
             self._goals = np.array([[g.x, g.y] for g in points], dtype=float)
-
-    def value(self, f: Formation) -> np.ndarray:
-        return f.points[self.members(f)].reshape(-1)
 
     def desired(self, f: Formation) -> np.ndarray:
         count = len(self.members(f))
@@ -53,15 +50,3 @@ class GoToPointTask(Task):
         if self._goals is not None:
             return None
         return np.tile(f.target_velocity, len(self.members(f)))
-
-    def jacobian(self, f: Formation) -> np.ndarray:
-        rows = self.members(f)
-        jac = np.zeros((2 * len(rows), 2 * f.size))
-        jac[np.arange(2 * len(rows)), robot_columns(rows).ravel()] = 1.0
-        return jac
-
-    def robot_errors(self, f: Formation, error: np.ndarray) -> np.ndarray:
-        """Per robot ‖g_j − p_j‖ (m), 0 for the robots that are not members."""
-        out = np.zeros(f.size)
-        out[self.members(f)] = np.hypot(*error.reshape(-1, 2).T)
-        return out
