@@ -1,6 +1,7 @@
 """Localizer time per pair of frames at 640×480 and 1280×960, split into its stages.
 
     OMP_NUM_THREADS=1 python bench/vision.py [--scenes 30] [--repeat 8] [--blur-scenes 6]
+    OMP_NUM_THREADS=1 python bench/vision.py --calibration-only [contour edges]
 
 For each resolution the paper lab's two virtual cameras render random team poses; the cameras
 are calibrated from rendered reference images, as in the tests. Each pair of frames then goes
@@ -21,6 +22,10 @@ corner bias δ̂ against the optical blur σ; a distorting lens (k1 = −0.045) 
 intrinsics (the target's error; the calibration's refusal); and cameras 35 ms apart while the
 robots drive at 15 cm/s (the fused overlap robots' disagreement, with and without bringing the
 views to one instant).
+
+``--calibration-only``: the two cameras' calibration rms and δ̂ from their reference images at
+σ 0.4 / 0.9 / 1.5 px, with the sensor model and with the plain display-space renderer, for each
+corner refinement named (default: the edges refinement).
 """
 
 from __future__ import annotations
@@ -61,6 +66,8 @@ STAGES = ("detection", "blob", "fusion", "total")
 def lab_at(width: int, height: int):
     lab = load_config("paper")
     for camera in lab.cameras:
+        # the same optics on a coarser sensor: the blur, in pixels, shrinks with the pixel count
+        camera.blur_px *= width / camera.width
         camera.width, camera.height = width, height
     # the blob area bounds are in pixels: scale them with the image
     scale = (width * height) / (1280 * 960)
@@ -207,6 +214,31 @@ def blur_line(width: int, height: int, sigma: float, count: int) -> str:
     )
 
 
+def calibration_line(sigma: float, refinement: str, sensor: bool = True) -> str:
+    """Both cameras' calibration rms and δ̂ from their reference images at blur σ."""
+    lab = lab20(1280, 960, sigma)
+    lab.vision.corner_refinement = refinement
+    if not sensor:
+        for camera in lab.cameras:
+            camera.sensor = None
+    calibrations = calibrate_virtual(lab, seed=int(100 * sigma))
+    rms = " / ".join(f"{c.rms_px:.3f}" for c in calibrations.values())
+    bias = " / ".join(f"{c.edge_bias_px:+.2f}" for c in calibrations.values())
+    used = " / ".join(str(len(c.markers_used)) for c in calibrations.values())
+    return (
+        f"  σ {sigma:3.1f} px  {refinement:<8} {'sensor' if sensor else 'display'}: calibration "
+        f"rms {rms} px, δ̂ {bias} px, markers used {used}"
+    )
+
+
+def calibration_lines(refinements: list[str]) -> None:
+    print("calibration rms vs blur (1280×960 reference images; sensor RGGB γ2.2 JPEG90, display):")
+    for refinement in refinements:
+        for sensor in (True, False):
+            for sigma in (0.4, 0.9, 1.5):
+                print(calibration_line(sigma, refinement, sensor), flush=True)
+
+
 def lens_line(k1: float, count: int) -> str:
     """Robots and target through a barrel lens with intrinsics; the refusal without them."""
     lab = lab20()
@@ -315,7 +347,16 @@ def main() -> None:
     parser.add_argument(
         "--robustness-only", action="store_true", help="skip the timing lines (blur, lens, skew)"
     )
+    parser.add_argument(
+        "--calibration-only",
+        nargs="*",
+        metavar="REFINEMENT",
+        help="only the calibration rms lines, for these corner refinements (default: edges)",
+    )
     args = parser.parse_args()
+    if args.calibration_only is not None:
+        calibration_lines(args.calibration_only or ["edges"])
+        return
     if args.robustness_only:
         robustness(args.blur_scenes)
         return

@@ -299,7 +299,9 @@ class ArucoTuning(Strict):
 
 class Vision(Strict):
     aruco_dictionary: str = "DICT_4X4_50"
-    corner_refinement: Literal["none", "subpix", "contour", "apriltag"] = "contour"
+    corner_refinement: Literal["none", "subpix", "contour", "apriltag", "edges"] = "edges"
+    # the cameras' encoding γ, undone across a marker's edge by the "edges" refinement
+    edge_gamma: Annotated[float, Field(ge=1.0, le=3.0)] = 2.2
     target_hsv: HsvRange = HsvRange()
     target_min_area_px: PositiveFloat = 50
     target_max_area_px: PositiveFloat = 200000

@@ -73,7 +73,8 @@ class CameraCalibration:
     source: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # e.g. a lens kept with --force
     residuals: dict = field(default_factory=dict)  # by image region (fitting.residual_regions)
-    edge_bias_px: float = CONTOUR_EDGE_BIAS_PX  # the contour corners' measured inward offset
+    edge_bias_px: float = CONTOUR_EDGE_BIAS_PX  # the refined corners' measured inward offset
+    corner_refinement: str = "contour"  # the refinement edge_bias_px was measured with
     _plane_cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
 
     def plane_to_image(self, z: float) -> np.ndarray:
@@ -140,7 +141,10 @@ class CameraCalibration:
                 "outliers": self.outliers,
                 "not_seen": self.not_seen,
             },
-            "corner_refinement": {"edge_bias_px": round(self.edge_bias_px, 4)},
+            "corner_refinement": {
+                "method": self.corner_refinement,
+                "edge_bias_px": round(self.edge_bias_px, 4),
+            },
             "residuals": self.residuals,
             "warnings": self.warnings,
             "source": self.source,
@@ -198,6 +202,8 @@ class CameraCalibration:
             edge_bias = float(refinement.get("edge_bias_px", CONTOUR_EDGE_BIAS_PX))
         except (TypeError, ValueError, AttributeError):
             raise UserError(f"{path}: corner_refinement.edge_bias_px must be a number") from None
+        # files from before the method was recorded: only the contour's bias was measured
+        refined_with = str(refinement.get("method", "contour"))
         markers = data.get("markers") or {}
         return cls(
             camera_id=str(need("camera")),
@@ -216,6 +222,7 @@ class CameraCalibration:
             warnings=[str(w) for w in data.get("warnings") or []],
             residuals=dict(data.get("residuals") or {}),
             edge_bias_px=edge_bias,
+            corner_refinement=refined_with,
         )
 
 

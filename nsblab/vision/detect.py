@@ -4,15 +4,23 @@ Corners come out in ArUco's order — the marker's own top-left, top-right, bott
 bottom-left — in *undistorted* pixel coordinates when intrinsics are given (``cv2.undistortPoints``
 with ``P = K``), so the calibration and the fusion work with an ideal pinhole camera.
 
-Contour bias: ``CORNER_REFINE_CONTOUR`` fits each edge to the centres of the marker's boundary
-pixels, which lie on average half a pixel *inside* the true edge (where the intensity crosses the
-threshold, between the last dark and the first light pixel). So every edge line is moved outward
-by ``edge_bias_px`` and the corners re-intersected. On gamma-encoded, blurred frames the offset
-is not ½ px: it grows with blur and marker size (0.4–1.1 px measured), so the calibration
-measures it on the reference markers (``fitting.estimate_edge_bias``) and stores it; 0.5 px
-(``CONTOUR_EDGE_BIAS_PX``) is the default for calibration files without it. The centre and
-heading are unaffected either way; the marker's apparent *size* is not, and the calibration's
-depth estimate depends on it.
+Corner refinement (``vision.corner_refinement``): the default, ``edges``, takes ArUco's quad
+unrefined and fits a line to each edge from linear-light profiles across it
+(``edges.refine_edges``): per-edge noise 0.06–0.11 px on the sensor model, against 0.26–0.43 px
+for ``contour`` (``CORNER_REFINE_CONTOUR``), which fits each edge to the centres of the marker's
+boundary pixels. Calibration rms 0.07–0.14 px at σ 0.4–1.5 px (contour: 0.32–0.57 px), robot
+position p99 0.1–0.2 mm (contour: 0.26–0.65 mm), heading p99 ≤ 0.35° (contour: 0.5–1.1°).
+
+Edge bias: a refinement's edges may lie off the true ones by a constant δ (px, + inward). The
+contour's lie about half a pixel inside (the boundary pixels' centres are between the last dark
+and the first light pixel), more with blur on gamma-encoded frames (0.4–1.1 px); the edges
+refinement's are unbiased in principle, but the sensor's demosaic after the gamma moves them out
+by 0.1–0.2 px. So the calibration measures δ on the reference markers of known size
+(``fitting.estimate_edge_bias``) and stores it with the refinement it measured; every edge line
+is moved outward by ``edge_bias_px`` and the corners re-intersected. Without a measurement (or
+one made with another refinement) ``DEFAULT_EDGE_BIAS_PX`` applies. The centre and heading are
+unaffected either way; the marker's apparent *size* is not, and the calibration's depth estimate
+depends on it.
 
 Blur: a blurred frame in linear light bleeds white cells into black ones, so a bit read near a
 cell's border is read wrong. The detector reads only the middle 30 % of each cell
@@ -21,16 +29,27 @@ cell's border is read wrong. The detector reads only the middle 30 % of each cel
 OpenCV's windows 3, 13, 23 (a cap at 13 px lost 3 % at σ 1.5). Measured on the realistic sensor
 model (design 11, 20 robots, 1280×960): 100 / 98.3 % found at σ = 1.0 / 1.5 px, against 78 / 34 %
 with OpenCV's defaults, and the same corner error on sharp frames. ``vision.detector`` tunes them.
+The narrow reading loses a lone white cell that blur and motion have dimmed below the threshold
+at its middle (seen at σ 0.9 on a robot driving at 15 cm/s): a quad that does not decode is
+read a second time over a wider part of each cell (``LOOSE_CELL_MARGIN``; ``decode``), which
+costs ≈ 30 µs for each candidate that failed (at full resolution, only those of a marker's
+size: ``marker_sides_px``, which the localizer takes from the calibration).
 
 Speed: ArUco's cost is dominated by adaptive thresholding and contour extraction over the whole
 frame, at every threshold window size. With ``coarse_scale < 1`` markers are *found* on a
 downscaled copy (a quarter of the pixels at 0.5) and then *measured* at full resolution: each
 marker is detected again inside a small full-resolution window around it, with the configured
 corner refinement, so accuracy is that of a full-resolution detection at a fraction of the cost.
+The edges refinement costs mostly a fixed numpy overhead per call, which two threads cannot
+share (the GIL): the localizer finds the markers of all cameras concurrently (``find``) and
+refines them in one call (``detect_all``): 0.7 ms per pair of frames, +0.4–0.5 ms of CPU per
+frame against ``contour``; per 640×480 pair 5.9–6.1 ms against 5.3–5.5 ms (``bench/vision.py``
+on a shared 2-core machine), per 1280×960 pair 9.5–10.5 ms against 8.3–8.5 ms.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -38,14 +57,20 @@ import numpy as np
 
 from nsblab.camera_model import aruco_dictionary, camera_matrix
 from nsblab.config.schema import ArucoTuning, Intrinsics, Vision
+from nsblab.vision.decode import decode_quad
+from nsblab.vision.edges import linear_lut, refine_images
 
 REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+    "edges": cv2.aruco.CORNER_REFINE_NONE,  # ArUco's quad, then ``edges.refine_edges``
 }
 CONTOUR_EDGE_BIAS_PX = 0.5
+LOOSE_CELL_MARGIN = 0.2  # the second reading of a quad that did not decode (module docstring)
+# The refinements whose edge offset the calibration measures, and the offset assumed unmeasured.
+DEFAULT_EDGE_BIAS_PX = {"contour": CONTOUR_EDGE_BIAS_PX, "edges": 0.0}
 
 
 @dataclass(frozen=True)
@@ -56,14 +81,29 @@ class MarkerDetection:
     corners: np.ndarray
 
 
+@dataclass(frozen=True)
+class QuadsFound:
+    """Markers found in one image, before the corner refinement: the grey image, the ids and
+    ArUco's quads (n, 4, 2) px."""
+
+    gray: np.ndarray
+    ids: list[int]
+    quads: np.ndarray
+
+
 class MarkerDetector:
     """ArUco detection with the lab's dictionary and corner refinement.
 
     ``coarse_scale`` (0 < s ≤ 1): find markers at s× resolution, then measure each at full
     resolution (see the module docstring). ``intrinsics``: undistort the corners.
-    ``edge_bias_px``: how far the contour refinement's edges lie inside the true ones (px; the
-    calibration measures it, see ``fitting.estimate_edge_bias``); ignored for other refinements.
+    ``edge_bias_px``: how far the contour or edges refinement's edges lie inside the true ones
+    (px; the calibration measures it, see ``fitting.estimate_edge_bias``; default
+    ``DEFAULT_EDGE_BIAS_PX``); ignored for other refinements. ``marker_sides_px``: the
+    smallest and largest marker side expected in the image (px); a full-resolution pass reads
+    again the quads of about that size that did not decode (the coarse pass reads every one).
     """
+
+    RETRY_SIDES = (0.75, 1.33)  # of the expected marker sides: the quads read a second time
 
     FINE_MARGIN = 0.6  # of the marker side, around each coarse detection
 
@@ -72,7 +112,8 @@ class MarkerDetector:
         vision: Vision,
         intrinsics: Intrinsics | None = None,
         coarse_scale: float = 1.0,
-        edge_bias_px: float = CONTOUR_EDGE_BIAS_PX,
+        edge_bias_px: float | None = None,
+        marker_sides_px: tuple[float, float] | None = None,
     ) -> None:
         if not 0 < coarse_scale <= 1:
             raise ValueError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
@@ -83,60 +124,145 @@ class MarkerDetector:
         coarse = detector_parameters(vision.detector, cv2.aruco.CORNER_REFINE_NONE)
         self._coarse = cv2.aruco.ArucoDetector(self.dictionary, coarse)  # only to find them
         self._window = cv2.aruco.ArucoDetector(self.dictionary, _window_parameters(fine))
-        self.edge_bias_px = edge_bias_px if vision.corner_refinement == "contour" else 0.0
+        self._loose_margin = min(LOOSE_CELL_MARGIN, vision.detector.cell_margin)
+        self.marker_sides_px = marker_sides_px
+        default = DEFAULT_EDGE_BIAS_PX.get(vision.corner_refinement)
+        if default is None:  # not a refinement with a measured bias
+            self.edge_bias_px = 0.0
+        else:
+            self.edge_bias_px = default if edge_bias_px is None else edge_bias_px
+        self._cells = self.dictionary.markerSize + 2
+        self._lut = linear_lut(vision.edge_gamma) if vision.corner_refinement == "edges" else None
         self.intrinsics = intrinsics
 
     def detect(self, image: np.ndarray) -> list[MarkerDetection]:
         """Markers in a BGR or grey image; corners undistorted when intrinsics are set."""
+        return detect_all([self], [self.find(image)])[0]
+
+    def find(self, image: np.ndarray) -> QuadsFound:
+        """ArUco's markers in a BGR or grey image, before the corner refinement."""
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if self.coarse_scale < 1:
             found = self._detect_coarse_to_fine(gray)
         else:
-            found = self._detect(self._fine, gray)
-        if not found:
+            found = self._detect_full(gray)
+        quads = np.stack([c for _, c in found]) if found else np.zeros((0, 4, 2))
+        return QuadsFound(gray, [i for i, _ in found], quads)
+
+    def finish(self, found: QuadsFound, corners: np.ndarray) -> list[MarkerDetection]:
+        """The found markers with their refined corners (n, 4, 2): edge bias, undistortion."""
+        if not found.ids:
             return []
-        ids = [i for i, _ in found]
-        corners = np.stack([c for _, c in found])  # (n, 4, 2)
         if self.edge_bias_px:
             corners = offset_edges(corners, self.edge_bias_px)
         corners = self._undistort(corners)
-        return [MarkerDetection(i, c) for i, c in zip(ids, corners, strict=True)]
+        return [MarkerDetection(i, c) for i, c in zip(found.ids, corners, strict=True)]
 
     @staticmethod
     def _detect(
         detector: cv2.aruco.ArucoDetector, gray: np.ndarray
-    ) -> list[tuple[int, np.ndarray]]:
-        corners, ids, _ = detector.detectMarkers(gray)
-        if ids is None:
-            return []
-        pairs = zip(ids.ravel(), corners, strict=True)
-        return [(int(i), c.reshape(4, 2).astype(float)) for i, c in pairs]
+    ) -> tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]:
+        """Decoded markers (id, corners (4, 2)) and the quads that did not decode."""
+        corners, ids, rejected = detector.detectMarkers(gray)
+        decoded = []
+        if ids is not None:
+            pairs = zip(ids.ravel(), corners, strict=True)
+            decoded = [(int(i), c.reshape(4, 2).astype(float)) for i, c in pairs]
+        return decoded, [q.reshape(4, 2).astype(float) for q in rejected]
+
+    def _detect_full(self, gray: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Markers at full resolution; the undecoded quads of a marker's size read again."""
+        decoded, rejected = self._detect(self._fine, gray)
+        if self.marker_sides_px is None:
+            return decoded
+        lo, hi = self.marker_sides_px
+        low, high = self.RETRY_SIDES
+        out: dict[int, list[np.ndarray]] = {}
+        for marker_id, c in decoded:
+            out.setdefault(marker_id, []).append(c)
+        sized = [q for q in rejected if low * lo <= _side(q) <= high * hi]
+        self._read_again(gray, sized, out)
+        return [(i, c) for i, cs in out.items() for c in cs]
 
     def _detect_coarse_to_fine(self, gray: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """Quads found at coarse scale — decoded or not: a marker too small to decode there is
-        still a quad — each detected again in its full-resolution window."""
+        still a quad — each detected again in its full-resolution window (and read again there
+        when it does not decode)."""
         s = self.coarse_scale
         small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        corners, _, rejected = self._coarse.detectMarkers(small)
+        corners, rejected = self._detect(self._coarse, small)
         out: dict[int, list[np.ndarray]] = {}
         height, width = gray.shape
-        for quad in [*corners, *rejected]:
-            # Pixel centres: x_full + 0.5 = (x_small + 0.5) / s.
-            q = (quad.reshape(4, 2).astype(float) + 0.5) / s - 0.5
-            side = float(np.linalg.norm(q[0] - q[2])) / np.sqrt(2)
+        for quad in [c for _, c in corners] + rejected:
+            q = (quad + 0.5) / s - 0.5  # pixel centres: x_full + 0.5 = (x_small + 0.5) / s
+            side = _side(q)
             lo = np.floor(q.min(axis=0) - self.FINE_MARGIN * side).astype(int)
             hi = np.ceil(q.max(axis=0) + self.FINE_MARGIN * side).astype(int)
             x0, y0 = max(lo[0], 0), max(lo[1], 0)
             x1, y1 = min(hi[0], width), min(hi[1], height)
-            for marker_id, c in self._detect(self._window, gray[y0:y1, x0:x1]):
-                c = c + np.array([x0, y0])
-                same = out.setdefault(marker_id, [])
-                if all(np.abs(c - o).max() > 1.0 for o in same):  # windows may overlap
-                    same.append(c)
+            decoded, undecoded = self._detect(self._window, gray[y0:y1, x0:x1])
+            origin = np.array([x0, y0])
+            for marker_id, c in decoded:
+                _add_new(out, marker_id, c + origin)
+            if not decoded:
+                self._read_again(gray, [u + origin for u in undecoded], out)
         return [(i, c) for i, cs in out.items() for c in cs]
+
+    def _read_again(
+        self, gray: np.ndarray, quads: list[np.ndarray], out: dict[int, list[np.ndarray]]
+    ) -> None:
+        """Read undecoded quads again over more of each cell (``decode.decode_quad``); a marker
+        so read must be new ground: one overlapping a marker already found is a reading of the
+        same square (or of its card's outline), not another marker."""
+        for quad in quads:
+            read = decode_quad(gray, quad, self.dictionary, self._loose_margin)
+            if read is not None and not _overlaps_any(read[1], out):
+                _add_new(out, *read)
 
     def _undistort(self, corners: np.ndarray) -> np.ndarray:
         return undistort(corners, self.intrinsics)
+
+
+def _add_new(out: dict[int, list[np.ndarray]], marker_id: int, corners: np.ndarray) -> None:
+    """Add a marker's corners unless the same id is already there (overlapping windows)."""
+    same = out.setdefault(marker_id, [])
+    if all(np.abs(corners - o).max() > 1.0 for o in same):
+        same.append(corners)
+
+
+def _overlaps_any(corners: np.ndarray, found: dict[int, list[np.ndarray]]) -> bool:
+    """Whether a quad (4, 2) overlaps any found one: centres closer than their sides' sum / 2."""
+    centre, side = corners.mean(axis=0), _side(corners)
+    return any(
+        np.linalg.norm(o.mean(axis=0) - centre) < (side + _side(o)) / 2
+        for quads in found.values()
+        for o in quads
+    )
+
+
+def _side(corners: np.ndarray) -> float:
+    return float(np.linalg.norm(corners[0] - corners[2])) / np.sqrt(2)
+
+
+def edge_bias(refinement: str, measured_with: str, measured_px: float) -> float:
+    """The edge offset (px) to apply with ``refinement``: the calibration's, if it was measured
+    with the same refinement, else the refinement's default (``DEFAULT_EDGE_BIAS_PX``)."""
+    if refinement == measured_with:
+        return measured_px
+    return DEFAULT_EDGE_BIAS_PX.get(refinement, 0.0)
+
+
+def detect_all(
+    detectors: Sequence[MarkerDetector], found: Sequence[QuadsFound]
+) -> list[list[MarkerDetection]]:
+    """Each image's markers (``MarkerDetector.find``) refined and finished by its detector. The
+    detectors share one vision config; the edges refinement runs on all images in one call, as
+    its cost is mostly numpy's per-call overhead (two frames: about half that of two calls)."""
+    quads = [f.quads for f in found]
+    lut = detectors[0]._lut if detectors else None
+    if lut is not None:
+        quads = refine_images([f.gray for f in found], quads, detectors[0]._cells, lut)
+    return [d.finish(f, q) for d, f, q in zip(detectors, found, quads, strict=True)]
 
 
 def undistort(corners: np.ndarray, intrinsics: Intrinsics | None) -> np.ndarray:

@@ -16,12 +16,14 @@ stand 20–100 standard errors out. An evident lens without intrinsics is refuse
 unless forced; with intrinsics it only warns that they do not fit. Markers too few to rule out
 a lens of twice the threshold are a warning.
 
-Corner bias: the contour refinement's edges lie inside the true ones by δ px, and δ depends on
-the blur, the gamma and the marker's size. The reference markers' known size measures it: δ̂
-minimises the reprojection rms of P refitted (DLT + LM, or PnP + LM) to the inliers' corners
-with every edge moved out by δ (``estimate_edge_bias``; golden-section search on [−0.5, 2] px).
-Measured on the virtual cameras' sensor frames: 8 cm references at σ 1.0 px give δ̂ ≈ 1.0 px
-and the rms falls from 0.7–0.9 px (δ = 0.5) to 0.3 px; 4 cm references give δ̂ ≈ 0.5–0.6 px.
+Corner bias: the refined corners' edges may lie inside the true ones by δ px, and δ depends on
+the refinement, the blur, the gamma and the marker's size. The reference markers' known size
+measures it: δ̂ minimises the reprojection rms of P refitted (DLT + LM, or PnP + LM) to the
+inliers' corners with every edge moved out by δ (``estimate_edge_bias``; golden-section search
+on [−1, 2] px). Measured on the virtual cameras' sensor frames: with the contour refinement
+8 cm references at σ 1.0 px give δ̂ ≈ 1.0 px and the rms falls from 0.7–0.9 px (δ = 0.5) to
+0.3 px, 4 cm references δ̂ ≈ 0.5–0.6 px; with the edges refinement δ̂ is −0.12 to −0.2 px at
+σ 0.4–1.5 px and the rms 0.07–0.14 px.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from nsblab.camera_model import camera_matrix
 from nsblab.config.schema import Intrinsics, Vision
 from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import (
-    CONTOUR_EDGE_BIAS_PX,
+    DEFAULT_EDGE_BIAS_PX,
     MarkerDetection,
     MarkerDetector,
     offset_edges,
@@ -447,7 +449,7 @@ def _measure_errors(
     calibration.max_mm = float(mm.max())
 
 
-EDGE_BIAS_RANGE_PX = (-0.5, 2.0)
+EDGE_BIAS_RANGE_PX = (-1.0, 2.0)
 
 
 def estimate_edge_bias(
@@ -518,8 +520,9 @@ def calibrate_image(
 ) -> CameraCalibration:
     """Detect the reference markers in one image and fit the camera (``fit_calibration``).
 
-    With the contour refinement the corner bias is measured first (``estimate_edge_bias``) on
-    the inliers of a fit with the default ½ px, then the camera is fitted with it.
+    With the contour or edges refinement the corner bias is measured first
+    (``estimate_edge_bias``) on the inliers of a fit with the refinement's default offset
+    (``DEFAULT_EDGE_BIAS_PX``), then the camera is fitted with it.
     """
     found = MarkerDetector(vision, None, edge_bias_px=0.0).detect(image)  # raw, as detected
     height, width = image.shape[:2]
@@ -531,9 +534,13 @@ def calibrate_image(
             camera_id, (width, height), detections, reference, intrinsics, inlier_px, **options
         )
 
-    if vision.corner_refinement != "contour":
-        return fit(0.0, force=force, lens_threshold_px=lens_threshold_px)
-    first = fit(CONTOUR_EDGE_BIAS_PX, force=True)
+    refinement = vision.corner_refinement
+    if refinement not in DEFAULT_EDGE_BIAS_PX:
+        calibration = fit(0.0, force=force, lens_threshold_px=lens_threshold_px)
+        calibration.edge_bias_px = 0.0
+        calibration.corner_refinement = refinement
+        return calibration
+    first = fit(DEFAULT_EDGE_BIAS_PX[refinement], force=True)
     world = {m.id: m.corners() for m in reference}
     raw = {d.marker_id: d.corners for d in found}
     delta = estimate_edge_bias(first.markers_used, world, raw, intrinsics)
@@ -541,4 +548,5 @@ def calibrate_image(
         delta, force=force, lens_threshold_px=lens_threshold_px, start_inliers=first.markers_used
     )
     calibration.edge_bias_px = delta
+    calibration.corner_refinement = vision.corner_refinement
     return calibration

@@ -36,7 +36,13 @@ from nsblab.config.schema import Lab, Robot
 from nsblab.errors import UserError
 from nsblab.vision.blob import Blob, BlobDetector, disc_centre
 from nsblab.vision.calibration import CameraCalibration
-from nsblab.vision.detect import MarkerDetection, MarkerDetector
+from nsblab.vision.detect import (
+    MarkerDetection,
+    MarkerDetector,
+    QuadsFound,
+    detect_all,
+    edge_bias,
+)
 from nsblab.vision.fusion import (
     MarkerView,
     PoseTrack,
@@ -151,11 +157,13 @@ class Localizer:
         self.calibrations = {c: calibrations[c] for c in self.camera_ids}
         self.detectors = {}
         for camera_id, cal in self.calibrations.items():
+            sides = self._marker_sides_px(cal)
             scale = coarse_scale
             if scale is None:  # coarse pass only where the markers stay big enough in it
-                scale = 0.5 if 0.5 * self._smallest_marker_px(cal) >= COARSE_MIN_SIDE_PX else 1.0
+                scale = 0.5 if 0.5 * sides[0] >= COARSE_MIN_SIDE_PX else 1.0
+            bias = edge_bias(lab.vision.corner_refinement, cal.corner_refinement, cal.edge_bias_px)
             self.detectors[camera_id] = MarkerDetector(
-                lab.vision, cal.intrinsics, scale, cal.edge_bias_px
+                lab.vision, cal.intrinsics, scale, bias, marker_sides_px=sides
             )
         self.blobs = {
             c: BlobDetector(lab.vision, cal.intrinsics) for c, cal in self.calibrations.items()
@@ -174,8 +182,9 @@ class Localizer:
             else None
         )
 
-    def _smallest_marker_px(self, calibration: CameraCalibration) -> float:
-        """Smallest robot-marker side (px) in a camera's image: at its corners and centre."""
+    def _marker_sides_px(self, calibration: CameraCalibration) -> tuple[float, float]:
+        """Smallest and largest robot-marker side (px) in a camera's image: at its corners and
+        centre."""
         w, h = calibration.image_size
         spots = [(w / 2, h / 2), (0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)]
         sides = [
@@ -183,7 +192,7 @@ class Localizer:
             for r in self.lab.robots
             for spot in spots
         ]
-        return min(sides)
+        return min(sides), max(sides)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -211,8 +220,10 @@ class Localizer:
         offsets = {r.camera_id: r.stamp - stamp for r in usable}
 
         t0 = time.perf_counter()
-        for result, found in zip(usable, self._map(self._detect, usable), strict=True):
-            result.markers = found
+        found = self._map(self._find, usable)  # ArUco: the cameras concurrently
+        detectors = [self.detectors[r.camera_id] for r in usable]
+        for result, markers in zip(usable, detect_all(detectors, found), strict=True):
+            result.markers = markers
         t1 = time.perf_counter()
         for result, blob in zip(usable, self._map(self._blob, usable), strict=True):
             result.blob = blob
@@ -299,12 +310,13 @@ class Localizer:
             return [fn(r) for r in results]
         return list(self._pool.map(fn, results))
 
-    def _detect(self, result: _CameraResult) -> list[MarkerDetection]:
+    def _find(self, result: _CameraResult) -> QuadsFound:
+        detector = self.detectors[result.camera_id]
         try:
-            return self.detectors[result.camera_id].detect(result.image)
+            return detector.find(result.image)
         except cv2.error as exc:  # an image OpenCV cannot digest must not stop the node
             result.warnings.append(f"camera {result.camera_id}: marker detection failed: {exc.err}")
-            return []
+            return QuadsFound(np.zeros((1, 1), np.uint8), [], np.zeros((0, 4, 2)))
 
     def _blob(self, result: _CameraResult) -> Blob | None:
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from nsblab.sim_backend.layout import reference_layout
 from nsblab.vision.calibration import CalibrationError, CameraCalibration, LensError
 from nsblab.vision.detect import MarkerDetector, offset_edges
 from nsblab.vision.fitting import calibrate_image, fit_calibration
+from nsblab.vision.localizer import Localizer
 from nsblab.vision.node import load_calibrations
 from nsblab.vision.reference import ReferenceMarker, load_reference, save_reference
 from tests.support.realcam import realistic_cameras
@@ -71,8 +73,9 @@ def test_reference_corners_follow_the_shared_convention():
 
 
 def test_fit_recovers_the_camera_and_maps_every_height(lab, camera, calibration):
-    assert calibration.rms_px < 0.6 and calibration.max_px < 1.5
-    assert calibration.rms_mm < 0.8
+    # edges refinement, sensor model σ 0.4: 0.10 / 0.22 px, 0.13 mm (contour: 0.36 / 0.94, 0.45)
+    assert calibration.rms_px < 0.2 and calibration.max_px < 0.5
+    assert calibration.rms_mm < 0.3
     assert calibration.outliers == [] and calibration.not_seen == []
     assert np.linalg.norm(calibration.camera_centre - camera.position) < 0.01
     for z in (0.0, lab.robots[0].marker_height_m, lab.target.height_m):
@@ -140,7 +143,8 @@ def test_too_few_markers_is_a_clear_error(lab, camera, layout):
 def test_contour_corners_are_unbiased_after_the_edge_correction(lab, camera, layout):
     image = camera.render_reference(layout)
     truth = {m.id: camera.project(m.corners()) for m in _reference(lab, layout)}
-    detections = MarkerDetector(lab.vision).detect(image)
+    contour = lab.vision.model_copy(update={"corner_refinement": "contour"})
+    detections = MarkerDetector(contour).detect(image)
     radial, radial_raw = [], []
     for d in detections:
         t = truth[d.marker_id]
@@ -312,15 +316,14 @@ def test_residuals_per_region_are_in_the_file(tmp_path, calibration):
     ("size", "sigma", "low", "high"), [(0.08, 1.0, 0.8, 1.1), (0.04, 1.0, 0.3, 0.6)]
 )
 @pytest.mark.slow
-def test_edge_bias_is_estimated(lab, size, sigma, low, high):
+def test_contour_edge_bias_is_estimated(lab, size, sigma, low, high):
     """On realistic frames the contour corners lie δ inside, δ growing with blur and size."""
+    contour = lab.vision.model_copy(update={"corner_refinement": "contour"})
     layout = reference_layout(lab, lab.cameras[0], size_m=size)
     reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
     image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout, size_m=size)
-    calibration = calibrate_image(image, reference, lab.vision, "left")
-    fixed = fit_calibration(
-        "left", (1280, 960), MarkerDetector(lab.vision).detect(image), reference
-    )
+    calibration = calibrate_image(image, reference, contour, "left")
+    fixed = fit_calibration("left", (1280, 960), MarkerDetector(contour).detect(image), reference)
     print(
         f"{100 * size:.0f} cm references, σ {sigma}: δ̂ {calibration.edge_bias_px:.2f} px, "
         f"rms {fixed.rms_px:.3f} px with 0.5 → {calibration.rms_px:.3f} px"
@@ -330,6 +333,30 @@ def test_edge_bias_is_estimated(lab, size, sigma, low, high):
         assert calibration.rms_px <= 0.6 * fixed.rms_px
 
 
+@pytest.mark.parametrize("sigma", [0.4, 1.0])
+def test_edges_calibration_rms_is_about_a_tenth_of_a_pixel_on_realistic_frames(lab, layout, sigma):
+    """The edges refinement on the sensor model (RGGB, noise, γ 2.2, JPEG 90): rms ≤ 0.25 px,
+    sharp or blurred (measured 0.08–0.11; the contour refinement gives 0.32–0.43 here), and
+    δ̂ small: the demosaic after the gamma moves the edges out by 0.1–0.2 px."""
+    image = realistic_cameras(lab, sigma, seed=3)[0].render_reference(layout)
+    calibration = calibrate_image(image, _reference(lab, layout), lab.vision, "left")
+    print(f"σ {sigma}: rms {calibration.rms_px:.3f} px, δ̂ {calibration.edge_bias_px:+.2f} px")
+    assert calibration.corner_refinement == "edges"
+    assert calibration.rms_px <= 0.25
+    assert -0.35 <= calibration.edge_bias_px <= 0.05
+
+
+@pytest.mark.parametrize("size", [0.04, 0.08])
+def test_edges_calibration_rms_stays_low_under_heavy_blur(lab, size):
+    """σ 1.5 px: 0.10 px with 4 cm references, 0.05 px with 8 cm (contour: 0.54–0.57 px)."""
+    layout = reference_layout(lab, lab.cameras[0], size_m=size)
+    reference = [ReferenceMarker(i, x, y, z, size) for i, x, y, z in layout]
+    image = realistic_cameras(lab, 1.5, seed=3)[0].render_reference(layout, size_m=size)
+    calibration = calibrate_image(image, reference, lab.vision, "left")
+    print(f"{100 * size:.0f} cm, σ 1.5: rms {calibration.rms_px:.3f} px")
+    assert calibration.rms_px <= 0.2
+
+
 def test_edge_bias_is_in_the_file_and_old_files_load_with_half_a_pixel(tmp_path, calibration):
     path = tmp_path / "left.yaml"
     calibration.save(path)
@@ -337,16 +364,29 @@ def test_edge_bias_is_in_the_file_and_old_files_load_with_half_a_pixel(tmp_path,
     assert data["corner_refinement"]["edge_bias_px"] == pytest.approx(
         calibration.edge_bias_px, abs=1e-4
     )
-    assert CameraCalibration.load(path).edge_bias_px == pytest.approx(
-        calibration.edge_bias_px, abs=1e-4
-    )
+    assert data["corner_refinement"]["method"] == "edges"
+    loaded = CameraCalibration.load(path)
+    assert loaded.edge_bias_px == pytest.approx(calibration.edge_bias_px, abs=1e-4)
+    assert loaded.corner_refinement == "edges"
     del data["corner_refinement"]
     path.write_text(yaml.safe_dump(data))
-    assert CameraCalibration.load(path).edge_bias_px == 0.5
+    old = CameraCalibration.load(path)  # from before the bias or its method was recorded
+    assert (old.edge_bias_px, old.corner_refinement) == (0.5, "contour")
     data["corner_refinement"] = {"edge_bias_px": "wide"}
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(UserError, match=r"corner_refinement\.edge_bias_px must be a number"):
         CameraCalibration.load(path)
+
+
+def test_the_localizer_applies_a_bias_only_with_the_refinement_that_measured_it(lab, calibration):
+    contour = replace(calibration, corner_refinement="contour", edge_bias_px=0.6)
+    calibrations = {c.id: replace(contour, camera_id=c.id) for c in lab.cameras}
+    with Localizer(lab, calibrations, threads=False) as localizer:  # lab: edges
+        assert {d.edge_bias_px for d in localizer.detectors.values()} == {0.0}
+    lab_contour = lab.model_copy(deep=True)
+    lab_contour.vision.corner_refinement = "contour"
+    with Localizer(lab_contour, calibrations, threads=False) as localizer:
+        assert {d.edge_bias_px for d in localizer.detectors.values()} == {0.6}
 
 
 def test_too_few_markers_to_judge_a_lens_are_a_warning_not_a_refusal(lab, layout, reference_image):

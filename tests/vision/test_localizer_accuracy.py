@@ -92,10 +92,10 @@ def test_calibration_is_fitted_from_images_not_copied(lab, cameras, calibrations
     for camera in cameras:
         cal = calibrations[camera.camera.id]
         assert cal.method.startswith("dlt")
-        assert len(cal.markers_used) >= 8 and cal.rms_px < 0.6
-        # the optical centre comes out of the fit within about a centimetre of the mount (on the
-        # sensor model's frames the depth is the weakest: 3–10 mm short or long, measured)
-        assert np.linalg.norm(cal.camera_centre - camera.position) < 0.012
+        assert len(cal.markers_used) >= 8 and cal.rms_px < 0.2  # 0.10–0.11 px measured
+        # the optical centre comes out of the fit within millimetres of the mount (the depth is
+        # the weakest: 0.7–1.8 mm off with the edges refinement, 3–7 mm with the contour's)
+        assert np.linalg.norm(cal.camera_centre - camera.position) < 0.005
 
 
 def test_positions_and_headings_meet_the_accuracy_goals(lab, results):
@@ -208,7 +208,8 @@ def test_a_distorting_lens_is_undistorted_with_the_configured_intrinsics(lab):
             dist=[-0.12, 0.03, 0.0005, -0.0003, 0.0],
         )
     calibrations = calibrate_virtual(lens, seed=3)
-    assert all(c.method.startswith("pnp") and c.rms_px < 0.6 for c in calibrations.values())
+    # 0.12 px measured (contour refinement: 0.36–0.41)
+    assert all(c.method.startswith("pnp") and c.rms_px < 0.2 for c in calibrations.values())
     cameras = [VirtualCamera(c, lens, seed=20 + k) for k, c in enumerate(lens.cameras)]
     errors, ignored = [], []
     blind = {
