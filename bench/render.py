@@ -5,8 +5,12 @@ The paper lab's left camera (1280×960) renders the six-robot team, standing sti
 display-space renderer (``sensor: null``) and with the sensor model as the lab configures it.
 Figures are thread CPU per frame (the emulator renders each camera in its own thread), for
 ``render`` without the JPEG (the node sends the sensor's JPEG as the bus encoding) and for the
-JPEG encode at the sensor's quality. Goal (design 11, §6): render ≤ 20 ms per frame still; two
-cameras at a 70 ms period must leave room for the localizer on 2 cores.
+JPEG encode at the sensor's quality. Goal (issue 12): with the sensor model, render ≤ 6 ms per
+frame still and ≤ 8 ms driving, so that two cameras at a 70 ms period keep their capture grid on
+a 2-core machine with one other busy process. Moving robots are drawn once and smeared (see
+``nsblab.sim_backend.cameras``), so driving costs about a smear per robot more than still.
+OpenCV's default JPEG (baseline, 4:2:0) is already its fastest: 4:4:4 or OPTIMIZE cost ~2×,
+PROGRESSIVE ~5×.
 
     OMP_NUM_THREADS=1 python bench/render.py --frames 20
 """

@@ -20,12 +20,26 @@ With a sensor model (``Camera.sensor``, see ``nsblab.sim_backend.sensor``) the r
 linear light: the supersampled canvas is linearised before it is area-averaged (a pixel's
 coverage averages light, not display values), vignetting, blur and the lens act on linear light,
 the frame is kept as the sensor's linear mosaic, and the sensor adds shot and read noise, the
-gamma and the demosaic, then ``render`` round-trips the camera's JPEG. Moving things are smeared
-over the exposure: a robot whose image speed is w px/s is drawn at
-M = clip(⌈w·exposure_s / 1 px⌉ + 1, 1, 8) instants spread over [t − exposure_s, t] (its pose
-extrapolated along its arc from the wheel speeds; the target along its velocity) and the instants
-are averaged in linear light. With a rolling shutter each moving object is drawn as it is when
-the row of its centre is read, t + row/H · rolling_shutter_s; the stamp stays the readout start.
+gamma and the demosaic, then ``render`` round-trips the camera's JPEG.
+
+Motion blur: a moving object is drawn once, at the middle of the exposure [t − T, t] (its pose
+extrapolated along its arc from the wheel speeds; the target along its velocity), and smeared in
+linear light along its image travel d (px) over the exposure. With α its coverage and P its
+light (premultiplied: the area average of the linear canvas times its supersampled silhouette
+mask), the pixel seen is P + (1 − α)·S (S: the static scene behind it); smeared,
+
+    K∗P + (1 − K∗α)·S,     K = the line of length |d| along d, normalised (``line_kernel``),
+
+which is exact for a translation: the exposure averages the object's shifted images over
+shifts uniform along d. Turning is not a translation: an object whose outline turns by r px
+(|ω|·radius·T in the image) over the exposure is drawn at M = clip(⌈r / 0.5 px⌉, 1, 8) instants,
+the middles of M equal parts, each smeared by its part's travel d/M, and the drawings averaged.
+At the wheel speeds 0.15 / 0.13 m/s a robot turns 0.38 rad/s: its rim moves 0.2 px over 16 ms
+(one instant); spinning at ±0.15 m/s (5.7 rad/s) it moves 2.5 px (five instants). A moving object
+is smeared over what lies behind it in the static scene, also where a taller still item hides
+part of it (the smear of a few px then crosses that item's outline).
+With a rolling shutter each moving object is drawn as it is when the row of its centre is read,
+t + row/H · rolling_shutter_s; the stamp stays the readout start.
 """
 
 from __future__ import annotations
@@ -49,6 +63,7 @@ from nsblab.sim_backend.scene import (
     TARGET_SIDE,
     TARGET_TOP,
     Card,
+    Exposure,
     Prism,
     RefPlacement,
     Staging,
@@ -64,10 +79,11 @@ from nsblab.sim_backend.sensor import SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
-# Motion blur: one drawn instant per this much image travel (1 px, not finer: each instant
-# costs a redraw of the region, and the lens blur smooths the steps).
-SMEAR_STEP_PX = 1.0
+# Motion blur: translation is smeared exactly; turning is drawn at one instant per this much
+# travel of the object's rim (each instant costs a redraw of the region).
+TURN_STEP_PX = 0.5
 MAX_INSTANTS = 8
+SMEAR_SAMPLES_PER_PX = 16  # the line kernel's time steps per px of travel
 TEXEL_SPLIT = 4
 
 
@@ -108,7 +124,8 @@ class VirtualCamera(CameraGeometry):
             else SensorStage(camera.sensor, (self.height, self.width), self._seed)
         )
         self._raw = self._static_scene()
-        self._static_canvas = self._optics(self._light(self._raw), 0, 0)
+        self._raw_light = self._light(self._raw)
+        self._static_canvas = self._optics(self._raw_light, 0, 0)
         self._static = self._to_image(self._static_canvas)
         if self.sensor is not None:  # the frame is kept as the sensor's linear mosaic
             self._static = self.sensor.mosaic(self._static)
@@ -218,30 +235,44 @@ class VirtualCamera(CameraGeometry):
         frame = self._compose(reference_groups(cards, self.dictionary, self._card_texture), t)
         return frame if self.sensor is None else self.sensor.round_trip(frame)
 
-    def _world_groups(self, world: World) -> list[list[list]]:
-        """The moving scene per object (each robot, the target): its items at each instant."""
-        groups: list[list[list]] = []
+    def _world_groups(self, world: World) -> list[Exposure]:
+        """The moving scene as this exposure sees it: each robot, then the target."""
+        groups: list[Exposure] = []
         for robot, pose, (vl, vr) in zip(
             world.robots, world.poses, world.wheel_speeds, strict=True
         ):
             v, omega = 0.5 * (vl + vr), (vr - vl) / (2.0 * robot.half_axle_m)
+            z = robot.marker_height_m
+            taus, span = self._instants(pose[:2], z, v, omega, robot.body_radius_m)
+            start, end = (_along_arc(pose, v, omega, tau)[:2] for tau in span)
             groups.append(
-                [
-                    self._robot_items(robot, *_along_arc(pose, v, omega, tau))
-                    for tau in self._instants(
-                        pose[:2], robot.marker_height_m, v, omega, robot.body_radius_m
-                    )
-                ]
+                Exposure(
+                    [self._robot_items(robot, *_along_arc(pose, v, omega, tau)) for tau in taus],
+                    self._travel(start, end, z, len(taus)),
+                )
             )
         position, velocity = world.target.position, world.target.velocity
-        speed = float(np.hypot(*velocity))
+        z = self.lab.target.height_m
+        taus, span = self._instants(position, z, float(np.hypot(*velocity)), 0.0, 0.0)
+        start, end = (position + velocity * tau for tau in span)
         groups.append(
-            [
-                self._target_items(*(position + velocity * tau))
-                for tau in self._instants(position, self.lab.target.height_m, speed, 0.0, 0.0)
-            ]
+            Exposure(
+                [self._target_items(*(position + velocity * tau)) for tau in taus],
+                self._travel(start, end, z, len(taus)),
+            )
         )
         return groups
+
+    def _travel(
+        self, start: Sequence[float], end: Sequence[float], z: float, parts: int
+    ) -> tuple[float, float]:
+        """Image travel (canvas px) of a point at height z from start to end (floor x, y), per
+        each of ``parts`` equal parts of the way."""
+        if start[0] == end[0] and start[1] == end[1]:
+            return (0.0, 0.0)
+        uv = self.canvas_project(np.array([[start[0], start[1], z], [end[0], end[1], z]]))
+        dx, dy = (uv[1] - uv[0]) / parts
+        return (float(dx), float(dy))
 
     def _robot_items(self, robot: Robot, x: float, y: float, theta: float) -> list:
         top = min(BODY_HEIGHT_M, robot.marker_height_m)
@@ -283,25 +314,27 @@ class VirtualCamera(CameraGeometry):
 
     def _instants(
         self, xy: np.ndarray, z: float, speed: float, omega: float, radius_m: float
-    ) -> list[float]:
-        """Times (s, relative to the world's t) at which an object is drawn for this frame.
+    ) -> tuple[list[float], tuple[float, float]]:
+        """Times (s, relative to the world's t) at which an object is drawn for this frame, and
+        the exposure's start and end.
 
-        The fastest point of an object of ``radius_m`` moves at |v| + |ω|·radius.
-
-        Without a sensor model: now. With one: M instants, the middles of M equal parts of
-        the exposure, which ends when the row of the object's centre is read out.
+        Without a sensor model: now (an exposure of no length). With one: the exposure ends
+        when the row of the object's centre is read out; the object is drawn at the middle of
+        M equal parts of it, M = clip(⌈|ω|·radius·T / TURN_STEP_PX⌉, 1, MAX_INSTANTS) (its rim's
+        image travel as it turns), its translation being smeared (see the module docstring).
         """
         model = self.camera.sensor
         if model is None:
-            return [0.0]
+            return [0.0], (0.0, 0.0)
         centre = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0]
         readout = model.rolling_shutter_s * float(np.clip(centre[1] / self.height, 0.0, 1.0))
-        if model.exposure_s <= 0 or (speed == 0 and omega == 0):
-            return [readout]
-        px_per_m = self._px_per_m(xy, z)
-        travel_px = (abs(speed) + abs(omega) * radius_m) * px_per_m * model.exposure_s
-        m = int(np.clip(math.ceil(travel_px / SMEAR_STEP_PX) + 1, 1, MAX_INSTANTS))
-        return [readout - model.exposure_s * (1.0 - (k + 0.5) / m) for k in range(m)]
+        exposure = model.exposure_s
+        if exposure <= 0 or (speed == 0 and omega == 0):
+            return [readout], (readout, readout)
+        turn_px = abs(omega) * radius_m * self._px_per_m(xy, z) * exposure
+        m = int(np.clip(math.ceil(turn_px / TURN_STEP_PX), 1, MAX_INSTANTS))
+        taus = [readout - exposure * (1.0 - (k + 0.5) / m) for k in range(m)]
+        return taus, (readout - exposure, readout)
 
     def _px_per_m(self, xy: np.ndarray, z: float) -> float:
         """Image scale near a floor point at height z (px per m, along x)."""
@@ -309,90 +342,125 @@ class VirtualCamera(CameraGeometry):
         uv = self.project_ideal(ends)
         return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
 
-    def _compose(self, groups: Iterable[list[list]], t: float) -> np.ndarray:
+    def _compose(self, groups: Iterable[Exposure], t: float) -> np.ndarray:
         """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
-        frame = self._static.copy()
+        frame = self._static.copy() if self.sensor is None else None
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
-        redrawn, written = [], []
+        redrawn, parts = [], []
         for (x0, y0, x1, y1), inner, members in self._clusters(groups):
             if not nonempty(inner):
                 continue  # the items' blur margin reaches into the image, the items do not
-            members.append([[o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]])
-            region = self._draw_region(members, x0, y0, x1, y1)
+            near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
+            region = self._draw_region(members, near, x0, y0, x1, y1)
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
-                written.append(self._put(frame, part, ix0, iy0))
+                parts.append((ix0, iy0, part))
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
-                written.append(self._put(frame, self._to_image(canvas, box), box[0], box[1]))
+                parts.append((box[0], box[1], self._to_image(canvas, box)))
         if self.sensor is not None:
-            return self.sensor.develop_over_static(frame, written, t)
+            mosaics = [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
+            return self.sensor.develop_over_static(mosaics, t)
+        for x0, y0, part in parts:
+            frame[y0 : y0 + part.shape[0], x0 : x0 + part.shape[1]] = part
         self._add_noise(frame, t)
         return frame
-
-    def _put(
-        self, frame: np.ndarray, part: np.ndarray, x0: int, y0: int
-    ) -> tuple[int, int, int, int]:
-        """Write an image region into the frame (mosaiced, with a sensor model); its box."""
-        h, w = part.shape[:2]
-        frame[y0 : y0 + h, x0 : x0 + w] = (
-            part if self.sensor is None else self.sensor.mosaic(part, x0, y0)
-        )
-        return x0, y0, x0 + w, y0 + h
 
     def _light(self, bgr: np.ndarray) -> np.ndarray:
         """What the optics act on: display values, or linear light with a sensor model."""
         return bgr if self.sensor is None else self.sensor.to_linear(bgr)
 
     def _draw_region(
-        self, members: list[list[list]], x0: int, y0: int, x1: int, y1: int
+        self, members: list[Exposure], fixed: list[Prism], x0: int, y0: int, x1: int, y1: int
     ) -> np.ndarray:
-        """Objects drawn over the raw static scene of a region, supersampled, then the optics.
+        """Objects and the ``fixed`` items near them drawn over the raw static scene of a
+        region, supersampled, each moving object smeared; then the optics.
 
-        ``members`` are objects as lists of instants (each a list of items); the region is
-        drawn at the most instants of any member, and the drawings are averaged.
+        The region is drawn at the most instants of any member, and the drawings averaged.
         """
         s = SUPERSAMPLE
         background = cv2.resize(
             self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
         )
         to_canvas = _Projector(self, x0, y0, s)
-        count = max(len(m) for m in members)
+        count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
+            drawn = [m.instants[k * len(m.instants) // count] for m in members]
+            items = sorted([i for d in drawn for i in d] + fixed, key=lambda i: i.height)
             canvas = background.copy()
-            items = [i for m in members for i in m[k * len(m) // count]]
-            for item in sorted(items, key=lambda i: i.height):
+            for item in items:
                 item.draw(canvas, to_canvas)
-            region = cv2.resize(
-                self._light(canvas), (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA
-            )
+            linear = self._light(canvas)
+            region = cv2.resize(linear, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            for member, own in zip(members, drawn, strict=True):
+                kernel = line_kernel(member.smear)
+                if kernel is not None:
+                    box = (x0, y0, x1, y1)
+                    region += self._smear(linear, region, items, own, kernel, to_canvas, box)
             total = region if total is None else cv2.add(total, region, dtype=cv2.CV_32F)
         if count > 1:
             total = total * np.float32(1.0 / count)
         return self._optics(total, x0, y0)
 
-    def _clusters(self, groups: Iterable[list[list]]):
+    def _smear(
+        self,
+        linear: np.ndarray,
+        region: np.ndarray,
+        items: list,
+        own: list,
+        kernel: np.ndarray,
+        to_canvas: _Projector,
+        box: tuple[int, int, int, int],
+    ) -> np.ndarray:
+        """What smearing one object of a drawn region adds to it: K∗P − P − (K∗α − α)·S.
+
+        ``linear`` is the region's supersampled linear canvas and ``region`` its area average,
+        ``items`` all it shows (in drawing order), ``own`` the object's. Its silhouette mask
+        (what of it is seen: later, higher items hide it) gives its coverage α. Its light P is
+        region − (1 − α)·S when it is all the region shows (S is then what the canvas holds
+        beside it, pixel by pixel), else the area average of the canvas times the mask.
+        """
+        x0, y0, x1, y1 = box
+        mask = np.zeros(linear.shape[:2], np.uint8)
+        mine = {id(i) for i in own}
+        for item in items:
+            item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
+        seen = mask.astype(np.float32) * np.float32(1.0 / 255.0)
+        size = (x1 - x0, y1 - y0)
+        alpha = cv2.resize(seen, size, interpolation=cv2.INTER_AREA)[..., None]
+        behind = self._raw_light[y0:y1, x0:x1]
+        if len(own) == len(items):
+            light = region - (1.0 - alpha) * behind
+        else:
+            light = cv2.resize(linear * seen[..., None], size, interpolation=cv2.INTER_AREA)
+        smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)[..., None]
+        return smeared - light - (spread - alpha) * behind
+
+    def _clusters(self, groups: Iterable[Exposure]):
         """Merge groups whose padded image boxes overlap; yield (padded box, inner box, members).
 
-        Boxes are (x0, y0, x1, y1), clipped to the image; the inner box (the padded box less the
-        blur margin) is what gets written, so every written pixel saw all it blurs over.
+        Boxes are (x0, y0, x1, y1), clipped to the image, and hold each object's smear; the
+        inner box (the padded box less the blur margin) is what gets written, so every written
+        pixel saw all it blurs over.
         """
         pad = self._pad
         boxes: list[list] = []
-        for instants in groups:
-            uv = self.canvas_project(np.vstack([i.points() for s in instants for i in s]))
-            x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad
-            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad
+        for exposure in groups:
+            uv = self.canvas_project(np.vstack([i.points() for s in exposure.instants for i in s]))
+            reach = np.ceil(np.abs(exposure.smear) / 2).astype(int)  # each drawing's smear
+            x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad - reach
+            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad + reach
             width, height = self._canvas_size
             if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
-            boxes.append([x0, y0, x1, y1, [instants]])
+            boxes.append([x0, y0, x1, y1, [exposure]])
         merged = True
         while merged:
             merged = False
@@ -508,3 +576,24 @@ def _along_arc(pose: np.ndarray, v: float, omega: float, tau: float) -> tuple[fl
     x, y, theta = pose
     mid = theta + 0.5 * omega * tau
     return x + v * tau * math.cos(mid), y + v * tau * math.sin(mid), theta + omega * tau
+
+
+def line_kernel(travel: tuple[float, float]) -> np.ndarray | None:
+    """The smear of an image moving by ``travel`` (px, x and y) during an exposure: the average
+    of its copies shifted (to the nearest pixel) at SMEAR_SAMPLES_PER_PX steps per px along the
+    travel, centred on no shift; None below one step.
+
+    Point-symmetric (``np.rint`` is odd), so a smeared edge stays centred where it was at
+    mid-exposure; for a travel of L px its spread is the box's, σ = L/√12, to within the
+    rounding to pixels (½ px; 2.3 px: 0.76 px, not 0.66).
+    """
+    length = math.hypot(*travel)
+    if length * SMEAR_SAMPLES_PER_PX < 1:
+        return None
+    n = math.ceil(length * SMEAR_SAMPLES_PER_PX) + 1
+    steps = ((np.arange(n) + 0.5) / n - 0.5)[:, None] * np.asarray(travel)[None, :]
+    shifts = np.rint(steps).astype(int)
+    r = int(np.abs(shifts).max())
+    kernel = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
+    np.add.at(kernel, (shifts[:, 1] + r, shifts[:, 0] + r), 1.0 / n)
+    return kernel

@@ -15,9 +15,7 @@ import math
 import queue
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
-import cv2
 import numpy as np
 
 from nsblab.bus.messages import (
@@ -26,14 +24,14 @@ from nsblab.bus.messages import (
     SimScene,
     SimTruth,
     Telemetry,
-    raw_frame_data,
 )
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Camera, Lab
 from nsblab.lifecycle import thread_fifo
 from nsblab.logs import event
+from nsblab.sim_backend.camera_process import CameraProcess, CameraRenderer, Snapshot
 from nsblab.sim_backend.emulator import Emulator
-from nsblab.sim_backend.rig import VirtualCameraRig
+from nsblab.sim_backend.scene import Staging
 from nsblab.sim_backend.staging import staging_of
 from nsblab.sim_backend.world import World
 
@@ -56,6 +54,7 @@ class EmulatorNode:
         seed: int | None = None,
         cameras: bool = True,
         frame_encoding: str = "jpeg",
+        camera_processes: bool = True,
     ) -> None:
         if frame_encoding not in FRAME_ENCODINGS:
             raise ValueError(f"frame encoding must be one of {FRAME_ENCODINGS}: {frame_encoding!r}")
@@ -64,25 +63,24 @@ class EmulatorNode:
         self.bus = bus
         self.emulator = Emulator(lab, transport=transport, base_port=base_port, seed=seed)
         mounted = [c for c in lab.cameras if c.mount is not None] if cameras else []
-        # One rig per camera, so the cameras render in parallel threads (OpenCV releases the
-        # GIL) and each frame leaves as soon as it is rendered, not after the other camera's.
-        # Sent as JPEG, a sensor model's compression is the bus encoding (encoded once).
-        self.rigs = [
-            VirtualCameraRig(
+        # One renderer per camera, each in a process of its own (``camera_process``; in this
+        # process with ``camera_processes`` False), so the cameras render side by side and each
+        # frame leaves as soon as it is rendered. Sent as JPEG, a sensor model's compression is
+        # the bus encoding (encoded once).
+        renderer = CameraProcess if camera_processes else CameraRenderer
+        self.cameras = [
+            renderer(
                 lab.model_copy(update={"cameras": [c]}),
-                seed=None if seed is None else seed + k,
-                compress=frame_encoding == "raw",
+                None if seed is None else seed + k,
+                frame_encoding,
+                _jpeg_quality(c),
             )
             for k, c in enumerate(mounted)
         ]
-        self._jpeg_quality = {c.id: _jpeg_quality(c) for c in mounted}
-        self._pool = ThreadPoolExecutor(len(self.rigs), "camera") if self.rigs else None
+        self._grids = [(c.period_s, c.capture_offset_s) for c in mounted]
+        self._staging = Staging()  # what a test staged in the lab (sim/scene)
         self._truth = bus.publisher(bus.keys.truth, SimTruth)
-        self._frames = {
-            c.camera.id: bus.publisher(bus.keys.camera(c.camera.id), CameraFrame)
-            for rig in self.rigs
-            for c in rig.cameras
-        }
+        self._frames = {c.id: bus.publisher(bus.keys.camera(c.id), CameraFrame) for c in mounted}
         self._unix_offset = 0.0
         self.frames_sent = 0
         self.frames_skipped = 0  # capture instants lost: the render queue was full
@@ -90,6 +88,8 @@ class EmulatorNode:
         self._goal = (last.x, last.y) if last is not None else None  # the route the world has
 
     def start(self) -> None:
+        for camera in self.cameras:  # started in parallel by the constructor; built by now?
+            camera.ready()
         self.emulator.start()
         self._unix_offset = time.time() - self.emulator.now()
         self.bus.subscribe(self.bus.keys.telemetry, Telemetry, self._on_telemetry)
@@ -107,7 +107,7 @@ class EmulatorNode:
         truth = threading.Thread(target=self._truth_loop, args=(stop,), name="truth", daemon=True)
         truth.start()
         try:
-            if self.rigs:
+            if self.cameras:
                 self._camera_loop(stop)
             else:
                 stop.wait()
@@ -123,55 +123,78 @@ class EmulatorNode:
             stop.wait(max(0.0, next_tick - time.monotonic()))
 
     def _camera_loop(self, stop: threading.Event) -> None:
-        """Render the world snapshots the capture thread takes on the cameras' grid, in order.
+        """Each camera renders, in a thread of its own, the world snapshots the capture thread
+        takes on its grid, in order.
 
         Rendering and encoding take a good part of a period, and longer on a busy machine;
         because the instant is taken by the capture thread, not here, a slow render delays a
-        frame (as a real camera's read-out does) but never moves or skips its capture instant.
+        frame (as a real camera's read-out does) but never moves its capture instant, and one
+        camera's slow frame never holds up the other camera.
         """
-        assert self._pool is not None
-        snapshots: queue.Queue[World] = queue.Queue(maxsize=CAPTURE_QUEUE)
-        capture = threading.Thread(
-            target=self._capture_loop, args=(stop, snapshots), name="capture", daemon=True
-        )
-        capture.start()
-        try:
-            while not stop.is_set():
-                try:
-                    view = snapshots.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                shots = [self._pool.submit(self._shoot, rig, view) for rig in self.rigs]
-                for shot in shots:
-                    shot.result()
-        finally:
-            capture.join(1.0)
-
-    def _capture_loop(self, stop: threading.Event, snapshots: queue.Queue[World]) -> None:
-        """A snapshot of the world at each capture instant of any camera: ``start + offset + k·T``
-        on every camera's own grid (the rigs render the cameras due at the snapshot's time)."""
-        thread_fifo(CAPTURE_FIFO)
-        grids = [
-            (c.camera.period_s, c.camera.capture_offset_s) for rig in self.rigs for c in rig.cameras
+        queues: list[queue.Queue[Snapshot]] = [queue.Queue(CAPTURE_QUEUE) for _ in self.cameras]
+        threads = [
+            threading.Thread(
+                target=self._render_loop,
+                args=(stop, camera, snapshots),
+                name=f"camera-{camera.camera_id}",
+                daemon=True,
+            )
+            for camera, snapshots in zip(self.cameras, queues, strict=True)
         ]
+        threads.append(
+            threading.Thread(
+                target=self._capture_loop, args=(stop, queues), name="capture", daemon=True
+            )
+        )
+        for thread in threads:
+            thread.start()
+        stop.wait()
+        for thread in threads:
+            thread.join(2.0)  # a render in progress ends within a frame's time
+
+    def _render_loop(
+        self,
+        stop: threading.Event,
+        camera: CameraRenderer | CameraProcess,
+        snapshots: queue.Queue[Snapshot],
+    ) -> None:
+        while not stop.is_set():
+            try:
+                snapshot = snapshots.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._shoot(camera, snapshot)
+
+    def _capture_loop(self, stop: threading.Event, queues: list[queue.Queue[Snapshot]]) -> None:
+        """A snapshot of the world at each capture instant ``start + offset + k·T`` of each
+        camera's own grid, queued for that camera.
+
+        A camera whose queue is full loses that instant (counted); it never captures at
+        another camera's instant instead (off its grid).
+        """
+        thread_fifo(CAPTURE_FIFO)
         start = self.emulator.now()
+        for camera in self.cameras:
+            camera.start(start)
         instant = start
         streak = 0
         while not stop.is_set():
             while not stop.is_set() and (wait := instant - self.emulator.now()) > 0:
                 stop.wait(wait)
-            try:
-                snapshots.put_nowait(self._world_view())
-                streak = 0
-            except queue.Full:
-                self._lost_instant(streak)
-                streak += 1
-            following = next_capture(start, instant, grids)
+            snapshot = self.emulator.with_world(Snapshot.of)
+            for k in on_grid(start, instant, self._grids):
+                try:
+                    queues[k].put_nowait(snapshot)
+                    streak = 0
+                except queue.Full:
+                    self._lost_instant(streak)
+                    streak += 1
+            following = next_capture(start, instant, self._grids)
             now = self.emulator.now()
             while following <= now:  # this thread itself was held up: instants passed
                 self._lost_instant(streak)
                 streak += 1
-                following = next_capture(start, following, grids)
+                following = next_capture(start, following, self._grids)
             instant = following
 
     def _lost_instant(self, streak: int) -> None:
@@ -180,7 +203,7 @@ class EmulatorNode:
             event(log, "camera capture instant lost: rendering is behind", logging.WARNING)
 
     def _world_view(self) -> World:
-        """A consistent copy of the world at "now", so rendering never holds the serial lock."""
+        """A consistent copy of the world at "now", so publishing never holds the serial lock."""
 
         def copy_world(world: World) -> World:
             view = copy.copy(world)
@@ -206,36 +229,26 @@ class EmulatorNode:
             )
         )
 
-    def _shoot(self, rig: VirtualCameraRig, view: World) -> None:
-        """One camera's due frames of ``view``: rendered, encoded and published (pool thread)."""
+    def _shoot(self, camera: CameraRenderer | CameraProcess, snapshot: Snapshot) -> None:
+        """One camera's due frames of the snapshot, rendered, encoded and published."""
         try:
-            for frame in rig.frames(view):
-                self._publish_frame(frame)
+            frames = camera.shoot(snapshot, self._staging)
         except Exception:  # a rendering bug must not end the camera loop
             log.exception("camera rendering failed")
-
-    def _publish_frame(self, frame) -> None:
-        if frame.image is None:
-            return  # a dropped frame is simply not sent, as a camera would not send it
-        if self.frame_encoding == "raw":
-            data = raw_frame_data(frame.image)
-        else:
-            params = [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality[frame.camera_id]]
-            ok, encoded = cv2.imencode(".jpg", frame.image, params)
-            if not ok:
-                log.error("camera %s: JPEG encoding failed", frame.camera_id)
-                return
-            data = encoded.tobytes()
-        self._frames[frame.camera_id].put(
-            CameraFrame(
-                camera=frame.camera_id,
-                seq=frame.seq,
-                stamp=self._unix_offset + frame.stamp,
-                encoding=self.frame_encoding,
-                data=data,
+            return
+        for camera_id, stamp, seq, data in frames:
+            if data is None:
+                continue  # a dropped frame is simply not sent, as a camera would not send it
+            self._frames[camera_id].put(
+                CameraFrame(
+                    camera=camera_id,
+                    seq=seq,
+                    stamp=self._unix_offset + stamp,
+                    encoding=self.frame_encoding,
+                    data=data,
+                )
             )
-        )
-        self.frames_sent += 1
+            self.frames_sent += 1
 
     def _on_fault(self, fault: SimFault) -> SimFault:
         """Inject a fault into one emulated robot now (KeyError names an unknown robot)."""
@@ -259,9 +272,7 @@ class EmulatorNode:
 
     def _on_scene(self, scene: SimScene) -> SimScene:
         """Stage hardware steps for the virtual cameras (the whole staging, replaced)."""
-        staging = staging_of(scene, self.lab)
-        for rig in self.rigs:
-            rig.staging = staging
+        self._staging = staging_of(scene, self.lab)
         event(
             log,
             "scene staged",
@@ -304,8 +315,8 @@ class EmulatorNode:
         }
 
     def stop(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+        for camera in self.cameras:
+            camera.close()
         self.emulator.stop()
 
 
@@ -323,3 +334,13 @@ def next_capture(start: float, after: float, grids: list[tuple[float, float]]) -
         k = math.floor((after - start - offset) / period + 1e-9) + 1
         instants.append(start + offset + max(k, 0) * period)
     return min(instants)
+
+
+def on_grid(start: float, instant: float, grids: list[tuple[float, float]]) -> list[int]:
+    """The grids ``start + offset + k·period`` (k ≥ 0) that hold ``instant`` (to 1 µs)."""
+    due = []
+    for index, (period, offset) in enumerate(grids):
+        k = round((instant - start - offset) / period)
+        if k >= 0 and abs(start + offset + k * period - instant) < 1e-6:
+            due.append(index)
+    return due

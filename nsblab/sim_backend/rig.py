@@ -34,7 +34,8 @@ class VirtualCameraRig:
     ``drop_frame`` a capture is lost (a RenderedFrame with image None, so the loss is visible)
     and with probability ``late_frame`` it is held back and delivered on a later call, between ½
     and 1½ periods after its capture, still with its true capture stamp. Camera k's capture grid
-    starts ``capture_offset_s`` after the first call, so unsynchronised cameras can be modelled.
+    starts ``capture_offset_s`` after the first call (or after ``start(t0)``), so unsynchronised
+    cameras can be modelled.
     ``compress`` False leaves the camera's JPEG to the caller (who sends it; see ``render``).
     """
 
@@ -59,6 +60,11 @@ class VirtualCameraRig:
             if cam.camera.id == camera_id:
                 return cam
         raise KeyError(f"no virtual camera {camera_id!r}")
+
+    def start(self, t0: float) -> None:
+        """Start every camera's capture grid at ``t0 + capture_offset_s``, before the first call
+        (a caller that calls only at a camera's own instants must not start its grid late)."""
+        self._next = [t0 + cam.camera.capture_offset_s for cam in self.cameras]
 
     def frames(self, world: World) -> list[RenderedFrame]:
         """Frames captured or delivered by now, in capture order."""

@@ -18,8 +18,10 @@ The scene
   (φ = 90°); a card above the floor stands on a grey block.
 
 Drawable items have ``points()`` (floor points that bound them, for the renderer's regions),
-a ``height`` (items are drawn from low to high) and ``draw(canvas, to_canvas)``; ``to_canvas`` is
-the renderer's floor → canvas-pixel projection (``ToCanvas``).
+a ``height`` (items are drawn from low to high), ``draw(canvas, to_canvas)`` and
+``cover(mask, to_canvas, value)`` (its silhouette in a one-channel mask); ``to_canvas`` is the
+renderer's floor → canvas-pixel projection (``ToCanvas``). A scene object as one exposure sees
+it is an ``Exposure``: its items at a few instants and its image travel.
 """
 
 from __future__ import annotations
@@ -125,10 +127,17 @@ class Prism:
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
         top = to_canvas(at_height(self.footprint, self.z1))
         if self.side is not None and self.z1 > self.z0:
-            bottom = to_canvas(at_height(self.footprint, self.z0))
-            hull = cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
-            fill(canvas, hull, self.side)
+            fill(canvas, self._hull(top, to_canvas), self.side)
         fill(canvas, top, self.top)
+
+    def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
+        top = to_canvas(at_height(self.footprint, self.z1))
+        fill(mask, self._hull(top, to_canvas) if self.z1 > self.z0 else top, value)
+
+    def _hull(self, top: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
+        """The image of the prism's sides and top: the hull of its bottom's and top's images."""
+        bottom = to_canvas(at_height(self.footprint, self.z0))
+        return cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
 
 
 class Card:
@@ -181,13 +190,30 @@ class Card:
         )
         canvas[y0:y1, x0:x1] = patch
 
+    def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
+        fill(mask, to_canvas(self.points()), value)
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """A scene object as one exposure sees it: its items at M instants (the middles of M equal
+    parts of the exposure, drawn in turn) and ``smear``, its image travel (canvas px, x and y)
+    during each part, over which each drawing is smeared (zero for a still object)."""
+
+    instants: list[list]
+    smear: tuple[float, float] = (0.0, 0.0)
+
+    def restaged(self, item: Callable[[object], object]) -> Exposure:
+        """The same exposure with each item replaced by ``item(item)``."""
+        return Exposure([[item(i) for i in items] for items in self.instants], self.smear)
+
 
 def nonempty(box: tuple[int, int, int, int]) -> bool:
     x0, y0, x1, y1 = box
     return x1 > x0 and y1 > y0
 
 
-def fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) -> None:
+def fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int] | int) -> None:
     """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
     shift = 4
     pts = np.round(points * (1 << shift)).astype(np.int32)
@@ -279,22 +305,20 @@ class Staging:
 
     def restage(
         self,
-        groups: list[list[list]],
+        groups: list[Exposure],
         robots: Sequence[Robot],
         dictionary: str,
         texture: CardTexture,
-    ) -> list[list[list]]:
-        """A camera's drawable groups staged: objects (one per robot, in ``robots`` order, then
-        the rest) as lists of instants, each a list of items; ``texture`` draws the cards."""
+    ) -> list[Exposure]:
+        """A camera's drawable objects staged: one per robot (in ``robots`` order), then the
+        rest; ``texture`` draws the cards."""
         robot_groups, rest = groups[: len(robots)], groups[len(robots) :]
         if not self.robots_visible:
             robot_groups = []
         else:
             robot_groups = [
-                [[blank(i) for i in items] for items in instants]
-                if r.id in self.covered
-                else instants
-                for r, instants in zip(robots, robot_groups, strict=True)
+                exposure.restaged(blank) if r.id in self.covered else exposure
+                for r, exposure in zip(robots, robot_groups, strict=True)
             ]
         return robot_groups + rest + reference_groups(self.references, dictionary, texture)
 
@@ -309,10 +333,10 @@ def blank(item: object) -> object:
 
 def reference_groups(
     references: Sequence[RefPlacement], dictionary: str, texture: CardTexture
-) -> list[list[list]]:
+) -> list[Exposure]:
     """Reference cards (up along floor +y), each on a grey block when its face is above floor.
 
-    Each is one still object: a single instant of its items.
+    Each is one still object.
     """
     groups = []
     for ref in references:
@@ -323,7 +347,7 @@ def reference_groups(
         items: list = [card]
         if ref.z > 0:
             items.insert(0, Prism(card.points()[:, :2], 0.0, ref.z, BLOCK_SIDE, BLOCK_SIDE))
-        groups.append([items])
+        groups.append(Exposure([items]))
     return groups
 
 

@@ -13,9 +13,12 @@ For speed the noise comes from one precomputed standard-normal field, read at an
 from (seed, t) per frame (so a frame is a function of the seed and its stamp), and the gamma and
 quantisation are one look-up table over a 16-bit quantised linear value. A renderer that redraws
 only parts of a frame reads out its static scene once with STATIC_READOUTS noise offsets
-(``prepare_static``); a frame is then one of those, chosen by (seed, t), with only the redrawn
-boxes read out anew (``develop_over_static``): the background's noise repeats among a few
-realisations, which costs nothing a localizer could notice.
+(``prepare_static``) and keeps them demosaiced; a frame is then one of those, chosen by (seed, t),
+with only the redrawn boxes read out and demosaiced anew (``develop_over_static``, each box and
+the DEMOSAIC_REACH px around it, whose demosaic reads the box's pixels; the edge-aware demosaic
+is not local, so it demosaics the whole frame): the
+background's noise repeats among a few realisations, which costs nothing a localizer could
+notice.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ _DEMOSAIC = {
     ("GBRG", "edge_aware"): cv2.COLOR_BayerGR2BGR_EA,
 }
 STATIC_READOUTS = 8
+DEMOSAIC_REACH = 2  # px around a pixel whose bilinear demosaic it changes (1, and a spare)
 NOISE_MARGIN = 64  # the noise field is this much larger than the frame: room for the offsets
 LEVELS = 65535  # quantisation of linear light before the gamma table
 
@@ -55,7 +59,8 @@ class SensorStage:
         self._encode = encode.astype(np.uint8)
         self._read_var = (model.read_noise_e / model.full_well_e) ** 2
         self._noise = self._noise_field()
-        self._static: list[tuple[tuple[int, int], np.ndarray]] = []  # (noise offset, read-out)
+        # (noise offset, read-out, its demosaic) of the static scene
+        self._static: list[tuple[tuple[int, int], np.ndarray, np.ndarray]] = []
 
     @property
     def mosaiced(self) -> bool:
@@ -84,24 +89,48 @@ class SensorStage:
         return self._demosaic(self._read_out(mosaic, self._noise_offset(t)))
 
     def prepare_static(self, mosaic: np.ndarray) -> None:
-        """Read out a frame's static scene at STATIC_READOUTS noise offsets, once."""
+        """Read out (and demosaic) a frame's static scene at STATIC_READOUTS noise offsets."""
         rng = np.random.default_rng([*self._seed, 2])
         offsets = rng.integers(0, NOISE_MARGIN, (STATIC_READOUTS, 2))
-        self._static = [
-            ((int(dy), int(dx)), self._read_out(mosaic, (dy, dx))) for dy, dx in offsets
-        ]
+        self._static = []
+        for dy, dx in offsets:
+            values = self._read_out(mosaic, (dy, dx))
+            self._static.append(((int(dy), int(dx)), values, self._demosaic(values)))
 
-    def develop_over_static(
-        self, mosaic: np.ndarray, boxes: list[tuple[int, int, int, int]], t: float
-    ) -> np.ndarray:
-        """Like ``develop``, reading out only the boxes (x0, y0, x1, y1) of ``mosaic`` that
-        differ from the static scene, over one of its read-outs chosen by (seed, t)."""
+    def develop_over_static(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
+        """Like ``develop`` for a frame that is the static scene but for ``parts`` (x0, y0,
+        linear mosaic of the box at x0, y0): over one of the static read-outs chosen by
+        (seed, t), only the parts are read out and demosaiced."""
         pick = np.random.default_rng([*self._seed, 3, _time_key(t)]).integers(len(self._static))
-        (dy, dx), static = self._static[pick]
-        values = static.copy()
-        for x0, y0, x1, y1 in boxes:
-            values[y0:y1, x0:x1] = self._read_out(mosaic[y0:y1, x0:x1], (dy + y0, dx + x0))
-        return self._demosaic(values)
+        (dy, dx), static, developed = self._static[pick]
+        if not parts:
+            return developed.copy()
+        values, image = static.copy(), developed.copy()
+        boxes = []
+        for x0, y0, part in parts:
+            h, w = part.shape[:2]
+            values[y0 : y0 + h, x0 : x0 + w] = self._read_out(part, (dy + y0, dx + x0))
+            boxes.append((x0, y0, x0 + w, y0 + h))
+        if self.model.demosaic != "bilinear":  # OpenCV's edge-aware demosaic is not local
+            return self._demosaic(values)
+        for box in boxes:
+            self._demosaic_box(values, image, box)
+        return image
+
+    def _demosaic_box(
+        self, values: np.ndarray, image: np.ndarray, box: tuple[int, int, int, int]
+    ) -> None:
+        """Demosaic anew what a changed box (x0, y0, x1, y1) of ``values`` reaches in ``image``:
+        the box grown by DEMOSAIC_REACH, from the values around it (grown twice as far, from
+        an even pixel so that the Bayer phase stays)."""
+        x0, y0, x1, y1 = box
+        r = DEMOSAIC_REACH
+        wx0, wy0 = max(x0 - r, 0), max(y0 - r, 0)
+        wx1, wy1 = min(x1 + r, self.width), min(y1 + r, self.height)
+        gx0, gy0 = max((x0 - 2 * r) & ~1, 0), max((y0 - 2 * r) & ~1, 0)
+        gx1, gy1 = min(x1 + 2 * r, self.width), min(y1 + 2 * r, self.height)
+        grown = self._demosaic(values[gy0:gy1, gx0:gx1])
+        image[wy0:wy1, wx0:wx1] = grown[wy0 - gy0 : wy1 - gy0, wx0 - gx0 : wx1 - gx0]
 
     def capture(self, linear_bgr: np.ndarray, t: float) -> np.ndarray:
         """A whole frame of linear light → what the sensor reads out (before JPEG)."""

@@ -18,7 +18,7 @@ from nsblab.cli import main
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics, SensorModel
 from nsblab.errors import UserError
-from nsblab.sim_backend.cameras import VirtualCamera
+from nsblab.sim_backend.cameras import VirtualCamera, line_kernel
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.scene import CARD_WHITE, MARKER_BLACK
 from nsblab.sim_backend.world import World, random_start_poses
@@ -147,21 +147,33 @@ def test_detected_marker_corners_land_where_project_says(lab, plain_cameras):
     assert np.median(centre_errors) < 0.05 and max(centre_errors) < 0.15
 
 
-def test_marker_up_is_heading_plus_yaw_offset(lab):
+# The lab's lens blur: the built-in's former σ and a real focus's.
+LENS_BLURS = [0.4, 0.9]
+
+
+@pytest.mark.parametrize("blur", LENS_BLURS)
+def test_marker_up_is_heading_plus_yaw_offset(lab, blur):
+    """A convention error would turn every marker alike: their mean heading error is held to
+    0.5°. Each marker's own reading carries the corner detector's bias on a blurred Bayer
+    frame, which changes with σ (OpenCV's sub-pixel corners on a sharp render blurred by
+    σ 0.9 afterwards read as the renderer's own blur does): up to 0.65° at σ 0.9."""
     offset = 0.4
     bent = load_config("paper", {"robot_defaults": {"yaw_offset_rad": offset}})
-    cam = VirtualCamera(bent.cameras[0], bent, seed=1)
+    cam = VirtualCamera(bent.cameras[0].model_copy(update={"blur_px": blur}), bent, seed=1)
     world = World(bent)
     markers = detect(cam.render(world))
+    errors = []
     for k, robot in enumerate(world.robots):
         if robot.marker_id not in markers:
             continue
         c = cam.pixel_to_floor(markers[robot.marker_id], robot.marker_height_m)
         up = (c[0] + c[1] - c[2] - c[3]) / 2
         heading = math.atan2(up[1], up[0]) - offset
-        error = (heading - world.poses[k, 2] + math.pi) % (2 * math.pi) - math.pi
-        assert abs(error) < math.radians(0.5)
+        errors.append((heading - world.poses[k, 2] + math.pi) % (2 * math.pi) - math.pi)
         assert np.linalg.norm(c.mean(axis=0) - world.poses[k, :2]) < 0.001  # centre above C
+    assert len(errors) >= 4
+    assert abs(np.mean(errors)) < math.radians(0.5)
+    assert max(abs(e) for e in errors) < math.radians(1.0)
 
 
 def test_edges_are_unbiased_in_a_clean_frame(lab):
@@ -390,17 +402,17 @@ def edge_spread(linear: np.ndarray, cam: VirtualCamera, world: World, along: np.
     return mean, np.sum(spread * (s - mean) ** 2) / spread.sum()
 
 
-def test_motion_blur_smears_along_the_velocity(lab):
+@pytest.mark.parametrize("speed, exposure", [(0.10, 0.02), (0.15, 0.016)])
+def test_motion_blur_smears_along_the_velocity(lab, speed, exposure):
     """A marker moving at v during an exposure T is a box of v·T (in px) convolved with its
     still image: the edge's line spread gains variance (vT)²/12 along the motion and none
     across it, and is centred where the robot was at mid-exposure, (vT)/2 behind."""
-    cam = sensor_camera(lab, fov_deg=30.0, exposure_s=0.02)
-    speed = 0.10
+    cam = sensor_camera(lab, fov_deg=30.0, exposure_s=exposure)
     world = World(lab)
     world.poses[0] = [0.6, 0.6, math.pi / 2]
     x, y, _ = world.poses[0]
     z = world.robots[0].marker_height_m
-    start, end = cam.project(np.array([[x, y, z], [x, y + speed * 0.02, z]]))
+    start, end = cam.project(np.array([[x, y, z], [x, y + speed * exposure, z]]))
     along = (end - start) / np.linalg.norm(end - start)
     across = np.array([-along[1], along[0]])
     smear_px = np.linalg.norm(end - start)
@@ -419,6 +431,38 @@ def test_motion_blur_smears_along_the_velocity(lab):
     # Both edges along the motion move back by half the smear (the stamp ends the exposure).
     assert (m1 - m0) == pytest.approx(-smear_px / 2, abs=0.25)
     assert (m1b - m0b) == pytest.approx(smear_px / 2, abs=0.25)
+
+
+def test_a_moving_robot_leaves_the_still_ones_as_they_were(lab):
+    """Smearing one robot changes only the pixels around it (its travel and the blur)."""
+    cam = sensor_camera(lab)
+    world = World(lab)
+    still = cam.render(world)
+    world.wheel_speeds[0] = [0.15, 0.15]
+    moving = cam.render(world)
+    changed = np.argwhere(np.any(moving != still, axis=2))
+    assert len(changed) > 0
+    robot = world.robots[0]
+    x, y, _ = world.poses[0]
+    centre = cam.project(np.array([[x, y, robot.marker_height_m]]))[0]
+    reach = 1.3 * robot.body_radius_m * cam._px_per_m(np.array([x, y]), 0.0) + 4
+    assert np.max(np.hypot(*(changed[:, ::-1] - centre).T)) < reach
+
+
+def test_the_line_kernel_is_a_centred_box_along_the_travel():
+    """Weights sum to 1, are point-symmetric (no shift of the smeared image), and spread as a
+    box of L px along the travel (σ = L/√12) to within the rounding to pixels (½ px)."""
+    for travel in [(2.3, 0.0), (1.1, -2.7), (0.5, 0.5), (4.0, 3.0)]:
+        kernel = line_kernel(travel)
+        r = kernel.shape[0] // 2
+        ys, xs = np.mgrid[-r : r + 1, -r : r + 1]
+        along = np.asarray(travel) / math.hypot(*travel)
+        s = xs * along[0] + ys * along[1]
+        assert kernel.sum() == pytest.approx(1.0, abs=1e-6)
+        assert np.allclose(kernel, kernel[::-1, ::-1])
+        spread = math.sqrt(np.sum(kernel * s**2))
+        assert spread == pytest.approx(math.hypot(*travel) / math.sqrt(12), abs=0.5)
+    assert line_kernel((0.01, 0.02)) is None
 
 
 def test_rolling_shutter_shifts_lower_rows_later(lab):
@@ -444,16 +488,25 @@ def test_rolling_shutter_shifts_lower_rows_later(lab):
     assert shifts[1] > 5 * shifts[0]
 
 
-def test_a_distorting_lens_with_the_sensor_model_puts_markers_where_projected(lab, cameras):
+# Sub-pixel corners' pull on a blurred, distorted marker: the mean of its four corners strays
+# from the projected one by this much (px) at each lens blur. Measured on a sharp render blurred
+# afterwards in linear light, so by the detector, not the renderer: 0.41 px at σ 0.9.
+LENS_CENTRE_TOLERANCE_PX = {0.4: 0.3, 0.9: 0.6}
+
+
+@pytest.mark.parametrize("blur", LENS_BLURS)
+def test_a_distorting_lens_with_the_sensor_model_puts_markers_where_projected(lab, cameras, blur):
     """The lens remap runs on the linear canvas: markers land where project() says."""
     base = cameras[0]
     fx, fy, cx, cy = base.K[0, 0], base.K[1, 1], base.K[0, 2], base.K[1, 2]
     intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, dist=[-0.12, 0.03, 0.0, 0.0, 0.0])
-    lens = VirtualCamera(lab.cameras[0].model_copy(update={"intrinsics": intrinsics}), lab, seed=3)
+    update = {"intrinsics": intrinsics, "blur_px": blur}
+    lens = VirtualCamera(lab.cameras[0].model_copy(update=update), lab, seed=3)
     world = World(lab, poses=random_start_poses(lab, 0))
     markers = detect(lens.render(world), blurred=True)
     seen = [k for k, r in enumerate(world.robots) if r.marker_id in markers]
     assert len(seen) >= 3
     for k in seen:
         centre = markers[world.robots[k].marker_id].mean(axis=0)
-        assert np.linalg.norm(centre - true_corners(lens, world, k).mean(axis=0)) < 0.3
+        error = np.linalg.norm(centre - true_corners(lens, world, k).mean(axis=0))
+        assert error < LENS_CENTRE_TOLERANCE_PX[blur]

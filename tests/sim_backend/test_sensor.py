@@ -154,3 +154,22 @@ def test_a_dumped_lab_with_a_sensor_loads_again(lab):
     """Run folders and overrides re-validate a dumped lab, default noise_std included."""
     again = type(lab).model_validate(lab.model_dump())
     assert again.cameras[0].sensor == lab.cameras[0].sensor is not None
+
+
+@pytest.mark.parametrize("bayer, demosaic", [("RGGB", "bilinear"), ("GBRG", "edge_aware")])
+def test_developing_only_the_redrawn_boxes_gives_the_whole_frame_s_demosaic(bayer, demosaic):
+    """Boxes at odd offsets, one on the frame's edge: the same pixels as demosaicing the
+    whole read-out frame."""
+    stage = SensorStage(SensorModel(bayer=bayer, demosaic=demosaic), (96, 128), [5, 6])
+    rng = np.random.default_rng(0)
+    stage.prepare_static(rng.random((96, 128), dtype=np.float32))
+    parts = [(13, 7, rng.random((21, 30), dtype=np.float32)), (101, 70, np.ones((26, 27)))]
+    t = 0.35
+    frame = stage.develop_over_static(parts, t)
+    pick = np.random.default_rng([5, 6, 3, 350000]).integers(len(stage._static))
+    (dy, dx), values, _ = stage._static[pick]
+    values = values.copy()
+    for x0, y0, part in parts:
+        h, w = part.shape
+        values[y0 : y0 + h, x0 : x0 + w] = stage._read_out(part, (dy + y0, dx + x0))
+    assert np.array_equal(frame, stage._demosaic(values))
