@@ -16,7 +16,8 @@ lab PC), and the bench prints, from what it hears on the bus:
   (time-triggered actuation, issue #12), and the late and expired commands the drivers counted;
 - capture instants skipped by the emulator's cameras (per camera Σ(round(Δstamp/T) − 1)),
   pose sets lost (gaps in ``seq``), commands retried/failed;
-- CPU use of each node process (``/proc/<pid>/stat``, % of one core).
+- CPU use of each node process and of the emulator's camera processes (``/proc/<pid>/stat``,
+  % of one core).
 
 It also times, in this process, what the emulator's cameras cost per frame set (render and
 JPEG encode of both cameras) and the JPEG decode in the vision node, to separate the inherent
@@ -69,7 +70,11 @@ BUSY = (
 
 
 def start_load(n: int) -> list[subprocess.Popen]:
-    return [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(n)]
+    """N busy processes, each in a session of its own as another program's would be (with
+    autogroup scheduling the kernel shares the CPU between sessions first)."""
+    return [
+        subprocess.Popen([sys.executable, "-c", BUSY], start_new_session=True) for _ in range(n)
+    ]
 
 
 def stop_load(load: list[subprocess.Popen]) -> None:
@@ -272,6 +277,9 @@ def node_pids(lab: EmulatedLab) -> dict[str, int]:
             argv = cmdline(child)
             if "node" in argv:
                 pids[argv[argv.index("node") + 1]] = child
+    cameras = [c for c in child_pids(pids.get("emulator", -1)) if "spawn_main" in str(cmdline(c))]
+    for k, child in enumerate(cameras):  # the emulator's camera processes
+        pids[f"emulator camera {k + 1}"] = child
     return pids
 
 

@@ -27,6 +27,7 @@ import os
 import signal
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Protocol
 
 ENV_SUPERVISOR_PID = "NSBLAB_SUPERVISOR_PID"
@@ -123,10 +124,23 @@ def os_priority(fifo: int | None = None, nice: int | None = None) -> str:
             return f"fifo {fifo}"
         if nice is not None:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
+            _autogroup_nice(nice)
             return f"nice {nice}"
     except OSError as exc:
         return f"normal (not permitted: {exc.strerror or exc})"
     return "normal"
+
+
+def _autogroup_nice(nice: int) -> None:
+    """The same nice for the process's autogroup, where the kernel schedules by session.
+
+    With autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) the processes of
+    one session share one CPU share, weighed against other sessions by the group's nice only, so
+    a process's own nice does nothing against a busy process of another session. Our nodes run
+    in sessions of their own (see the supervisor), so the group is the node.
+    """
+    with contextlib.suppress(OSError):  # no autogroups (or not permitted): the nice is all
+        Path("/proc/self/autogroup").write_text(str(nice))
 
 
 def children_normal() -> None:

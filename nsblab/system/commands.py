@@ -29,8 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument(
         "--frames",
         choices=["jpeg", "raw"],
-        default="raw",
-        help="how the virtual cameras send frames (raw: no JPEG cost on loopback)",
+        default="jpeg",
+        help="how the virtual cameras send frames: their JPEG (default), or raw BGR (their JPEG "
+        "decoded in the emulator; 3.7 MB a frame)",
     )
     demo.set_defaults(func=_demo)
 

@@ -272,7 +272,11 @@ class EmulatedLab:
         return codes
 
     def __enter__(self) -> EmulatedLab:
-        return self.start()
+        try:
+            return self.start()
+        except BaseException:  # a lab that did not come up must not keep running (no __exit__)
+            self.stop()
+            raise
 
     def __exit__(self, *exc: object) -> None:
         self.stop()

@@ -86,10 +86,12 @@ NODES: dict[str, NodeKind] = {
     for kind in (
         # The driver holds each command to its instant: the whole process real-time, so the
         # thread holding the GIL is never pre-empted by ordinary load; it needs a few % CPU.
+        # The emulator stands in for cameras that have their own hardware: above the others,
+        # so that on a busy PC its capture grid holds as a real camera's would.
         NodeKind("vision", 2, _vision, priority=(None, -5)),
         NodeKind("controller", 1, _controller, priority=(None, -5)),
         NodeKind("driver", 0, _driver, priority=(10, None)),
-        NodeKind("emulator", 3, _emulator, priority=(None, -5)),
+        NodeKind("emulator", 3, _emulator, priority=(None, -10)),
     )
 }
 NODE_KINDS: tuple[str, ...] = tuple(NODES)
