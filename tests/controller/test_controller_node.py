@@ -186,6 +186,8 @@ def test_a_restarted_controller_resumes_the_mission_where_it_was(
     assert wait_for(lambda: rig.cycle().mission == "escorting")
     # The target stands on the first waypoint: one of the two is done.
     assert first.mission.next_waypoint == 1
+    # The file is written after the phase changes, not with it: wait for it, then check it.
+    assert wait_for(lambda: json.loads(state_file.read_text())["mission"]["state"] == "escorting")
     saved = json.loads(state_file.read_text())
     assert saved["lab"] == rig.lab.lab and saved["mission"]["state"] == "escorting"
     before = first.mission.snapshot()

@@ -272,9 +272,19 @@ class DaemonLab:
         return json.loads(result.stdout)
 
 
+# The daemon's tests need robots still driving minutes in, on a slow machine too: the target
+# goes back and forth (≈ 2.5 m at 2 cm/s) instead of SHORT_MISSION's 15 cm.
+LONG_MISSION = {
+    "mission": {
+        "waypoints": [{"x": 0.80, "y": y} for y in (0.45, 1.05, 0.45, 1.05)],
+        "duration_s": 600,
+    }
+}
+
+
 def lab_file_without_endpoints(folder: Path) -> Path:
     data = yaml.safe_load(resolve_config_path("paper").read_text(encoding="utf-8"))
-    data = deep_merge(data, SHORT_MISSION)
+    data = deep_merge(data, LONG_MISSION)
     for robot in data["robots"]:
         robot["link"] = str(folder / "links" / f"robot-{robot['id']}")
     data.pop("zenoh", None)

@@ -39,9 +39,9 @@ target:
 # anywhere in the arena and by both in the middle band x ≈ 0.48…1.12 m. A 4 cm marker is ~32 px
 # wide. The mounts are slightly tilted and rolled, as real ones are; calibration absorbs that.
 # The virtual cameras are honest ones: an RGGB sensor with shot and read noise, gamma 2.2, JPEG
-# 90, 16 ms exposure (moving robots smear) and blur σ 0.4 px in linear light. (A real focus is
-# nearer σ 0.9, and real cameras are not synchronised: capture_offset_s. Both wait for the
-# blur-robust detector and the skew compensation of issue 11.)
+# 90, 16 ms exposure (moving robots smear) and blur σ 0.9 px in linear light (a real focus);
+# they are not synchronised (capture_offset_s: the localizer brings both views to the later
+# stamp).
 cameras:
   - id: left
     source: sim://left
@@ -50,7 +50,7 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 0.55, y: 0.75, z: 1.18, look_at: {x: 0.565, y: 0.745}, roll_rad: 1.5708}
-    blur_px: 0.4
+    blur_px: 0.9
     sensor: {}
   - id: right
     source: sim://right
@@ -59,12 +59,13 @@ cameras:
     period_s: 0.07
     fov_deg: 70
     mount: {x: 1.05, y: 0.75, z: 1.18, look_at: {x: 1.04, y: 0.758}, roll_rad: 1.5608}
-    blur_px: 0.4
+    capture_offset_s: 0.023  # free-running: its frames come 23 ms after the left's
+    blur_px: 0.9
     sensor: {}
 
 vision:
   aruco_dictionary: DICT_4X4_50
-  corner_refinement: contour
+  corner_refinement: edges
   missing_after_frames: 3
 
 controller:
@@ -76,7 +77,7 @@ controller:
   projection: nested
   saturation: {method: sequential, space: operational}
   radius_m: 0.30
-  actuation_delay_s: 0.14    # L: two periods, so the writes land on the camera grid
+  actuation_delay_s: 0.21    # L: three periods; capture → driver p99 ≈ 0.2 s on a busy 2-core PC
   compensation: predict      # step on the state predicted at capture + L
 
 mission: {file: missions/paper-escort.yaml}   # the escort's phases, as a mission file
