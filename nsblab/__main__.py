@@ -1,5 +1,5 @@
 import sys
 
-from nsblab.cli import main
+from nsblab.cli import console_main
 
-sys.exit(main())
+sys.exit(console_main())

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from nsblab import __version__
 from nsblab.errors import UserError
+from nsblab.lifecycle import survive_lost_output
 
 # Sub-command → (module defining ``register(subparsers)``, one-line help). A module's
 # ``register`` adds its sub-commands with a ``func`` default that takes the parsed arguments
@@ -75,5 +76,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def console_main() -> int:
+    """The ``nsblab`` executable: ``main`` with output that may lose its reader (a pipe into
+    ``tee`` ended by the same Ctrl-C) without losing the run."""
+    survive_lost_output()
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())

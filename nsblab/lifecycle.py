@@ -4,6 +4,8 @@
 a service manager) and SIGQUIT (Ctrl-\\) all set one event, so each process leaves its loop and
 shuts down in order — a driver stops its robots first. After SIGHUP the terminal is gone, so
 standard output and error are pointed at /dev/null: a late ``print`` must not kill the shutdown.
+``survive_lost_output()`` does the same for a reader that goes away unannounced (Ctrl-C on
+``nsblab demo | tee log`` ends tee too): the first write that fails drops the output instead.
 
 ``watch_supervisor(stop)`` ends a supervised process whose supervisor died, even by SIGKILL: the
 supervisor passes its pid in ``NSBLAB_SUPERVISOR_PID`` and the child sets ``stop`` as soon as
@@ -23,23 +25,70 @@ holds (a driver stops its robots there, before the bus closes), ``stats()`` its 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TextIO
 
 ENV_SUPERVISOR_PID = "NSBLAB_SUPERVISOR_PID"
 STOP_SIGNALS = (signal.SIGHUP, signal.SIGINT, signal.SIGTERM, signal.SIGQUIT)
 SUPERVISOR_CHECK_S = 0.05
 
 
-def _detach_from_terminal() -> None:
+def _point_at_devnull(*fds: int) -> None:
     devnull = os.open(os.devnull, os.O_WRONLY)
-    for fd in (1, 2):
+    for fd in fds:
         os.dup2(devnull, fd)
     os.close(devnull)
+
+
+def _detach_from_terminal() -> None:
+    _point_at_devnull(1, 2)
+
+
+class _OutputWithoutReader:
+    """A text stream that, once a write fails (a closed pipe, a hung-up terminal), points its
+    descriptor at /dev/null and drops what it is given instead of raising."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except OSError as exc:
+            self._drop_output_if_reader_gone(exc)
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except OSError as exc:
+            self._drop_output_if_reader_gone(exc)
+
+    def _drop_output_if_reader_gone(self, exc: OSError) -> None:
+        if not isinstance(exc, BrokenPipeError) and exc.errno != errno.EIO:
+            raise exc
+        self._drop_output()
+
+    def _drop_output(self) -> None:
+        # What is still buffered then goes to /dev/null too, so the next flush succeeds.
+        with contextlib.suppress(OSError, ValueError):
+            _point_at_devnull(self._stream.fileno())
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+def survive_lost_output() -> None:
+    """Standard output and error whose reader may go away without a signal: a print that meets
+    it is dropped, so the process still stops its robots and writes its outputs."""
+    sys.stdout = _OutputWithoutReader(sys.stdout)  # type: ignore[assignment]
+    sys.stderr = _OutputWithoutReader(sys.stderr)  # type: ignore[assignment]
 
 
 def stop_on_signals(stop: threading.Event, on_signal: Callable[[int], None] | None = None) -> None:

@@ -1,6 +1,7 @@
 """``nsblab demo`` stopped as people stop it — ``kill`` (SIGTERM), closing its terminal (SIGHUP),
-``kill -9`` — and its errors before anything runs. Judged on the emulator's true world, heard by
-a listening peer that gossip meshes with every node, and on the process table."""
+Ctrl-C with its output piped into ``tee``, ``kill -9`` — and its errors before anything runs.
+Judged on the emulator's true world, heard by a listening peer that gossip meshes with every
+node, and on the process table."""
 
 from __future__ import annotations
 
@@ -61,6 +62,26 @@ def test_a_stopped_demo_stops_every_robot_and_still_writes_its_summary(
     finally:
         if terminal.process.poll() is None:
             terminal.process.kill()
+        bus.close()
+
+
+def test_ctrl_c_on_a_demo_piped_into_tee_still_writes_its_summary(tmp_path: Path) -> None:
+    """Ctrl-C on ``nsblab demo | tee demo.log`` ends tee too, so the demo's last lines meet a
+    pipe nobody reads: it still stops every robot and writes its summary."""
+    run_dir = tmp_path / "run"
+    demo = subprocess.Popen(_demo(run_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    bus, seen = _observe()
+    try:
+        seen.wait_moving(60)
+        demo.stdout.close()  # tee is gone
+        demo.stderr.close()
+        stopping = time.time()
+        demo.send_signal(signal.SIGINT)
+        assert demo.wait(30) in (0, 1)
+        _stopped_cleanly(run_dir, seen, stopping)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
         bus.close()
 
 
