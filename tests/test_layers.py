@@ -21,7 +21,7 @@ PACKAGE = PROJECT / "nsblab"
 DOC = PROJECT / "docs" / "architecture.md"
 
 GROUND = ("errors", "logs", "lifecycle")
-BASE = ("khepera", "camera_model", "bus")
+BASE = ("khepera", "camera_model", "jpeg_tiles", "bus")
 SIDES = ("controller", "vision", "driver", "sim_backend", "monitor", "recording")
 LAYERS: dict[str, int] = {
     **dict.fromkeys(GROUND, 0),
