@@ -16,8 +16,10 @@ what both sides share of them:
 - the localizer *reads windows*: the tiles around a predicted robot, with a header that says
   their size, are a JPEG of their own, decoded at a fraction of the whole frame's cost.
 
-``restart_interval`` is the interval the cameras write; ``TiledJpeg.parse`` splits any baseline
-JPEG (one scan, Huffman-coded) into header and segments; ``assemble`` writes one back.
+``restart_interval`` is the interval the cameras write and ``encode`` writes such a JPEG;
+``TiledJpeg.parse`` splits any baseline JPEG (one scan, Huffman-coded) into header and segments;
+``assemble`` writes one back. ``tile_box`` grows a pixel box to the whole tiles holding it and
+``splice`` replaces the tiles of a frame by those of JPEGs of whole-tile boxes of it.
 A JPEG without restart markers parses as one segment (``TiledJpeg.tiled`` False): it can only be
 decoded whole.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 SOI, EOI = b"\xff\xd8", b"\xff\xd9"
@@ -43,6 +46,50 @@ def restart_interval(width: int, mcu_width: int = 16) -> int:
     MCUs per row up to MAX_INTERVAL_MCUS, so that every segment is a tile within one row."""
     per_row = -(-width // mcu_width)
     return max(r for r in range(1, MAX_INTERVAL_MCUS + 1) if per_row % r == 0)
+
+
+def encode(image: np.ndarray, quality: int, interval: int | None = None) -> bytes:
+    """``image`` as baseline JPEG at ``quality`` with a restart interval of ``interval`` MCUs
+    (default: ``restart_interval`` of its width), as ``cv2.imencode`` writes it."""
+    rst = restart_interval(image.shape[1]) if interval is None else interval
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_RST_INTERVAL, rst]
+    ok, data = cv2.imencode(".jpg", image, params)
+    if not ok:
+        raise RuntimeError(f"JPEG encoding of a {image.shape} image failed")
+    return data.tobytes()
+
+
+def tile_box(
+    box: tuple[int, int, int, int], tile: tuple[int, int], size: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """The pixel box (x0, y0, x1, y1) grown to the whole tiles (``tile``: w, h px) that hold
+    it, clipped to the image ``size`` (w, h): a box whose JPEG gives those tiles' segments."""
+    x0, y0, x1, y1 = box
+    tw, th = tile
+    width, height = size
+    return (
+        max(x0 // tw * tw, 0),
+        max(y0 // th * th, 0),
+        min(-(-x1 // tw) * tw, width),
+        min(-(-y1 // th) * th, height),
+    )
+
+
+def splice(frame: TiledJpeg, patches: Sequence[tuple[int, int, bytes]]) -> bytes:
+    """``frame`` with the tiles under each patch replaced by the patch's: (x0, y0, JPEG of an
+    image of whole tiles of the frame from pixel x0, y0, written with the frame's quality and
+    restart interval; see ``tile_box``). Later patches win where they overlap."""
+    segments = list(frame.segments)
+    tw, th = frame.tile_size
+    for x0, y0, data in patches:
+        patch = TiledJpeg.parse(data)
+        if x0 % tw or y0 % th or patch.interval != frame.interval or not patch.tiled:
+            raise JpegFormatError(f"a patch at ({x0}, {y0}) is not made of whole tiles")
+        columns = patch.tiles_per_row
+        for k, segment in enumerate(patch.segments):
+            row, column = divmod(k, columns)
+            segments[frame.tile_index(x0 // tw + column, y0 // th + row)] = segment
+    return assemble(frame.header, segments)
 
 
 def rst_marker(k: int) -> bytes:

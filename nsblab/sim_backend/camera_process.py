@@ -75,9 +75,9 @@ class CameraRenderer:
 
     def __init__(self, lab: Lab, seed: int | None, encoding: str, jpeg_quality: int) -> None:
         self.camera_id = lab.cameras[0].id
-        self.rig = VirtualCameraRig(lab, seed=seed, compress=encoding == "raw")
+        quality = jpeg_quality if encoding == "jpeg" else None
+        self.rig = VirtualCameraRig(lab, seed, compress=encoding == "raw", jpeg_quality=quality)
         self._world = World(lab)
-        self._encoding, self._quality = encoding, jpeg_quality
 
     def ready(self) -> None:
         """Built already (in this process)."""
@@ -91,7 +91,7 @@ class CameraRenderer:
         if staging is not None:
             self.rig.staging = staging
         frames = self.rig.frames(snapshot.apply_to(self._world))
-        return [encode(frame, self._encoding, self._quality) for frame in frames]
+        return [encode(frame) for frame in frames]
 
     def close(self) -> None:
         """Nothing to release in this process."""
@@ -194,13 +194,10 @@ def serve(
             return
 
 
-def encode(frame: RenderedFrame, encoding: str, jpeg_quality: int) -> EncodedFrame:
-    """A rendered frame as the bus carries it (None for a dropped frame)."""
-    if frame.image is None:
-        return frame.camera_id, frame.stamp, frame.seq, None
-    if encoding == "raw":
-        return frame.camera_id, frame.stamp, frame.seq, raw_frame_data(frame.image)
-    ok, data = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    if not ok:
-        raise RuntimeError(f"camera {frame.camera_id}: JPEG encoding failed")
-    return frame.camera_id, frame.stamp, frame.seq, data.tobytes()
+def encode(frame: RenderedFrame) -> EncodedFrame:
+    """A rendered frame as the bus carries it: its JPEG, or its image raw (None: dropped)."""
+    if frame.jpeg is not None:
+        data: bytes | None = frame.jpeg
+    else:
+        data = None if frame.image is None else raw_frame_data(frame.image)
+    return frame.camera_id, frame.stamp, frame.seq, data

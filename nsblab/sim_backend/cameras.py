@@ -51,6 +51,7 @@ from collections.abc import Iterable, Sequence
 import cv2
 import numpy as np
 
+from nsblab import jpeg_tiles
 from nsblab.camera_model import QUIET_ZONE_CELLS, CameraGeometry, aruco_dictionary, card_side
 from nsblab.config.schema import Camera, Lab, Robot
 from nsblab.errors import UserError
@@ -212,16 +213,30 @@ class VirtualCamera(CameraGeometry):
         ``t`` is the capture time (default ``world.t``); the sensor noise is a function of the
         camera seed and t, so the same world rendered at the same t gives the same image. With
         a sensor model the frame is what a receiver decodes from the camera's JPEG, unless
-        ``compress`` is False (the caller encodes it itself, at ``jpeg_quality``).
+        ``compress`` is False (the frame as read out, before the JPEG).
         ``staging`` adds what a test staged in the lab (reference cards, covered markers).
         """
-        groups = self._world_groups(world)
-        if staging is not None:
-            groups = staging.restage(groups, world.robots, self.dictionary, self._card_texture)
-        frame = self._compose(groups, world.t if t is None else t)
-        if compress and self.sensor is not None:
-            return self.sensor.round_trip(frame)
-        return frame
+        stamp = world.t if t is None else t
+        parts = self._redrawn(self._staged_groups(world, staging))
+        if self.sensor is None:
+            return self._plain_frame(parts, stamp)
+        quality = self.sensor.model.jpeg_quality
+        if compress and quality > 0:
+            return decode_jpeg(self.sensor.jpeg_over_static(parts, stamp, quality))
+        return self.sensor.develop_over_static(parts, stamp)
+
+    def render_jpeg(
+        self, world: World, quality: int, t: float | None = None, staging: Staging | None = None
+    ) -> bytes:
+        """The frame of ``render(..., compress=False)`` as the camera sends it: baseline JPEG at
+        ``quality`` with the restart interval of ``jpeg_tiles.restart_interval`` (byte for byte
+        ``jpeg_tiles.encode`` of that frame). With a sensor model it is spliced: only the tiles
+        the redrawn boxes touch are encoded (``SensorStage.jpeg_over_static``)."""
+        stamp = world.t if t is None else t
+        parts = self._redrawn(self._staged_groups(world, staging))
+        if self.sensor is None:
+            return jpeg_tiles.encode(self._plain_frame(parts, stamp), quality)
+        return self.sensor.jpeg_over_static(parts, stamp, quality)
 
     def render_reference(
         self,
@@ -232,8 +247,16 @@ class VirtualCamera(CameraGeometry):
         """The bare floor with reference markers (id, x, y, z of the face), up along floor +y."""
         size = self.lab.robots[0].marker_size_m if size_m is None else size_m
         cards = [RefPlacement(int(i), x, y, z, size) for i, x, y, z in markers]
-        frame = self._compose(reference_groups(cards, self.dictionary, self._card_texture), t)
-        return frame if self.sensor is None else self.sensor.round_trip(frame)
+        parts = self._redrawn(reference_groups(cards, self.dictionary, self._card_texture))
+        if self.sensor is None:
+            return self._plain_frame(parts, t)
+        return self.sensor.round_trip(self.sensor.develop_over_static(parts, t))
+
+    def _staged_groups(self, world: World, staging: Staging | None) -> list[Exposure]:
+        groups = self._world_groups(world)
+        if staging is not None:
+            groups = staging.restage(groups, world.robots, self.dictionary, self._card_texture)
+        return groups
 
     def _world_groups(self, world: World) -> list[Exposure]:
         """The moving scene as this exposure sees it: each robot, then the target."""
@@ -342,9 +365,9 @@ class VirtualCamera(CameraGeometry):
         uv = self.project_ideal(ends)
         return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
 
-    def _compose(self, groups: Iterable[Exposure], t: float) -> np.ndarray:
-        """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
-        frame = self._static.copy() if self.sensor is None else None
+    def _redrawn(self, groups: Iterable[Exposure]) -> list[tuple[int, int, np.ndarray]]:
+        """Each cluster of moving items redrawn in its region (x0, y0, image box): uint8 display
+        values, or with a sensor model the linear mosaic."""
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
         redrawn, parts = [], []
@@ -363,9 +386,13 @@ class VirtualCamera(CameraGeometry):
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
                 parts.append((box[0], box[1], self._to_image(canvas, box)))
-        if self.sensor is not None:
-            mosaics = [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
-            return self.sensor.develop_over_static(mosaics, t)
+        if self.sensor is None:
+            return parts
+        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
+
+    def _plain_frame(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
+        """The display-space renderer's frame: the static frame, the parts, the noise."""
+        frame = self._static.copy()
         for x0, y0, part in parts:
             frame[y0 : y0 + part.shape[0], x0 : x0 + part.shape[1]] = part
         self._add_noise(frame, t)
@@ -568,6 +595,11 @@ class VirtualCamera(CameraGeometry):
                     f"robots[{robot.id}].marker_id: {robot.marker_id} is not in "
                     f"{self.dictionary} (ids 0..{size - 1})"
                 )
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """A JPEG's BGR image, as a receiver decodes it."""
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
 
 def _along_arc(pose: np.ndarray, v: float, omega: float, tau: float) -> tuple[float, float, float]:

@@ -9,6 +9,7 @@ import numpy as np
 
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
+from nsblab.jpeg_tiles import encode
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.scene import Staging, darken
 from nsblab.sim_backend.world import World
@@ -16,13 +17,19 @@ from nsblab.sim_backend.world import World
 
 @dataclass(frozen=True)
 class RenderedFrame:
-    """One captured frame: ``image`` is None if the frame was dropped; ``stamp`` is capture time."""
+    """One captured frame: ``image`` (or, from a rig that sends JPEG, ``jpeg``) is None if the
+    frame was dropped; ``stamp`` is capture time."""
 
     camera_id: str
     stamp: float
     image: np.ndarray | None
     seq: int = 0
     late: bool = False
+    jpeg: bytes | None = None
+
+    @property
+    def dropped(self) -> bool:
+        return self.image is None and self.jpeg is None
 
 
 class VirtualCameraRig:
@@ -36,10 +43,18 @@ class VirtualCameraRig:
     and 1½ periods after its capture, still with its true capture stamp. Camera k's capture grid
     starts ``capture_offset_s`` after the first call (or after ``start(t0)``), so unsynchronised
     cameras can be modelled.
-    ``compress`` False leaves the camera's JPEG to the caller (who sends it; see ``render``).
+    ``compress`` False leaves the camera's JPEG to the caller (see ``render``); with
+    ``jpeg_quality`` set the frames carry the JPEG the camera sends instead of an image
+    (``VirtualCamera.render_jpeg``: spliced, at that quality).
     """
 
-    def __init__(self, lab: Lab, seed: int | None = None, compress: bool = True) -> None:
+    def __init__(
+        self,
+        lab: Lab,
+        seed: int | None = None,
+        compress: bool = True,
+        jpeg_quality: int | None = None,
+    ) -> None:
         mounted = [c for c in lab.cameras if c.mount is not None]
         if not mounted:
             raise UserError("cameras: no camera has a mount, so there is nothing to simulate")
@@ -49,6 +64,7 @@ class VirtualCameraRig:
             for c, s in zip(mounted, streams, strict=False)
         ]
         self.compress = compress
+        self.jpeg_quality = jpeg_quality
         self._rng = np.random.default_rng(streams[-1])
         self._next: list[float | None] = [None] * len(mounted)
         self._seq = [0] * len(mounted)
@@ -80,23 +96,34 @@ class VirtualCameraRig:
                 out.append(RenderedFrame(config.id, now, None, self._seq[k]))
                 continue
             late = self._rng.random() < config.late_frame
-            image = self._staged_view(cam, world, now)
-            if image is None:
+            view = self._staged_view(cam, world, now)
+            if view is None:
                 continue
-            frame = RenderedFrame(config.id, now, image, self._seq[k], late)
+            if isinstance(view, bytes):
+                frame = RenderedFrame(config.id, now, None, self._seq[k], late, jpeg=view)
+            else:
+                frame = RenderedFrame(config.id, now, view, self._seq[k], late)
             if late:
                 self._late.append((now + self._rng.uniform(0.5, 1.5) * config.period_s, frame))
             else:
                 out.append(frame)
         return sorted(out, key=lambda f: (f.stamp, f.camera_id))
 
-    def _staged_view(self, cam: VirtualCamera, world: World, now: float) -> np.ndarray | None:
-        """The camera's frame with the staging applied; None when the camera is staged silent."""
+    def _staged_view(
+        self, cam: VirtualCamera, world: World, now: float
+    ) -> np.ndarray | bytes | None:
+        """The camera's frame (image, or JPEG with ``jpeg_quality``) with the staging applied;
+        None when the camera is staged silent."""
         staging, camera_id = self.staging, cam.camera.id
         if camera_id in staging.silent:
             return None
-        image = cam.render(world, now, compress=self.compress, staging=staging)
-        return darken(image, self._rng) if camera_id in staging.dark else image
+        if camera_id in staging.dark:
+            compress = self.compress and self.jpeg_quality is None
+            image = darken(cam.render(world, now, compress=compress, staging=staging), self._rng)
+            return image if self.jpeg_quality is None else encode(image, self.jpeg_quality)
+        if self.jpeg_quality is not None:
+            return cam.render_jpeg(world, self.jpeg_quality, now, staging=staging)
+        return cam.render(world, now, compress=self.compress, staging=staging)
 
     def _due(self, k: int, now: float) -> bool:
         """Whether camera k captures at ``now``; advances its capture clock if so."""

@@ -26,7 +26,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from nsblab import jpeg_tiles
 from nsblab.config.schema import SensorModel
+from nsblab.jpeg_tiles import TiledJpeg, splice, tile_box
 
 # BGR channel under each cell of the 2×2 pattern, in the order (0,0), (0,1), (1,0), (1,1).
 _CHANNEL = {"B": 0, "G": 1, "R": 2}
@@ -46,6 +48,8 @@ DEMOSAIC_REACH = 2  # px around a pixel whose bilinear demosaic it changes (1, a
 NOISE_MARGIN = 64  # the noise field is this much larger than the frame: room for the offsets
 LEVELS = 65535  # quantisation of linear light before the gamma table
 
+Patch = tuple[int, int, np.ndarray]  # x0, y0 and the pixels of a box of a frame
+
 
 class SensorStage:
     """A camera's sensor for frames of ``shape`` (height, width); see the module docstring."""
@@ -59,8 +63,9 @@ class SensorStage:
         self._encode = encode.astype(np.uint8)
         self._read_var = (model.read_noise_e / model.full_well_e) ** 2
         self._noise = self._noise_field()
-        # (noise offset, read-out, its demosaic) of the static scene
+        # (noise offset, read-out, its demosaic) of the static scene, and their JPEGs
         self._static: list[tuple[tuple[int, int], np.ndarray, np.ndarray]] = []
+        self._static_jpegs: dict[tuple[int, int], TiledJpeg] = {}
 
     @property
     def mosaiced(self) -> bool:
@@ -96,54 +101,96 @@ class SensorStage:
         for dy, dx in offsets:
             values = self._read_out(mosaic, (dy, dx))
             self._static.append(((int(dy), int(dx)), values, self._demosaic(values)))
+        self._static_jpegs = {}
+
+    def develop_boxes(
+        self, parts: list[tuple[int, int, np.ndarray]], t: float
+    ) -> tuple[int, list[Patch]]:
+        """A frame that is the static scene but for ``parts`` (x0, y0, linear mosaic of the box
+        at x0, y0), developed where it differs: the static read-out chosen by (seed, t) (its
+        index) and the developed pixels (x0, y0, BGR) of each part's box and the
+        DEMOSAIC_REACH px around it, which its demosaic reads; only the parts are read out.
+        The edge-aware demosaic is not local: with it the one patch is the whole frame."""
+        pick = self.pick(t)
+        (dy, dx), static, _ = self._static[pick]
+        readouts = [(x0, y0, self._read_out(part, (dy + y0, dx + x0))) for x0, y0, part in parts]
+        if self.model.demosaic != "bilinear":
+            values = static.copy()
+            for x0, y0, part in readouts:
+                paste(values, (0, 0), part, (x0, y0))
+            return pick, [(0, 0, self._demosaic(values))]
+        return pick, [self._demosaic_box(static, readouts, (x0, y0, p)) for x0, y0, p in readouts]
 
     def develop_over_static(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
-        """Like ``develop`` for a frame that is the static scene but for ``parts`` (x0, y0,
-        linear mosaic of the box at x0, y0): over one of the static read-outs chosen by
-        (seed, t), only the parts are read out and demosaiced."""
-        pick = np.random.default_rng([*self._seed, 3, _time_key(t)]).integers(len(self._static))
-        (dy, dx), static, developed = self._static[pick]
-        if not parts:
-            return developed.copy()
-        values, image = static.copy(), developed.copy()
-        boxes = []
-        for x0, y0, part in parts:
-            h, w = part.shape[:2]
-            values[y0 : y0 + h, x0 : x0 + w] = self._read_out(part, (dy + y0, dx + x0))
-            boxes.append((x0, y0, x0 + w, y0 + h))
-        if self.model.demosaic != "bilinear":  # OpenCV's edge-aware demosaic is not local
-            return self._demosaic(values)
-        for box in boxes:
-            self._demosaic_box(values, image, box)
+        """The whole developed frame of ``develop_boxes`` (a full-frame copy: for ``render``)."""
+        pick, patches = self.develop_boxes(parts, t)
+        image = self._static[pick][2].copy()
+        for x0, y0, patch in patches:
+            paste(image, (0, 0), patch, (x0, y0))
         return image
 
+    def jpeg_over_static(
+        self, parts: list[tuple[int, int, np.ndarray]], t: float, quality: int
+    ) -> bytes:
+        """The JPEG of ``develop_over_static``'s frame, byte for byte, spliced: the static
+        read-out's JPEG (encoded once) with only the tiles the developed patches touch encoded
+        anew, from the static read-out's pixels with the patches pasted in."""
+        pick, patches = self.develop_boxes(parts, t)
+        frame = self.static_jpeg(pick, quality)
+        developed = self._static[pick][2]
+        size = (self.width, self.height)
+        boxes = merge_boxes(
+            [tile_box(_box_of(x0, y0, p), frame.tile_size, size) for x0, y0, p in patches]
+        )
+        encoded = []
+        for x0, y0, x1, y1 in boxes:
+            tiles = developed[y0:y1, x0:x1].copy()
+            for px, py, patch in patches:
+                paste(tiles, (x0, y0), patch, (px, py))
+            encoded.append((x0, y0, jpeg_tiles.encode(tiles, quality, frame.interval)))
+        return splice(frame, encoded)
+
+    def static_jpeg(self, pick: int, quality: int) -> TiledJpeg:
+        """The JPEG of static read-out ``pick`` at ``quality`` (encoded once, then kept)."""
+        key = (pick, quality)
+        if key not in self._static_jpegs:
+            data = jpeg_tiles.encode(self._static[pick][2], quality)
+            self._static_jpegs[key] = TiledJpeg.parse(data)
+        return self._static_jpegs[key]
+
+    def pick(self, t: float) -> int:
+        """Which static read-out a frame stamped t shows (a function of seed and t)."""
+        rng = np.random.default_rng([*self._seed, 3, _time_key(t)])
+        return int(rng.integers(len(self._static)))
+
     def _demosaic_box(
-        self, values: np.ndarray, image: np.ndarray, box: tuple[int, int, int, int]
-    ) -> None:
-        """Demosaic anew what a changed box (x0, y0, x1, y1) of ``values`` reaches in ``image``:
-        the box grown by DEMOSAIC_REACH, from the values around it (grown twice as far, from
-        an even pixel so that the Bayer phase stays)."""
-        x0, y0, x1, y1 = box
+        self, static: np.ndarray, readouts: list[tuple[int, int, np.ndarray]], part: Patch
+    ) -> Patch:
+        """Demosaic anew what a changed part (x0, y0, read-out values) reaches: its box grown
+        by DEMOSAIC_REACH, from the values around it (grown twice as far, from an even pixel so
+        that the Bayer phase stays: the static read-out with every part pasted in)."""
+        x0, y0, x1, y1 = _box_of(*part)
         r = DEMOSAIC_REACH
         wx0, wy0 = max(x0 - r, 0), max(y0 - r, 0)
         wx1, wy1 = min(x1 + r, self.width), min(y1 + r, self.height)
         gx0, gy0 = max((x0 - 2 * r) & ~1, 0), max((y0 - 2 * r) & ~1, 0)
         gx1, gy1 = min(x1 + 2 * r, self.width), min(y1 + 2 * r, self.height)
-        grown = self._demosaic(values[gy0:gy1, gx0:gx1])
-        image[wy0:wy1, wx0:wx1] = grown[wy0 - gy0 : wy1 - gy0, wx0 - gx0 : wx1 - gx0]
+        values = static[gy0:gy1, gx0:gx1].copy()
+        for px, py, readout in readouts:
+            paste(values, (gx0, gy0), readout, (px, py))
+        grown = self._demosaic(values)
+        return wx0, wy0, grown[wy0 - gy0 : wy1 - gy0, wx0 - gx0 : wx1 - gx0]
 
     def capture(self, linear_bgr: np.ndarray, t: float) -> np.ndarray:
         """A whole frame of linear light → what the sensor reads out (before JPEG)."""
         return self.develop(self.mosaic(linear_bgr), t)
 
     def encode(self, bgr: np.ndarray) -> bytes | None:
-        """The frame as the camera's JPEG at jpeg_quality; None if it does not compress."""
+        """The frame as the camera's JPEG at jpeg_quality (with the cameras' restart interval,
+        ``jpeg_tiles.encode``); None if it does not compress."""
         if self.model.jpeg_quality == 0:
             return None
-        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.model.jpeg_quality])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        return data.tobytes()
+        return jpeg_tiles.encode(bgr, self.model.jpeg_quality)
 
     def round_trip(self, bgr: np.ndarray) -> np.ndarray:
         """The frame as a receiver decodes it from the camera's JPEG (itself if uncompressed)."""
@@ -185,6 +232,43 @@ class SensorStage:
         np.multiply(std, self._noise[dy : dy + h, dx : dx + w], out=std)
         np.add(std, mosaic, out=std)
         return std
+
+
+def paste(
+    dst: np.ndarray, dst_at: tuple[int, int], src: np.ndarray, src_at: tuple[int, int]
+) -> None:
+    """Copy what ``src`` (whose top-left pixel is frame pixel ``src_at``, x and y) holds of
+    ``dst`` (top-left at frame pixel ``dst_at``) into it."""
+    (dx, dy), (sx, sy) = dst_at, src_at
+    x0, y0 = max(dx, sx), max(dy, sy)
+    x1 = min(dx + dst.shape[1], sx + src.shape[1])
+    y1 = min(dy + dst.shape[0], sy + src.shape[0])
+    if x1 > x0 and y1 > y0:
+        dst[y0 - dy : y1 - dy, x0 - dx : x1 - dx] = src[y0 - sy : y1 - sy, x0 - sx : x1 - sx]
+
+
+def merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1) with every overlapping pair replaced by their bounding box,
+    until none overlap."""
+    out = list(boxes)
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(out)):
+            for b in range(a + 1, len(out)):
+                p, q = out[a], out[b]
+                if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
+                    out[a] = (min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3]))
+                    del out[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
+def _box_of(x0: int, y0: int, pixels: np.ndarray) -> tuple[int, int, int, int]:
+    return x0, y0, x0 + pixels.shape[1], y0 + pixels.shape[0]
 
 
 def _time_key(t: float) -> int:
