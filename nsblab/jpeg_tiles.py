@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -79,7 +80,7 @@ def splice(frame: TiledJpeg, patches: Sequence[tuple[int, int, bytes]]) -> bytes
     """``frame`` with the tiles under each patch replaced by the patch's: (x0, y0, JPEG of an
     image of whole tiles of the frame from pixel x0, y0, written with the frame's quality and
     restart interval; see ``tile_box``). Later patches win where they overlap."""
-    segments = list(frame.segments)
+    pieces = list(_pieces(frame))
     tw, th = frame.tile_size
     for x0, y0, data in patches:
         patch = TiledJpeg.parse(data)
@@ -88,8 +89,21 @@ def splice(frame: TiledJpeg, patches: Sequence[tuple[int, int, bytes]]) -> bytes
         columns = patch.tiles_per_row
         for k, segment in enumerate(patch.segments):
             row, column = divmod(k, columns)
-            segments[frame.tile_index(x0 // tw + column, y0 // th + row)] = segment
-    return assemble(frame.header, segments)
+            pieces[1 + 2 * frame.tile_index(x0 // tw + column, y0 // th + row)] = segment
+    return b"".join(pieces)
+
+
+@lru_cache(maxsize=64)
+def _pieces(frame: TiledJpeg) -> tuple[bytes, ...]:
+    """``assemble``'s pieces of a frame: header, segment 0, RST0, segment 1, …, EOI (segment
+    k at 1 + 2k), kept for the frames spliced again and again."""
+    pieces = [frame.header]
+    for k, segment in enumerate(frame.segments):
+        if k:
+            pieces.append(rst_marker(k - 1))
+        pieces.append(segment)
+    pieces.append(EOI)
+    return tuple(pieces)
 
 
 def rst_marker(k: int) -> bytes:

@@ -76,7 +76,7 @@ from nsblab.sim_backend.scene import (
     reference_groups,
     walls,
 )
-from nsblab.sim_backend.sensor import SensorStage
+from nsblab.sim_backend.sensor import LINEAR_LEVELS, SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
@@ -371,11 +371,11 @@ class VirtualCamera(CameraGeometry):
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
         redrawn, parts = [], []
-        for (x0, y0, x1, y1), inner, members in self._clusters(groups):
-            if not nonempty(inner):
+        for (x0, y0, x1, y1), inner, core, members in self._clusters(groups):
+            if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
             near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
-            region = self._draw_region(members, near, x0, y0, x1, y1)
+            region = self._draw_region(members, near, (x0, y0, x1, y1), core)
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
@@ -402,38 +402,62 @@ class VirtualCamera(CameraGeometry):
         """What the optics act on: display values, or linear light with a sensor model."""
         return bgr if self.sensor is None else self.sensor.to_linear(bgr)
 
+    def _canvas_light(self, canvas: np.ndarray) -> np.ndarray:
+        """A supersampled canvas as what gets area-averaged: display values, or 16-bit linear
+        light with a sensor model (``SensorStage.to_linear16``)."""
+        return canvas if self.sensor is None else self.sensor.to_linear16(canvas)
+
     def _draw_region(
-        self, members: list[Exposure], fixed: list[Prism], x0: int, y0: int, x1: int, y1: int
+        self,
+        members: list[Exposure],
+        fixed: list[Prism],
+        box: tuple[int, int, int, int],
+        core: tuple[int, int, int, int],
     ) -> np.ndarray:
         """Objects and the ``fixed`` items near them drawn over the raw static scene of a
-        region, supersampled, each moving object smeared; then the optics.
+        region ``box``, supersampled over its ``core`` (the box that holds the objects: the
+        rest of the region is the static scene), each moving object smeared; then the optics.
 
         The region is drawn at the most instants of any member, and the drawings averaged.
         """
-        s = SUPERSAMPLE
+        x0, y0, x1, y1 = box
         background = cv2.resize(
-            self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
+            self._raw[core[1] : core[3], core[0] : core[2]],
+            None,
+            fx=SUPERSAMPLE,
+            fy=SUPERSAMPLE,
+            interpolation=cv2.INTER_NEAREST,
         )
-        to_canvas = _Projector(self, x0, y0, s)
+        to_canvas = _Projector(self, core[0], core[1], SUPERSAMPLE)
         count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
             drawn = [m.instants[k * len(m.instants) // count] for m in members]
             items = sorted([i for d in drawn for i in d] + fixed, key=lambda i: i.height)
-            canvas = background.copy()
+            canvas = background.copy() if count > 1 else background
             for item in items:
                 item.draw(canvas, to_canvas)
-            linear = self._light(canvas)
-            region = cv2.resize(linear, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            linear = self._canvas_light(canvas)
+            region = self._raw_light[y0:y1, x0:x1].copy()
+            inner = _within(core, box)
+            region[inner] = self._area(linear, core)
             for member, own in zip(members, drawn, strict=True):
                 kernel = line_kernel(member.smear)
                 if kernel is not None:
-                    box = (x0, y0, x1, y1)
-                    region += self._smear(linear, region, items, own, kernel, to_canvas, box)
+                    region += self._smear(linear, region, items, own, kernel, to_canvas, box, core)
             total = region if total is None else cv2.add(total, region, dtype=cv2.CV_32F)
         if count > 1:
             total = total * np.float32(1.0 / count)
         return self._optics(total, x0, y0)
+
+    def _area(self, canvas: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+        """A supersampled canvas of the box ``core`` area-averaged to image pixels (float32
+        linear light from the 16-bit linear canvas with a sensor model; else uint8)."""
+        size = (core[2] - core[0], core[3] - core[1])
+        averaged = cv2.resize(canvas, size, interpolation=cv2.INTER_AREA)
+        if self.sensor is None:
+            return averaged
+        return averaged.astype(np.float32) * np.float32(1.0 / LINEAR_LEVELS)
 
     def _smear(
         self,
@@ -444,50 +468,64 @@ class VirtualCamera(CameraGeometry):
         kernel: np.ndarray,
         to_canvas: _Projector,
         box: tuple[int, int, int, int],
+        core: tuple[int, int, int, int],
     ) -> np.ndarray:
         """What smearing one object of a drawn region adds to it: K∗P − P − (K∗α − α)·S.
 
-        ``linear`` is the region's supersampled linear canvas and ``region`` its area average,
-        ``items`` all it shows (in drawing order), ``own`` the object's. Its silhouette mask
-        (what of it is seen: later, higher items hide it) gives its coverage α. Its light P is
-        region − (1 − α)·S when it is all the region shows (S is then what the canvas holds
-        beside it, pixel by pixel), else the area average of the canvas times the mask.
+        ``linear`` is the supersampled 16-bit linear canvas of the region's ``core`` and
+        ``region`` the region's light, ``items`` all it shows (in drawing order), ``own`` the
+        object's. Its silhouette mask (what of it is seen: later, higher items hide it) gives
+        its coverage α. Its light P is region − (1 − α)·S when it is all the region shows (S
+        is then what the canvas holds beside it, pixel by pixel), else the area average of
+        the canvas times the mask.
         """
         x0, y0, x1, y1 = box
         mask = np.zeros(linear.shape[:2], np.uint8)
         mine = {id(i) for i in own}
         for item in items:
             item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
-        seen = mask.astype(np.float32) * np.float32(1.0 / 255.0)
-        size = (x1 - x0, y1 - y0)
-        alpha = cv2.resize(seen, size, interpolation=cv2.INTER_AREA)[..., None]
+        inner = _within(core, box)
+        alpha = np.zeros((y1 - y0, x1 - x0, 1), np.float32)
+        alpha[inner] = self._coverage(mask, core)
         behind = self._raw_light[y0:y1, x0:x1]
         if len(own) == len(items):
             light = region - (1.0 - alpha) * behind
         else:
-            light = cv2.resize(linear * seen[..., None], size, interpolation=cv2.INTER_AREA)
+            light = np.zeros_like(region)
+            seen = cv2.merge([mask] * 3)
+            light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
         smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)[..., None]
         return smeared - light - (spread - alpha) * behind
 
+    def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+        """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
+        (float32 0…1, HxWx1)."""
+        size = (core[2] - core[0], core[3] - core[1])
+        averaged = cv2.resize(mask, size, interpolation=cv2.INTER_AREA)
+        return (averaged.astype(np.float32) * np.float32(1.0 / 255.0))[..., None]
+
     def _clusters(self, groups: Iterable[Exposure]):
-        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, members).
+        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, core
+        box, members).
 
         Boxes are (x0, y0, x1, y1), clipped to the image, and hold each object's smear; the
         inner box (the padded box less the blur margin) is what gets written, so every written
-        pixel saw all it blurs over.
+        pixel saw all it blurs over; the core holds the objects' drawings (without smear).
         """
         pad = self._pad
         boxes: list[list] = []
         for exposure in groups:
             uv = self.canvas_project(np.vstack([i.points() for s in exposure.instants for i in s]))
             reach = np.ceil(np.abs(exposure.smear) / 2).astype(int)  # each drawing's smear
-            x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad - reach
-            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad + reach
+            cx0, cy0 = np.floor(uv.min(axis=0)).astype(int) - 1
+            cx1, cy1 = np.ceil(uv.max(axis=0)).astype(int) + 2
+            x0, y0 = np.array([cx0, cy0]) - pad - reach
+            x1, y1 = np.array([cx1, cy1]) + pad + reach
             width, height = self._canvas_size
             if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
-            boxes.append([x0, y0, x1, y1, [exposure]])
+            boxes.append([x0, y0, x1, y1, [exposure], [(cx0, cy0, cx1, cy1)]])
         merged = True
         while merged:
             merged = False
@@ -501,16 +539,22 @@ class VirtualCamera(CameraGeometry):
                             max(p[2], q[2]),
                             max(p[3], q[3]),
                             p[4] + q[4],
+                            p[5] + q[5],
                         ]
                         del boxes[b]
                         merged = True
                         break
                 if merged:
                     break
-        for x0, y0, x1, y1, members in boxes:
+        for x0, y0, x1, y1, members, cores in boxes:
+            core = np.array(cores)
+            box = self._clip(x0, y0, x1, y1)
             yield (
-                self._clip(x0, y0, x1, y1),
+                box,
                 self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad),
+                _within_box(
+                    (*core[:, :2].min(axis=0).tolist(), *core[:, 2:].max(axis=0).tolist()), box
+                ),
                 members,
             )
 
@@ -595,6 +639,25 @@ class VirtualCamera(CameraGeometry):
                     f"robots[{robot.id}].marker_id: {robot.marker_id} is not in "
                     f"{self.dictionary} (ids 0..{size - 1})"
                 )
+
+
+def _within(
+    inner: tuple[int, int, int, int], box: tuple[int, int, int, int]
+) -> tuple[slice, slice]:
+    """The slices of ``box``'s array that hold the box ``inner`` (inside it)."""
+    return np.s_[inner[1] - box[1] : inner[3] - box[1], inner[0] - box[0] : inner[2] - box[0]]
+
+
+def _within_box(
+    inner: tuple[int, int, int, int], box: tuple[int, int, int, int]
+) -> tuple[int, int, int, int]:
+    """``inner`` clipped to ``box``."""
+    return (
+        max(inner[0], box[0]),
+        max(inner[1], box[1]),
+        min(inner[2], box[2]),
+        min(inner[3], box[3]),
+    )
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:

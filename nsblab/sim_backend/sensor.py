@@ -47,6 +47,7 @@ STATIC_READOUTS = 8
 DEMOSAIC_REACH = 2  # px around a pixel whose bilinear demosaic it changes (1, and a spare)
 NOISE_MARGIN = 64  # the noise field is this much larger than the frame: room for the offsets
 LEVELS = 65535  # quantisation of linear light before the gamma table
+LINEAR_LEVELS = 65535  # 16-bit linear light of the renderer's supersampled canvases
 
 Patch = tuple[int, int, np.ndarray]  # x0, y0 and the pixels of a box of a frame
 
@@ -59,6 +60,8 @@ class SensorStage:
         self.height, self.width = shape
         self._seed = list(seed)
         self._linear = ((np.arange(256) / 255.0) ** model.gamma).astype(np.float32)
+        self._linear16 = np.round(LINEAR_LEVELS * (np.arange(256) / 255.0) ** model.gamma)
+        self._linear16 = self._linear16.astype(np.uint16)
         encode = np.round(255.0 * (np.arange(LEVELS + 1) / LEVELS) ** (1.0 / model.gamma))
         self._encode = encode.astype(np.uint8)
         self._read_var = (model.read_noise_e / model.full_well_e) ** 2
@@ -74,6 +77,10 @@ class SensorStage:
     def to_linear(self, bgr: np.ndarray) -> np.ndarray:
         """Display values (uint8) → linear light (float32, 0…1), the inverse of the gamma."""
         return cv2.LUT(bgr, self._linear)
+
+    def to_linear16(self, bgr: np.ndarray) -> np.ndarray:
+        """Display values (uint8) → linear light in LINEAR_LEVELS steps (uint16)."""
+        return cv2.LUT(bgr, self._linear16)
 
     def mosaic(self, linear_bgr: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
         """The colour filter's channel of each pixel of a region whose top-left is (x0, y0).
