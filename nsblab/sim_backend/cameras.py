@@ -89,7 +89,10 @@ TEXEL_SPLIT = 4
 
 
 class _Projector:
-    """Floor → pixels of a region of the camera's canvas (see ``VirtualCamera``), supersampled."""
+    """Floor → pixels of a region of the camera's canvas (see ``VirtualCamera``), supersampled.
+
+    Each array of points is projected once (items draw and then cover with the same arrays).
+    """
 
     def __init__(self, camera: VirtualCamera, x0: int, y0: int, scale: int) -> None:
         offset = (scale - 1) / 2  # canvas pixel p covers image [x0 + p/s − ½, x0 + (p+1)/s − ½]
@@ -97,9 +100,15 @@ class _Projector:
             [[scale, 0.0, offset - scale * x0], [0.0, scale, offset - scale * y0], [0.0, 0.0, 1.0]]
         )
         self.camera = camera
+        self._projected: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id → (points, pixels)
 
     def __call__(self, xyz: np.ndarray) -> np.ndarray:
-        return self.camera.canvas_project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
+        known = self._projected.get(id(xyz))
+        if known is not None and known[0] is xyz:
+            return known[1]
+        uv = self.camera.canvas_project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
+        self._projected[id(xyz)] = (xyz, uv)
+        return uv
 
     def homography(self, z: float) -> np.ndarray:
         return self.affine @ self.camera.canvas_homography(z)
@@ -119,6 +128,7 @@ class VirtualCamera(CameraGeometry):
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._sharp_textures: dict[tuple[int, int], np.ndarray] = {}
+        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
         self.sensor = (
             None
             if camera.sensor is None
@@ -370,12 +380,17 @@ class VirtualCamera(CameraGeometry):
         values, or with a sensor model the linear mosaic."""
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = obstacles(self.lab)
-        redrawn, parts = [], []
+        redrawn, parts, drawn = [], [], {}
         for (x0, y0, x1, y1), inner, core, members in self._clusters(groups):
             if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
-            near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
-            region = self._draw_region(members, near, (x0, y0, x1, y1), core)
+            key = ((x0, y0, x1, y1), core, tuple(m.key() for m in members))
+            if key in self._drawn:  # the same objects as in the last frame: still ones
+                region = self._drawn[key][0]
+            else:
+                near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
+                region = self._draw_region(members, near, (x0, y0, x1, y1), core)
+            drawn[key] = (region, members)  # the members hold what the key names by id
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
@@ -383,6 +398,7 @@ class VirtualCamera(CameraGeometry):
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
+        self._drawn = drawn
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
                 parts.append((box[0], box[1], self._to_image(canvas, box)))

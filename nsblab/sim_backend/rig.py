@@ -65,6 +65,9 @@ class VirtualCameraRig:
         ]
         self.compress = compress
         self.jpeg_quality = jpeg_quality
+        for cam in self.cameras:
+            if jpeg_quality is not None and cam.sensor is not None:
+                cam.sensor.prepare_jpeg(jpeg_quality)
         self._rng = np.random.default_rng(streams[-1])
         self._next: list[float | None] = [None] * len(mounted)
         self._seq = [0] * len(mounted)

@@ -18,7 +18,8 @@ The scene
   (φ = 90°); a card above the floor stands on a grey block.
 
 Drawable items have ``points()`` (floor points that bound them, for the renderer's regions),
-a ``height`` (items are drawn from low to high), ``draw(canvas, to_canvas)`` and
+``key()`` (what their drawing depends on: a renderer reuses the drawing of an unchanged one), a
+``height`` (items are drawn from low to high), ``draw(canvas, to_canvas)`` and
 ``cover(mask, to_canvas, value)`` (its silhouette in a one-channel mask); ``to_canvas`` is the
 renderer's floor → canvas-pixel projection (``ToCanvas``). A scene object as one exposure sees
 it is an ``Exposure``: its items at a few instants and its image travel.
@@ -92,8 +93,13 @@ def card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarra
 
 
 def circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
+    return _unit_circle(n) * radius + np.array([x, y])
+
+
+@lru_cache(maxsize=8)
+def _unit_circle(n: int) -> np.ndarray:
     angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    return np.stack([x + radius * np.cos(angles), y + radius * np.sin(angles)], axis=1)
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
 
 def rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
@@ -120,23 +126,28 @@ class Prism:
     ) -> None:
         self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
         self.height = z1
+        self._bottom, self._top = at_height(footprint, z0), at_height(footprint, z1)
 
     def points(self) -> np.ndarray:
-        return np.vstack([at_height(self.footprint, self.z0), at_height(self.footprint, self.z1)])
+        return np.vstack([self._bottom, self._top])
+
+    def key(self) -> tuple:
+        """What the prism's drawing depends on (equal keys: the same drawing)."""
+        return (self.footprint.tobytes(), self.z0, self.z1, self.top, self.side)
 
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
-        top = to_canvas(at_height(self.footprint, self.z1))
+        top = to_canvas(self._top)
         if self.side is not None and self.z1 > self.z0:
             fill(canvas, self._hull(top, to_canvas), self.side)
         fill(canvas, top, self.top)
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
-        top = to_canvas(at_height(self.footprint, self.z1))
+        top = to_canvas(self._top)
         fill(mask, self._hull(top, to_canvas) if self.z1 > self.z0 else top, value)
 
     def _hull(self, top: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
         """The image of the prism's sides and top: the hull of its bottom's and top's images."""
-        bottom = to_canvas(at_height(self.footprint, self.z0))
+        bottom = to_canvas(self._bottom)
         return cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
 
 
@@ -148,9 +159,15 @@ class Card:
     ) -> None:
         self.texture, self.x, self.y, self.z, self.phi, self.side_m = texture, x, y, z, phi, side_m
         self.height = z
+        self._corners = marker_corners(x, y, z, phi, side_m)
 
     def points(self) -> np.ndarray:
-        return marker_corners(self.x, self.y, self.z, self.phi, self.side_m)
+        return self._corners
+
+    def key(self) -> tuple:
+        """What the card's drawing depends on; the texture by identity (whoever keeps keys
+        keeps the card, so that no other texture takes its id)."""
+        return (id(self.texture), self.x, self.y, self.z, self.phi, self.side_m)
 
     def texture_to_floor(self) -> np.ndarray:
         """3×3 map from texture pixel coordinates (col, row, 1) to floor (x, y, 1) on the card."""
@@ -202,6 +219,10 @@ class Exposure:
 
     instants: list[list]
     smear: tuple[float, float] = (0.0, 0.0)
+
+    def key(self) -> tuple:
+        """What the exposure's drawing depends on (see the items' ``key``)."""
+        return (self.smear, tuple(tuple(i.key() for i in items) for items in self.instants))
 
     def restaged(self, item: Callable[[object], object]) -> Exposure:
         """The same exposure with each item replaced by ``item(item)``."""

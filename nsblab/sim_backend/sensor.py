@@ -158,12 +158,17 @@ class SensorStage:
         return splice(frame, encoded)
 
     def static_jpeg(self, pick: int, quality: int) -> TiledJpeg:
-        """The JPEG of static read-out ``pick`` at ``quality`` (encoded once, then kept)."""
-        key = (pick, quality)
-        if key not in self._static_jpegs:
-            data = jpeg_tiles.encode(self._static[pick][2], quality)
-            self._static_jpegs[key] = TiledJpeg.parse(data)
-        return self._static_jpegs[key]
+        """The JPEG of static read-out ``pick`` at ``quality`` (see ``prepare_jpeg``)."""
+        if (pick, quality) not in self._static_jpegs:
+            self.prepare_jpeg(quality)
+        return self._static_jpegs[(pick, quality)]
+
+    def prepare_jpeg(self, quality: int) -> None:
+        """Encode every static read-out's JPEG at ``quality`` (≈ 4 ms each at 1280×960: once,
+        not in a frame's time)."""
+        for pick, (_, _, developed) in enumerate(self._static):
+            data = jpeg_tiles.encode(developed, quality)
+            self._static_jpegs[(pick, quality)] = TiledJpeg.parse(data)
 
     def pick(self, t: float) -> int:
         """Which static read-out a frame stamped t shows (a function of seed and t)."""
