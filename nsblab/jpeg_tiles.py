@@ -188,7 +188,11 @@ class TiledJpeg:
         starts = [scan, *(cuts + 2).tolist()]
         stops = [*cuts.tolist(), end]
         segments = tuple(data[a:b] for a, b in zip(starts, stops, strict=True))
-        return cls(data[:scan], segments, size[0], size[1], mcu, interval if len(cuts) else 0)
+        # One segment is a restart interval only if the image has no more MCUs than it (a
+        # single tile): else the DRI is there but no marker was written.
+        mcus = -(-size[0] // mcu[0]) * -(-size[1] // mcu[1])
+        restarts = len(cuts) or mcus <= interval
+        return cls(data[:scan], segments, size[0], size[1], mcu, interval if restarts else 0)
 
     def window_header(self, width: int, height: int) -> bytes:
         """This JPEG's header for an image of ``width`` × ``height`` px made of its tiles."""

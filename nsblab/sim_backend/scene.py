@@ -196,16 +196,18 @@ class Card:
             return
         shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
         warp = shift @ to_canvas.homography(self.z) @ self.texture_to_floor()
-        patch = canvas[y0:y1, x0:x1].copy()
-        cv2.warpPerspective(
+        # Warped with its edge texels repeated and copied inside its outline (the canvas
+        # pixels whose centres it covers): a transparent border costs 3× as much.
+        face = cv2.warpPerspective(
             self.texture,
             warp,
             (x1 - x0, y1 - y0),
-            dst=patch,
             flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_TRANSPARENT,
+            borderMode=cv2.BORDER_REPLICATE,
         )
-        canvas[y0:y1, x0:x1] = patch
+        inside = np.zeros(face.shape[:2], np.uint8)
+        fill(inside, corners - [x0, y0], 255, antialiased=False)
+        cv2.copyTo(face, inside, canvas[y0:y1, x0:x1])
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
         fill(mask, to_canvas(self.points()), value)
@@ -234,11 +236,17 @@ def nonempty(box: tuple[int, int, int, int]) -> bool:
     return x1 > x0 and y1 > y0
 
 
-def fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int] | int) -> None:
+def fill(
+    canvas: np.ndarray,
+    points: np.ndarray,
+    colour: tuple[int, int, int] | int,
+    antialiased: bool = True,
+) -> None:
     """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
     shift = 4
     pts = np.round(points * (1 << shift)).astype(np.int32)
-    cv2.fillConvexPoly(canvas, pts, colour, lineType=cv2.LINE_AA, shift=shift)
+    line = cv2.LINE_AA if antialiased else cv2.LINE_8
+    cv2.fillConvexPoly(canvas, pts, colour, lineType=line, shift=shift)
 
 
 # --- the floor ------------------------------------------------------------------------------
