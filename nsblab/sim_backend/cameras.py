@@ -469,8 +469,7 @@ class VirtualCamera(CameraGeometry):
     def _area(self, canvas: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled canvas of the box ``core`` area-averaged to image pixels (float32
         linear light from the 16-bit linear canvas with a sensor model; else uint8)."""
-        size = (core[2] - core[0], core[3] - core[1])
-        averaged = cv2.resize(canvas, size, interpolation=cv2.INTER_AREA)
+        averaged = area_average(canvas)
         if self.sensor is None:
             return averaged
         return averaged.astype(np.float32) * np.float32(1.0 / LINEAR_LEVELS)
@@ -517,8 +516,7 @@ class VirtualCamera(CameraGeometry):
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
         (float32 0…1, HxWx1)."""
-        size = (core[2] - core[0], core[3] - core[1])
-        averaged = cv2.resize(mask, size, interpolation=cv2.INTER_AREA)
+        averaged = area_average(mask)
         return (averaged.astype(np.float32) * np.float32(1.0 / 255.0))[..., None]
 
     def _clusters(self, groups: Iterable[Exposure]):
@@ -674,6 +672,17 @@ def _within_box(
         min(inner[2], box[2]),
         min(inner[3], box[3]),
     )
+
+
+def area_average(canvas: np.ndarray) -> np.ndarray:
+    """A supersampled canvas averaged over each SUPERSAMPLE² block: halved by bilinear
+    resizes (at exactly ½ a bilinear sample is the 2×2 mean), 2–4× cheaper than INTER_AREA."""
+    out = canvas
+    for _ in range(int(math.log2(SUPERSAMPLE))):
+        out = cv2.resize(
+            out, (out.shape[1] // 2, out.shape[0] // 2), interpolation=cv2.INTER_LINEAR
+        )
+    return out
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:
