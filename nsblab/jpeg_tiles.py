@@ -76,11 +76,16 @@ def tile_box(
     )
 
 
-def splice(frame: TiledJpeg, patches: Sequence[tuple[int, int, bytes]]) -> bytes:
+def splice(
+    frame: TiledJpeg,
+    patches: Sequence[tuple[int, int, bytes]],
+    pieces: list[bytes] | None = None,
+) -> bytes:
     """``frame`` with the tiles under each patch replaced by the patch's: (x0, y0, JPEG of an
     image of whole tiles of the frame from pixel x0, y0, written with the frame's quality and
-    restart interval; see ``tile_box``). Later patches win where they overlap."""
-    pieces = list(_pieces(frame))
+    restart interval; see ``tile_box``). Later patches win where they overlap. ``pieces``:
+    the frame's pieces (header, segment, marker, …, EOI) if some are replaced already."""
+    pieces = list(_pieces(frame)) if pieces is None else pieces
     tw, th = frame.tile_size
     for x0, y0, data in patches:
         patch = TiledJpeg.parse(data)
@@ -91,6 +96,40 @@ def splice(frame: TiledJpeg, patches: Sequence[tuple[int, int, bytes]]) -> bytes
             row, column = divmod(k, columns)
             pieces[1 + 2 * frame.tile_index(x0 // tw + column, y0 // th + row)] = segment
     return b"".join(pieces)
+
+
+def splice_images(
+    frame: TiledJpeg, boxes: Sequence[tuple[int, int, np.ndarray]], quality: int
+) -> bytes:
+    """``frame`` with the tiles under each box (x0, y0, image of whole tiles of the frame from
+    pixel x0, y0, as ``splice`` takes) encoded anew from the box's pixels. Boxes of whole tiles
+    are stacked into one image and encoded at once (one encode and one parse, not one each:
+    a segment depends only on its tile's pixels); a box cut by the frame's right or bottom
+    edge is encoded on its own (the encoder pads a partial tile, not the stack)."""
+    tw, th = frame.tile_size
+    whole = [b for b in boxes if b[2].shape[1] % tw == 0 and b[2].shape[0] % th == 0]
+    cut = [
+        (x0, y0, encode(image, quality, frame.interval))
+        for x0, y0, image in boxes
+        if not (image.shape[1] % tw == 0 and image.shape[0] % th == 0)
+    ]
+    pieces = list(_pieces(frame))
+    if whole:
+        width = max(image.shape[1] for _, _, image in whole)
+        stack = np.zeros((sum(i.shape[0] for _, _, i in whole), width, 3), np.uint8)
+        row = 0
+        for _, _, image in whole:
+            stack[row : row + image.shape[0], : image.shape[1]] = image
+            row += image.shape[0]
+        segments = TiledJpeg.parse(encode(stack, quality, frame.interval)).segments
+        per_row, row = width // tw, 0
+        for x0, y0, image in whole:
+            for r in range(image.shape[0] // th):
+                for c in range(image.shape[1] // tw):
+                    at = frame.tile_index(x0 // tw + c, y0 // th + r)
+                    pieces[1 + 2 * at] = segments[(row + r) * per_row + c]
+            row += image.shape[0] // th
+    return splice(frame, cut, pieces)
 
 
 @lru_cache(maxsize=64)

@@ -44,6 +44,7 @@ t + row/H · rolling_shutter_s; the stamp stays the readout start.
 
 from __future__ import annotations
 
+import itertools
 import math
 import zlib
 from collections.abc import Iterable, Sequence
@@ -528,49 +529,41 @@ class VirtualCamera(CameraGeometry):
         pixel saw all it blurs over; the core holds the objects' drawings (without smear).
         """
         pad = self._pad
+        width, height = self._canvas_size
         boxes: list[list] = []
         for exposure in groups:
             uv = self.canvas_project(np.vstack([i.points() for s in exposure.instants for i in s]))
-            reach = np.ceil(np.abs(exposure.smear) / 2).astype(int)  # each drawing's smear
-            cx0, cy0 = np.floor(uv.min(axis=0)).astype(int) - 1
-            cx1, cy1 = np.ceil(uv.max(axis=0)).astype(int) + 2
-            x0, y0 = np.array([cx0, cy0]) - pad - reach
-            x1, y1 = np.array([cx1, cy1]) + pad + reach
-            width, height = self._canvas_size
+            (lx, ly), (hx, hy) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+            rx, ry = (math.ceil(abs(d) / 2) for d in exposure.smear)  # each drawing's smear
+            cx0, cy0 = math.floor(lx) - 1, math.floor(ly) - 1
+            cx1, cy1 = math.ceil(hx) + 2, math.ceil(hy) + 2
+            x0, y0, x1, y1 = cx0 - pad - rx, cy0 - pad - ry, cx1 + pad + rx, cy1 + pad + ry
             if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
             boxes.append([x0, y0, x1, y1, [exposure], [(cx0, cy0, cx1, cy1)]])
         merged = True
-        while merged:
+        while merged:  # plain ints: a few dozen comparisons a frame
             merged = False
-            for a in range(len(boxes)):
-                for b in range(a + 1, len(boxes)):
-                    p, q = boxes[a], boxes[b]
-                    if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
-                        boxes[a] = [
-                            min(p[0], q[0]),
-                            min(p[1], q[1]),
-                            max(p[2], q[2]),
-                            max(p[3], q[3]),
-                            p[4] + q[4],
-                            p[5] + q[5],
-                        ]
-                        del boxes[b]
-                        merged = True
-                        break
-                if merged:
+            for a, b in itertools.combinations(range(len(boxes)), 2):
+                p, q = boxes[a], boxes[b]
+                if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
+                    boxes[a] = [
+                        min(p[0], q[0]),
+                        min(p[1], q[1]),
+                        max(p[2], q[2]),
+                        max(p[3], q[3]),
+                        p[4] + q[4],
+                        p[5] + q[5],
+                    ]
+                    del boxes[b]
+                    merged = True
                     break
         for x0, y0, x1, y1, members, cores in boxes:
-            core = np.array(cores)
             box = self._clip(x0, y0, x1, y1)
-            yield (
-                box,
-                self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad),
-                _within_box(
-                    (*core[:, :2].min(axis=0).tolist(), *core[:, 2:].max(axis=0).tolist()), box
-                ),
-                members,
-            )
+            lo_x, lo_y, hi_x, hi_y = zip(*cores, strict=True)
+            core = (min(lo_x), min(lo_y), max(hi_x), max(hi_y))
+            inner = self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad)
+            yield box, inner, _within_box(core, box), members
 
     def _clip(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
         width, height = self._canvas_size

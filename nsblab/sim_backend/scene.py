@@ -107,7 +107,10 @@ def rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
 
 
 def at_height(xy: np.ndarray, z: float) -> np.ndarray:
-    return np.column_stack([xy, np.full(len(xy), z)])
+    out = np.empty((len(xy), 3))
+    out[:, :2] = xy
+    out[:, 2] = z
+    return out
 
 
 # --- drawable items -------------------------------------------------------------------------
@@ -126,10 +129,11 @@ class Prism:
     ) -> None:
         self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
         self.height = z1
-        self._bottom, self._top = at_height(footprint, z0), at_height(footprint, z1)
+        self._points = np.vstack([at_height(footprint, z0), at_height(footprint, z1)])
+        self._bottom, self._top = np.split(self._points, 2)
 
     def points(self) -> np.ndarray:
-        return np.vstack([self._bottom, self._top])
+        return self._points
 
     def key(self) -> tuple:
         """What the prism's drawing depends on (equal keys: the same drawing)."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from nsblab import jpeg_tiles
 from nsblab.config.schema import SensorModel
-from nsblab.jpeg_tiles import TiledJpeg, splice, tile_box
+from nsblab.jpeg_tiles import TiledJpeg, splice_images, tile_box
 
 # BGR channel under each cell of the 2×2 pattern, in the order (0,0), (0,1), (1,0), (1,1).
 _CHANNEL = {"B": 0, "G": 1, "R": 2}
@@ -154,8 +154,8 @@ class SensorStage:
             tiles = developed[y0:y1, x0:x1].copy()
             for px, py, patch in patches:
                 paste(tiles, (x0, y0), patch, (px, py))
-            encoded.append((x0, y0, jpeg_tiles.encode(tiles, quality, frame.interval)))
-        return splice(frame, encoded)
+            encoded.append((x0, y0, tiles))
+        return splice_images(frame, encoded, quality)
 
     def static_jpeg(self, pick: int, quality: int) -> TiledJpeg:
         """The JPEG of static read-out ``pick`` at ``quality`` (see ``prepare_jpeg``)."""
