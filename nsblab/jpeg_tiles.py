@@ -19,7 +19,8 @@ what both sides share of them:
 ``restart_interval`` is the interval the cameras write and ``encode`` writes such a JPEG;
 ``TiledJpeg.parse`` splits any baseline JPEG (one scan, Huffman-coded) into header and segments;
 ``assemble`` writes one back. ``tile_box`` grows a pixel box to the whole tiles holding it and
-``splice`` replaces the tiles of a frame by those of JPEGs of whole-tile boxes of it.
+``splice`` replaces the tiles of a frame by those of JPEGs of whole-tile boxes of it;
+``splice_images`` encodes such boxes' pixels (all in one encode) and splices them in.
 A JPEG without restart markers parses as one segment (``TiledJpeg.tiled`` False): it can only be
 decoded whole.
 """
@@ -116,7 +117,9 @@ def splice_images(
     pieces = list(_pieces(frame))
     if whole:
         width = max(image.shape[1] for _, _, image in whole)
-        stack = np.zeros((sum(i.shape[0] for _, _, i in whole), width, 3), np.uint8)
+        first = whole[0][2]
+        rows = sum(image.shape[0] for _, _, image in whole)
+        stack = np.zeros((rows, width, *first.shape[2:]), first.dtype)
         row = 0
         for _, _, image in whole:
             stack[row : row + image.shape[0], : image.shape[1]] = image

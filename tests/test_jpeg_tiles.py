@@ -6,7 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
-from nsblab.jpeg_tiles import JpegFormatError, TiledJpeg, assemble, restart_interval
+from nsblab.jpeg_tiles import (
+    JpegFormatError,
+    TiledJpeg,
+    assemble,
+    restart_interval,
+    splice_images,
+    tile_box,
+)
 
 
 def encode(image: np.ndarray, interval: int) -> bytes:
@@ -50,6 +57,26 @@ def test_a_spliced_frame_is_the_whole_frames_jpeg(scene: np.ndarray) -> None:
         row, column = divmod(k, columns)
         segments[static.tile_index(x0 // 64 + column, y0 // 16 + row)] = segment
     assert assemble(static.header, segments) == encode(changed, 4)
+
+
+def test_boxes_encoded_at_once_splice_into_the_whole_frames_jpeg() -> None:
+    """Boxes of whole tiles of different widths (one encode, stacked) and boxes cut by the
+    frame's edges (a width and height that are no whole tiles: encoded alone)."""
+    rng = np.random.default_rng(5)
+    scene = cv2.GaussianBlur(rng.integers(0, 256, (470, 600, 3), dtype=np.uint8), (7, 7), 2.0)
+    static = TiledJpeg.parse(encode(scene, restart_interval(600)))  # 38 MCUs a row: 2
+    changed = scene.copy()
+    boxes = []
+    for x0, y0, x1, y1 in [
+        (20, 30, 90, 50),
+        (300, 200, 420, 260),
+        (580, 5, 600, 40),
+        (9, 455, 70, 470),
+    ]:
+        changed[y0:y1, x0:x1] = 255 - changed[y0:y1, x0:x1]
+        tx0, ty0, tx1, ty1 = tile_box((x0, y0, x1, y1), static.tile_size, (600, 470))
+        boxes.append((tx0, ty0, changed[ty0:ty1, tx0:tx1].copy()))
+    assert splice_images(static, boxes, 90) == encode(changed, static.interval)
 
 
 def test_a_window_decodes_alone(scene: np.ndarray) -> None:
