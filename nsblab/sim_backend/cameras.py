@@ -128,7 +128,7 @@ class VirtualCamera(CameraGeometry):
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
-        self._sharp_textures: dict[tuple[int, int], np.ndarray] = {}
+        self._textures: dict[tuple[int, int], np.ndarray] = {}
         self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
         self.sensor = (
             None
@@ -330,17 +330,20 @@ class VirtualCamera(CameraGeometry):
         ]
 
     def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
-        """The card's texture; with a sensor model split into TEXEL_SPLIT² sharp texels, so
-        the bilinear warp (which mixes display values) spreads no edge over a visible width."""
-        texture = card_texture(self.dictionary, marker_id, quiet_cells)
-        if self.sensor is None:
-            return texture
+        """The card's texture, grey (2-D: its channels are equal, and a grey warp costs a
+        third); with a sensor model split into TEXEL_SPLIT² sharp texels, so the bilinear warp
+        (which mixes display values) spreads no edge over a visible width."""
         key = (marker_id, quiet_cells)
-        if key not in self._sharp_textures:
-            self._sharp_textures[key] = cv2.resize(
-                texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
-            )
-        return self._sharp_textures[key]
+        if key not in self._textures:
+            texture = card_texture(self.dictionary, marker_id, quiet_cells)
+            if (texture == texture[..., :1]).all():
+                texture = np.ascontiguousarray(texture[..., 0])
+            if self.sensor is not None:
+                texture = cv2.resize(
+                    texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
+                )
+            self._textures[key] = texture
+        return self._textures[key]
 
     def _target_items(self, x: float, y: float) -> list:
         disc = circle(x, y, self.lab.target.radius_m)

@@ -203,12 +203,10 @@ class Card:
         # Warped with its edge texels repeated and copied inside its outline (the canvas
         # pixels whose centres it covers): a transparent border costs 3× as much.
         face = cv2.warpPerspective(
-            self.texture,
-            warp,
-            (x1 - x0, y1 - y0),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
+            self.texture, warp, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, **_edge(self.texture)
         )
+        if face.ndim < canvas.ndim:  # a grey texture, warped at a third of the cost
+            face = cv2.cvtColor(face, cv2.COLOR_GRAY2BGR)
         inside = np.zeros(face.shape[:2], np.uint8)
         fill(inside, corners - [x0, y0], 255, antialiased=False)
         cv2.copyTo(face, inside, canvas[y0:y1, x0:x1])
@@ -233,6 +231,15 @@ class Exposure:
     def restaged(self, item: Callable[[object], object]) -> Exposure:
         """The same exposure with each item replaced by ``item(item)``."""
         return Exposure([[item(i) for i in items] for items in self.instants], self.smear)
+
+
+def _edge(texture: np.ndarray) -> dict:
+    """The warp's border for a texture: its edge texels repeated. A uniform edge (a marker's
+    border or quiet zone) repeated is a constant, which OpenCV warps with ~1.5× cheaper."""
+    ring = np.concatenate([texture[0], texture[-1], texture[:, 0], texture[:, -1]])
+    if (ring == ring[0]).all():
+        return {"borderMode": cv2.BORDER_CONSTANT, "borderValue": ring[0].tolist()}
+    return {"borderMode": cv2.BORDER_REPLICATE}
 
 
 def nonempty(box: tuple[int, int, int, int]) -> bool:
