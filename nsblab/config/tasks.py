@@ -14,6 +14,7 @@ A lab file that names a plug-in runs that code: only load lab files you trust.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib
 import importlib.util
@@ -200,6 +201,12 @@ def _known() -> str:
 
 
 def _module_from_file(spec: str, path: Path) -> Any:
+    """The module of a task file, executed once per file (keyed by its absolute path).
+
+    While it executes, its folder is first on ``sys.path``, so the file's own top-level
+    imports find a module beside it (``import geometry``); the folder is taken off again after,
+    so it does not shadow anything imported later. Imports inside functions run later, without
+    it: import at the top of the file."""
     key = "nsblab_user_task_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
     module = sys.modules.get(key)
     if module is not None:
@@ -209,11 +216,16 @@ def _module_from_file(spec: str, path: Path) -> Any:
         raise ValueError(f"{spec!r}: cannot load {path}")
     module = importlib.util.module_from_spec(file_spec)
     sys.modules[key] = module
+    folder = str(path.parent)
+    sys.path.insert(0, folder)
     try:
         file_spec.loader.exec_module(module)
     except Exception as exc:
         del sys.modules[key]
-        raise ValueError(f"{spec!r}: cannot load {path}: {exc}") from exc
+        raise ValueError(f"cannot load {path}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        with contextlib.suppress(ValueError):
+            sys.path.remove(folder)
     return module
 
 
@@ -234,19 +246,22 @@ def load_task_class(spec: str, base_dir: Path | None = None) -> type:
     path = plugin_path(spec, base_dir)
     if path is not None:
         if not path.is_file():
-            raise ValueError(f"{spec!r}: no such file {path}")
+            raise ValueError(f"no such task file {path} (for class {class_name})")
         module = _module_from_file(spec, path)
     else:
         try:
             module = importlib.import_module(module_name)
         except Exception as exc:
             raise ValueError(f"{spec!r}: cannot import {module_name}: {exc}") from exc
+    where = str(path) if path is not None else module_name
     cls = getattr(module, class_name, None)
     if cls is None:
-        raise ValueError(f"{spec!r}: {module_name} has no {class_name}")
+        raise ValueError(f"{where} has no {class_name}")
     params = getattr(cls, "Params", None)
     if not (isinstance(params, type) and issubclass(params, TaskParams)):
-        raise ValueError(f"{spec!r}: not a task class (it needs Params, a TaskParams subclass)")
+        raise ValueError(
+            f"{where}:{class_name}: not a task class (it needs Params, a TaskParams subclass)"
+        )
     return cls
 
 

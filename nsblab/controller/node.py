@@ -55,6 +55,7 @@ from nsblab.config.schema import Lab
 from nsblab.controller.controller import Controller, ControlOutput
 from nsblab.controller.mission import Mission
 from nsblab.controller.prediction import Predictor, next_waypoint
+from nsblab.controller.tasks.base import TaskShapeError
 from nsblab.logs import event
 
 log = logging.getLogger("nsblab.controller")
@@ -79,6 +80,7 @@ class ControllerNode:
         self.bus = bus
         self.mission = Mission(lab)
         self.controller = Controller(lab, mission=self.mission)  # a hierarchy per phase
+        check_tasks_at_start(self.controller, lab)  # a task of the wrong shapes: no start
         self._errors: dict[str, float] = {}  # the last cycle's task errors, for errors_below
         self._delay = lab.controller.actuation_delay_s
         self._predict = self._delay > 0 and lab.controller.compensation == "predict"
@@ -172,8 +174,11 @@ class ControllerNode:
                 velocity = np.array([poses.target.vx, poses.target.vy])
                 if not estop:  # the machine is frozen while the e-stop is latched
                     self.mission.update(t, matrix, target, present, errors=self._errors)
-                out = self._step(poses, matrix, target, velocity, present, apply_at)
-                self._errors = out.errors  # of the measured state, predicted or not
+                try:
+                    out = self._step(poses, matrix, target, velocity, present, apply_at)
+                    self._errors = out.errors  # of the measured state, predicted or not
+                except TaskShapeError as exc:  # at a formation the start check did not see
+                    self._task_failed(exc)
             drive = out is not None and self.mission.drive and not estop
             speeds = dict(zip(present, out.wheel_speeds, strict=True)) if drive else {}
             self._command_every_robot(poses, speeds, apply_at)
@@ -479,12 +484,40 @@ class ControllerNode:
         t = float(t) if isinstance(t, (int, float)) else 0.0
         return time.monotonic() - t - max(0.0, time.time() - float(record["stamp"]))
 
+    def _task_failed(self, exc: TaskShapeError) -> None:
+        """A task that cannot be evaluated: the mission stops (every robot gets zeros, as with
+        no output), and the reason is logged and given in every mission reply."""
+        if self.mission.active or not self.held:
+            event(log, "task failed: mission stopped", logging.ERROR, reason=str(exc))
+        self.mission.stop()
+        self.held = str(exc)[:200]
+
     def _hold(self, reason: str) -> None:
         """A mission the node cannot know: entrapping and paused, so ``resume`` continues."""
         self.mission.start()  # restore() failed, so the mission is still the fresh one
         self.mission.pause()
         self.held = reason[:200]
         event(log, "mission held paused", logging.WARNING, reason=reason)
+
+
+def check_tasks_at_start(controller: Controller, lab: Lab) -> None:
+    """Evaluate every phase's tasks once at the lab's start poses (robots without one spread
+    along the arena's middle) and the target's start: a task returning arrays of the wrong shape
+    is a TaskShapeError (one line naming it) before the node serves anything."""
+    ids = [r.id for r in lab.robots]
+    width, height = lab.arena.width_m, lab.arena.height_m
+    poses = np.array(
+        [
+            (r.start.x, r.start.y, r.start.theta)
+            if r.start is not None
+            else ((k + 1) * width / (len(ids) + 1), height / 2, 0.0)
+            for k, r in enumerate(lab.robots)
+        ],
+        dtype=float,
+    )
+    target = np.array([lab.mission.target_start.x, lab.mission.target_start.y])
+    for phase in range(controller.phase_count) or [None]:
+        controller.task_errors(poses, target, None, ids, phase=phase)
 
 
 def _boot_id() -> str:

@@ -9,7 +9,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from nsblab.config.loader import load_config, read_mission_file, with_mission
+from nsblab.config.loader import load_config, parse_set_options
 from nsblab.errors import UserError
 
 DEFAULT_SCENARIO = "paper-escort"
@@ -40,6 +40,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="a mission file (its phases: tasks, target motion, end conditions) instead of the "
         "lab file's mission; see examples/",
+    )
+    sim.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="change one field of the lab file, as Experiment(overrides=...) does: a dotted "
+        "field and a YAML value (--set controller.radius_m=0.35); repeatable",
     )
     sim.add_argument(
         "--saturation",
@@ -118,9 +126,8 @@ def run_sim(args: argparse.Namespace) -> int:
     # Imported here so that `nsblab --help` does not pay for matplotlib and the controller.
     from nsblab.experiments import compare, figures, offline
 
-    lab = load_config(args.config)
-    if args.mission is not None:
-        lab = with_mission(lab, read_mission_file(args.mission), args.mission.name)
+    overrides = parse_set_options(args.set)
+    lab = load_config(args.config, overrides, mission=args.mission, overrides_source="--set")
     if args.compare and args.compare_delays is not None:
         raise UserError("use --compare or --compare-delays, not both")
     delays = None if args.compare_delays is None else parse_delays(args.compare_delays)

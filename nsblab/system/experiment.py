@@ -24,12 +24,13 @@ lab file's mission whole.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,9 +39,9 @@ import yaml
 
 from nsblab.bus.messages import MissionCommand, MissionState
 from nsblab.config.loader import (
-    ConfigError,
+    absolute_phase_task_paths,
     deep_merge,
-    inline_mission_file,
+    read_lab_file,
     read_mission_file,
     resolve_config_path,
     validate_config,
@@ -76,23 +77,31 @@ class Experiment:
 
     def __init__(self, lab: str | Path = "paper", overrides: dict[str, Any] | None = None) -> None:
         self.source = resolve_config_path(lab)
-        data = yaml.safe_load(self.source.read_text(encoding="utf-8"))
-        if not isinstance(data, dict):
-            raise ConfigError(f"{self.source.name}: the top level must be a mapping of sections")
-        data = inline_mission_file(data, self.source.parent, self.source.name)
+        # Task files made absolute here, so the copy a live run writes finds the same ones.
+        data = read_lab_file(self.source)
         self.data = deep_merge(data, overrides or {})
         self.lab = self._validate(self.data)
 
-    def _validate(self, data: dict[str, Any]) -> Lab:
-        return validate_config(data, source=self.source.name, base_dir=self.source.parent)
+    def _validate(self, data: dict[str, Any], sources: dict[str, str] | None = None) -> Lab:
+        return validate_config(
+            data, source=self.source.name, base_dir=self.source.parent, sources=sources
+        )
 
     def with_mission(self, mission: str | Path | dict[str, Any] | None) -> tuple[Lab, dict]:
-        """The lab with ``mission`` in place of its own, and the lab file's data for it."""
+        """The lab with ``mission`` in place of its own, and the lab file's data for it.
+
+        A mission file's relative task files are relative to it; a mapping's, to the lab
+        file."""
         if mission is None:
             return self.lab, self.data
-        spec = _mission_spec(mission)
+        if isinstance(mission, dict):
+            spec = absolute_phase_task_paths(dict(mission), self.source.parent)
+            sources = None
+        else:
+            spec = read_mission_file(Path(mission))
+            sources = {"mission": Path(mission).name}
         data = {**self.data, "mission": spec}
-        return self._validate(data), data
+        return self._validate(data, sources), data
 
     def run(
         self,
@@ -125,8 +134,8 @@ class Experiment:
         else:
             if seed is not None or any(choices.values()):
                 raise UserError(f"seed, method, space, projection: offline choices, not {where}")
-            run_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="nsblab-"))
-            trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
+            with _run_folder(out) as run_dir:
+                trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
         summary = summarize(trace, describe(lab, where, choices, duration))
         summary["phases"] = phase_record(trace, lab)
         result = RunResult(where, trace, summary, events, Path(out) if out is not None else None)
@@ -135,8 +144,14 @@ class Experiment:
         return result
 
 
-def _mission_spec(mission: str | Path | dict[str, Any]) -> dict[str, Any]:
-    return dict(mission) if isinstance(mission, dict) else read_mission_file(Path(mission))
+@contextlib.contextmanager
+def _run_folder(out: Path | None) -> Iterator[Path]:
+    """``out``, or a temporary folder removed after the run, whether it succeeded or not."""
+    if out is not None:
+        yield Path(out)
+        return
+    with tempfile.TemporaryDirectory(prefix="nsblab-run-", ignore_cleanup_errors=True) as tmp:
+        yield Path(tmp)
 
 
 def describe(lab: Lab, where: str, choices: dict[str, str | None], duration: float) -> dict:

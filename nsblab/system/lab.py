@@ -25,7 +25,7 @@ from nsblab.bus.connection import BusError
 from nsblab.bus.messages import MissionCommand, MissionState
 from nsblab.bus.session import Bus
 from nsblab.config import deep_merge, resolve_config_path, validate_config
-from nsblab.config.loader import inline_mission_file
+from nsblab.config.loader import read_lab_file
 from nsblab.config.schema import Lab
 from nsblab.driver.stopper import stop_robots
 from nsblab.errors import UserError
@@ -71,8 +71,7 @@ def emulated_lab_file(
     ``zenoh`` replaces the loopback peer section (e.g. clients of a router with auth and TLS).
     """
     source = resolve_config_path(config)
-    data = yaml.safe_load(source.read_text(encoding="utf-8"))
-    data = inline_mission_file(data, source.parent, source.name)  # the copy has no mission/ dir
+    data = read_lab_file(source)  # its base, mission file and task files: the copy has none
     data = deep_merge(data, overrides or {})
     links = run_dir / "links"
     robots = [{**r, "link": str(links / f"robot-{r['id']}")} for r in data.get("robots", [])]

@@ -66,15 +66,15 @@ def test_template_from_the_guide_runs_offline(tmp_path: Path) -> None:
         ({"gain": 0}, "tether.yaml: controller.tasks[1].gain: must be > 0"),
         (
             {"type": "nope.py:Tether"},
-            "tether.yaml: controller.tasks[1].type: 'nope.py:Tether': no such file",
+            "tether.yaml: controller.tasks[1].type: no such task file ",
         ),
         (
             {"type": "task_template.py:Nope"},
-            "controller.tasks[1].type: 'task_template.py:Nope': task_template.py has no Nope",
+            "task_template.py has no Nope",
         ),
         (
             {"type": "numpy:ndarray"},
-            "controller.tasks[1].type: 'numpy:ndarray': not a task class",
+            "controller.tasks[1].type: numpy:ndarray: not a task class",
         ),
         (
             {"type": "no_such_module_x:Tether"},

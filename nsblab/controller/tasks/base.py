@@ -26,15 +26,23 @@ per step, O(m² l + m³), fine up to about a hundred robots. Structured tasks ov
 
 from __future__ import annotations
 
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from nsblab.config.tasks import TaskParams
+from nsblab.errors import UserError
+
+
+class TaskShapeError(UserError, ValueError):
+    """A task's ``value``/``jacobian``/``desired``/… returned an array of the wrong shape; the
+    message names the task's label and class, the method, what it returned and what fits."""
 
 
 @dataclass(frozen=True)
@@ -256,9 +264,28 @@ class Task:
 
     def _dense_error(self, formation: Formation) -> np.ndarray:
         if type(self).error is not Task.error:  # the task wraps its own error
-            return np.asarray(self.error(formation), dtype=float).reshape(-1)
-        value = np.asarray(self.value(formation), dtype=float).reshape(-1)
-        return np.asarray(self.desired(formation), dtype=float) - value
+            return self._vector("error()", self.error(formation))
+        value = self._vector("value()", self.value(formation))
+        desired = np.asarray(self.desired(formation), dtype=float)
+        if desired.ndim and desired.shape != value.shape:
+            self._wrong_shape("desired()", desired.shape, f"a scalar or {value.shape} as value()")
+        return desired - value
+
+    def _vector(self, method: str, result: Any) -> np.ndarray:
+        """``result`` as σ-shaped (m,) floats, else a TaskShapeError."""
+        out = np.asarray(result, dtype=float)
+        if out.ndim != 1:
+            self._wrong_shape(method, out.shape, "(m,): one entry per row of σ")
+        return out
+
+    def _wrong_shape(self, method: str, got: tuple[int, ...], expected: str) -> None:
+        cls = type(self)
+        module = sys.modules.get(cls.__module__)
+        where = Path(getattr(module, "__file__", None) or cls.__module__).name
+        raise TaskShapeError(
+            f"task {self.name!r} (class {cls.__qualname__} in {where}): {method} returned "
+            f"shape {got}, expected {expected}"
+        )
 
     def jacobian(self, formation: Formation) -> np.ndarray:
         """J = ∂σ/∂p at the formation, shape (m, 2l)."""
@@ -271,11 +298,20 @@ class Task:
     def linearize(self, formation: Formation) -> TaskStep:
         """The task at this formation; by default J as a matrix (``MatrixStep``)."""
         error = self._dense_error(formation)
-        jac = np.asarray(self.jacobian(formation), dtype=float).reshape(
-            error.size, 2 * formation.size
-        )
+        jac = np.asarray(self.jacobian(formation), dtype=float)
+        rows, columns = error.size, 2 * formation.size
+        if jac.shape != (rows, columns):
+            self._wrong_shape(
+                "jacobian()",
+                jac.shape,
+                f"({rows}, {columns}): a row per entry of σ (m = {rows}), two columns per robot "
+                f"(2l = {columns} for {formation.size} robots)",
+            )
         rate = self.desired_rate(formation)
-        rate = None if rate is None else np.asarray(rate, dtype=float).reshape(-1)
+        if rate is not None:
+            rate = np.asarray(rate, dtype=float)
+            if rate.shape != (rows,):
+                self._wrong_shape("desired_rate()", rate.shape, f"({rows},) or None")
         if not self.inequality:
             step = MatrixStep(formation.size, error, jac, self.gain, self.damping, rate)
             step.telemetry = self.robot_errors(formation, error)
