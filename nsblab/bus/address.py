@@ -8,8 +8,9 @@ flag. A lab name is claimed once: a second ``nsblab run`` of the same lab is ref
 first is alive, so two labs on one machine never share an address (their key prefixes differ
 by name too).
 
-The runtime directory is ``$NSBLAB_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/nsblab``, else
-``/tmp/nsblab-<uid>``. A file whose owner process has gone is stale and ignored.
+The runtime directory is ``$NSBLAB_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/nsblab-labs``,
+else ``/tmp/nsblab-<uid>`` (never a folder named ``nsblab``: Python started beside it would
+import it as the package). A file whose owner process has gone is stale and ignored.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def runtime_dir() -> Path:
         return Path(explicit)
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg and Path(xdg).is_dir():
-        return Path(xdg) / "nsblab"
+        return Path(xdg) / "nsblab-labs"  # not "nsblab": a folder named like the package
     return Path(tempfile.gettempdir()) / f"nsblab-{os.getuid()}"
 
 

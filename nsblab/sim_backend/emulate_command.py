@@ -21,6 +21,10 @@ from nsblab.sim_backend.emulator import Emulator
 from nsblab.sim_backend.endpoints import is_link_path
 from nsblab.sim_backend.world import overlapping_robots, start_poses
 
+# Where the links of an emulated lab live when the lab file names none to follow: not /tmp/nsblab,
+# which Python started in /tmp would import as an empty namespace package named nsblab.
+LINKS_DIR = Path("/tmp/nsblab-links")
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -76,7 +80,7 @@ def resize_team(lab: Lab, n: int) -> Lab:
     next_id = max(r.id for r in lab.robots) + 1
     next_marker = max(r.marker_id for r in lab.robots) + 1
     last_link = lab.robots[-1].link
-    folder = Path(last_link).parent if is_link_path(last_link) else Path(f"/tmp/nsblab/{lab.lab}")
+    folder = Path(last_link).parent if is_link_path(last_link) else LINKS_DIR / lab.lab
     while len(robots) < n:
         robots.append(
             {**lab.robot_defaults, "id": next_id, "marker_id": next_marker,

@@ -266,8 +266,9 @@ class Emulator:
     the endpoints (``urls``: robot id → pyserial URL) and the threads; ``stop()`` stops every
     robot and releases everything. Usable as a context manager.
 
-    pty: a robot whose ``link`` is a filesystem path outside /dev (``/tmp/nsblab/paper/robot-1``)
-    gets a symlink there to its pty (``make_links``), so a driver opens the path from the config.
+    pty: a robot whose ``link`` is a filesystem path outside /dev
+    (``/tmp/nsblab-links/paper/robot-1``) gets a symlink there to its pty (``make_links``), so a
+    driver opens the path from the config.
     TCP: robot k listens on 127.0.0.1:base_port+k (``base_port`` None or 0: free ports).
     """
 

@@ -66,7 +66,7 @@ def lab_file(tmp_path: Path) -> Path:
     """The paper lab with its pty links moved under tmp_path."""
     text = (BUILTIN_DIR / "paper.yaml").read_text()
     path = tmp_path / "lab.yaml"
-    path.write_text(text.replace("/tmp/nsblab/paper/", f"{tmp_path}/links/"))
+    path.write_text(text.replace("/tmp/nsblab-links/paper/", f"{tmp_path}/links/"))
     return path
 
 

@@ -2,6 +2,8 @@
 # the target's safety region at (0.80, 1.10) m, the others on a row parallel to the x-axis.
 # Links point at the emulated lab: `nsblab emulate` makes a pseudo-terminal for each robot and
 # links it at these paths, so the driver opens the same path it would open for /dev/rfcommN.
+# (/tmp/nsblab-links, not /tmp/nsblab: Python started in /tmp would import that folder as an
+# empty package named nsblab.) `nsblab demo` and Experiment runs put their links in the run folder.
 lab: paper
 period_s: 0.07
 
@@ -20,12 +22,12 @@ robot_defaults:
   marker_height_m: 0.05
 
 robots:
-  - {id: 1, marker_id: 1, link: /tmp/nsblab/paper/robot-1, start: {x: 0.50, y: 0.60, theta: 1.5708}}
-  - {id: 2, marker_id: 2, link: /tmp/nsblab/paper/robot-2, start: {x: 0.65, y: 0.60, theta: 1.5708}}
-  - {id: 3, marker_id: 3, link: /tmp/nsblab/paper/robot-3, start: {x: 0.80, y: 0.60, theta: 1.5708}}
-  - {id: 4, marker_id: 4, link: /tmp/nsblab/paper/robot-4, start: {x: 0.95, y: 0.60, theta: 1.5708}}
-  - {id: 5, marker_id: 5, link: /tmp/nsblab/paper/robot-5, start: {x: 1.10, y: 0.60, theta: 1.5708}}
-  - {id: 6, marker_id: 6, link: /tmp/nsblab/paper/robot-6, start: {x: 0.84, y: 1.03, theta: 0.0}}
+  - {id: 1, marker_id: 1, link: /tmp/nsblab-links/paper/robot-1, start: {x: 0.50, y: 0.60, theta: 1.5708}}
+  - {id: 2, marker_id: 2, link: /tmp/nsblab-links/paper/robot-2, start: {x: 0.65, y: 0.60, theta: 1.5708}}
+  - {id: 3, marker_id: 3, link: /tmp/nsblab-links/paper/robot-3, start: {x: 0.80, y: 0.60, theta: 1.5708}}
+  - {id: 4, marker_id: 4, link: /tmp/nsblab-links/paper/robot-4, start: {x: 0.95, y: 0.60, theta: 1.5708}}
+  - {id: 5, marker_id: 5, link: /tmp/nsblab-links/paper/robot-5, start: {x: 1.10, y: 0.60, theta: 1.5708}}
+  - {id: 6, marker_id: 6, link: /tmp/nsblab-links/paper/robot-6, start: {x: 0.84, y: 1.03, theta: 0.0}}
 
 arena:
   width_m: 1.6
