@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("nsblab.system.commands", "the escort mission on the built-in emulated lab"),
     "run": ("nsblab.system.commands", "the lab daemon: start and supervise the nodes"),
     "node": ("nsblab.system.commands", "run one node (vision, controller, driver, emulator)"),
+    "config": ("nsblab.config.commands", "start a lab file from a built-in one; show one resolved"),
     "sim": ("nsblab.experiments.commands", "the escort mission offline, faster than real time"),
     "emulate": ("nsblab.sim_backend.emulate_command", "emulate a Khepera II team"),
     "khepera": ("nsblab.driver.commands", "send one command to one robot over its serial link"),
