@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -237,9 +238,14 @@ def _union_member(part: str) -> bool:
 
 def _first_error(exc: ValidationError, source: str, sources: dict[str, str]) -> str:
     err = exc.errors(include_url=False)[0]
-    loc = tuple(err["loc"])
-    where = sources.get(str(loc[0]), source) if loc else source
-    return f"{where}: {field_path(loc)}: {_reason(err)}"
+    loc, reason = tuple(err["loc"]), _reason(err)
+    qualified = not loc and _NAMES_A_FIELD.match(reason)  # a whole-file check naming its field
+    section = str(loc[0]) if loc else (qualified.group(1) if qualified else "")
+    where = sources.get(section, source)
+    return f"{where}: {reason}" if qualified else f"{where}: {field_path(loc)}: {reason}"
+
+
+_NAMES_A_FIELD = re.compile(r"([a-z_]+)[.\[][^ ]*: ")
 
 
 def _reason(err: dict[str, Any]) -> str:
