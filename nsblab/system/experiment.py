@@ -19,7 +19,10 @@ and the telemetry's stamps live, and live speeds are the emulator's truth or the
 
 A mission is a mapping of mission fields (``target_start``, ``waypoints``, ``phases``, …), a
 YAML file of one (or of a ``mission:`` section), or None for the lab file's own; it replaces the
-lab file's mission whole.
+lab file's mission whole. A relative task file (``type: my_task.py:Class``) is relative to the
+file that names it (the lab file, the mission file; the lab file for a mapping) and made
+absolute when that file is read, so the copy of the lab file a live run writes into its run
+folder names the same files.
 """
 
 from __future__ import annotations
@@ -119,7 +122,9 @@ class Experiment:
     ) -> RunResult:
         """Run ``mission`` ``where`` for ``duration_s`` (default mission.duration_s), or until
         ``stop_when_done`` s after its last phase was entered; write summary.json and trace.npz
-        (and the figures if asked) to ``out`` if given."""
+        (and the figures if asked) to ``out`` if given. Without ``out`` a live run keeps its
+        lab file, links and node logs in a temporary folder, removed after the run even when it
+        fails."""
         if where not in PLACES:
             raise UserError(f"unknown place {where!r}; valid: {', '.join(PLACES)}")
         if stop_when_done is not None and not stop_when_done >= 0:

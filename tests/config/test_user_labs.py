@@ -76,7 +76,7 @@ def test_sim_runs_a_mission_files_task_from_beside_the_mission(folders) -> None:
     lab, elsewhere = folders
     mission = os.path.relpath(lab / "tether-mission.yaml", elsewhere)
     done = nsblab_cli(
-        "sim", "--config", "paper", "--mission", mission, "--duration", "12", "--no-figures",
+        "sim", "--config", "paper", "--mission", mission, "--duration", "6", "--no-figures",
         "--out", "run", cwd=elsewhere,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
