@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -47,6 +46,8 @@ import numpy as np
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.probe
+
+from busy import start_load, stop_load  # bench/busy.py, beside this script
 
 from nsblab.bus.messages import (
     FRAME_HEADER,
@@ -62,26 +63,6 @@ from tests.support.probe import SHORT_MISSION, child_pids, cmdline
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 GOALS = ({"x": 0.80, "y": 0.95}, {"x": 0.80, "y": 1.10})
-# A busy process at normal priority: never real-time, whatever the bench itself runs at.
-BUSY = (
-    "import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); "
-    "os.setpriority(os.PRIO_PROCESS, 0, 0)\nwhile True: pass"
-)
-
-
-def start_load(n: int) -> list[subprocess.Popen]:
-    """N busy processes, each in a session of its own as another program's would be (with
-    autogroup scheduling the kernel shares the CPU between sessions first)."""
-    return [
-        subprocess.Popen([sys.executable, "-c", BUSY], start_new_session=True) for _ in range(n)
-    ]
-
-
-def stop_load(load: list[subprocess.Popen]) -> None:
-    for process in load:
-        process.kill()
-    for process in load:
-        process.wait()
 
 
 def cpu_seconds(pid: int) -> float | None:

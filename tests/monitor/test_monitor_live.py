@@ -28,7 +28,7 @@ pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
 DROPPED = 3
 IDS = (1, 2, 3, 4, 5, 6)
-RATE_RANGE = (6.0, 16.0)  # Hz: 1/0.07 = 14.3 on an idle machine, less on a loaded one
+RATE_RANGE = (12.9, 15.7)  # Hz: 1/0.07 = 14.3 ± 10 % (the monitor's rate is over a window)
 WAIT_S = 10.0  # bound of every wait for an effect (the machine is shared and loaded)
 
 Scenario = Callable[[MonitorApp, object], Awaitable[None]]
@@ -103,7 +103,7 @@ def test_every_robot_row_with_its_pose_rate(lab, client):
 
     async def scenario(app: MonitorApp, pilot) -> None:
         def rates_ok() -> bool:
-            # Near 14.3 Hz — the shared machine slows the cameras — and what the stream does.
+            # Near 14.3 Hz — every pose set of the lab — and what the stream does.
             rates = [float(cell(app, i, "rate Hz").split("/")[0]) for i in IDS]
             truth = pose_rate(stamps)
             return all(

@@ -57,7 +57,5 @@ def test_the_lab_place_drives_the_running_labs_mission(tmp_path: Path) -> None:
         result = here.run(where="lab", stop_when_done=0.5)
     assert result.where == "lab"
     assert [p["name"] for p in result.summary["phases"]] == ["sit", "end"]
-    # Its 2 s timeout ends it, unless a loaded machine lets the run's end come first (seen once
-    # in CI: the phase then ends by the run's stop).
-    assert result.summary["phases"][0]["ended_by"] in (["2 s"], ["stop"])
+    assert result.summary["phases"][0]["ended_by"] == ["2 s"]  # its timeout, not the run's stop
     assert result.trace["poses"].shape[1:] == (len(running.lab.robots), 3)

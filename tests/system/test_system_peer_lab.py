@@ -80,9 +80,10 @@ def test_the_run_reports_its_loop_figures(lab: EmulatedLab) -> None:
     stages = loop["stages_ms"]
     assert set(stages) == set(STAGES)
     assert all(s["median"] is not None and s["p99"] >= s["median"] for s in stages.values())
-    # Commands wait in the driver for their instant — or, on a machine too loaded to keep the
-    # pipeline inside the delay, arrive after it and are counted late.
-    assert stages["held"]["median"] > 10 or late["fraction"] >= 0.5, (stages["held"], late)
+    # The pipeline fits inside the delay L: commands reach the driver ahead of their instant
+    # and are held there, and only a small fraction arrive after it.
+    assert stages["held"]["median"] > 10, stages["held"]
+    assert late["written"] > 0 and late["fraction"] <= 0.02, late
     assert loop["jitter_ms"]["median"] is not None  # on-time writes against their instants
     line = loop_line(loop)
     assert line.startswith(f"delay {loop['actuation_delay_ms']:.0f} ms ({loop['compensation']}); ")
