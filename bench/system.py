@@ -26,6 +26,13 @@ quiet and ≤ 3 ms with ``--load 1``, late commands ≤ 0.5 % with the built-in 
 instant skipped and no pose set lost, capture → command at the driver p99 < L. Timings on a shared
 2-core machine are pessimistic.
 
+``--startup ROUNDS`` prints instead how fast nodes start (issue #19): each node kind's imports
+in a fresh interpreter (wall and CPU), then ROUNDS times the controller of a running lab killed,
+restarted by the supervisor and timed from the new process's start to its first telemetry on
+the bus (goal ≤ 1 s on a quiet machine), with the CPU it had used by then.
+
+    OMP_NUM_THREADS=1 python bench/system.py --startup 5
+
     OMP_NUM_THREADS=1 python bench/system.py --duration 60 --modes peer --frames jpeg --load 1
 """
 
@@ -34,6 +41,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -55,6 +63,7 @@ from nsblab.bus.messages import (
     PoseSet,
     RobotState,
     SimTruth,
+    Telemetry,
     WheelCommand,
 )
 from nsblab.config import load_config
@@ -377,6 +386,96 @@ def image_costs(iterations: int = 20) -> None:
         print(f"  {name:<36} median {q['median']:7.2f} ms   p99 {q['p99']:7.2f} ms")
 
 
+NODE_MODULES = {
+    "controller": "nsblab.controller.node",
+    "driver": "nsblab.driver.node",
+    "vision": "nsblab.vision.node",
+    "emulator": "nsblab.sim_backend.node",
+}
+# What ``nsblab node KIND`` imports before it builds its node, timed in a fresh interpreter.
+IMPORT_TIMER = (
+    "import time; w = time.perf_counter(); c = time.process_time()\n"
+    "import nsblab.cli, nsblab.system.runtime, nsblab.system.nodes, {module}\n"
+    "print(time.perf_counter() - w, time.process_time() - c)"
+)
+FIRST_ANSWER_GOAL_S = 1.0  # issue #19: a restarted controller answers within 1 s, quiet machine
+
+
+def node_imports() -> None:
+    """Each node kind's imports in a fresh interpreter: wall and CPU, s."""
+    print("\n== node start: imports of `nsblab node KIND` in a fresh interpreter ==")
+    for kind, module in NODE_MODULES.items():
+        out = subprocess.run(
+            [sys.executable, "-c", IMPORT_TIMER.format(module=module)],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
+        wall, cpu = float(out[0]), float(out[1])
+        print(f"  {kind:<12} imports {1e3 * wall:6.0f} ms wall  {1e3 * cpu:6.0f} ms CPU")
+
+
+def controller_restarts(rounds: int, load: int) -> None:
+    """Kill the controller of a running lab, let the supervisor restart it and time, from the
+    new process's start, its first telemetry on the bus (its answer to a pose set): wall s and
+    the CPU s the new process had used by then (``/proc``), which load does not inflate."""
+    overrides = {**SHORT_MISSION, "mission": {**SHORT_MISSION["mission"], "duration_s": 3600}}
+    answers: list[float] = []
+    lock = threading.Lock()
+    with tempfile.TemporaryDirectory(prefix="bench-restart-") as tmp:
+        lab = EmulatedLab(Path(tmp), "paper", overrides)
+
+        def heard(telemetry: Telemetry, key: str) -> None:
+            with lock:
+                answers.append(time.time())
+
+        lab.bus.subscribe(lab.bus.keys.telemetry, Telemetry, heard)
+        print(f"\n== controller restart → first answer on the bus (--load {load}) ==")
+        with lab:
+            lab.mission("start")
+            time.sleep(2.0)
+            busy = start_load(load)
+            try:
+                for k in range(rounds):
+                    wall, cpu = _one_restart(lab, answers, lock)
+                    met = "✓" if wall <= FIRST_ANSWER_GOAL_S else "✗"
+                    print(
+                        f"  restart {k + 1}: first telemetry {1e3 * wall:6.0f} ms after the new "
+                        f"process started ({1e3 * cpu:.0f} ms of its CPU)  {met} ≤ "
+                        f"{FIRST_ANSWER_GOAL_S:g} s"
+                    )
+                    time.sleep(1.0)
+            finally:
+                stop_load(busy)
+
+
+def _one_restart(
+    lab: EmulatedLab, answers: list[float], lock: threading.Lock
+) -> tuple[float, float]:
+    child = next(c for c in lab.supervisor.children if c.spec.kind == "controller")
+    assert child.process is not None
+    old = child.process.pid
+    os.kill(old, 9)
+    deadline = time.monotonic() + 60
+    while child.process is None or child.process.pid == old:
+        if time.monotonic() > deadline:
+            raise SystemExit("the supervisor did not restart the controller in 60 s")
+        lab.supervisor.poll()
+        time.sleep(0.002)
+    started = time.time()
+    pid = child.process.pid
+    while True:
+        with lock:
+            first = next((t for t in answers if t > started), None)
+        if first is not None:
+            cpu = cpu_seconds(pid)
+            return first - started, cpu if cpu is not None else float("nan")
+        if time.time() - started > 60:
+            raise SystemExit("the restarted controller sent no telemetry in 60 s")
+        lab.supervisor.poll()
+        time.sleep(0.002)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="measured seconds per lab")
@@ -384,6 +483,13 @@ def main() -> None:
     parser.add_argument("--modes", default="peer,router", help="peer and/or router")
     parser.add_argument("--frames", default="raw,jpeg", help="raw and/or jpeg")
     parser.add_argument("--no-images", action="store_true", help="skip the in-process image costs")
+    parser.add_argument(
+        "--startup",
+        type=int,
+        metavar="ROUNDS",
+        help="only the node start figures: each kind's imports, then ROUNDS controller restarts "
+        "timed to their first answer",
+    )
     parser.add_argument(
         "--load",
         type=int,
@@ -402,6 +508,10 @@ def main() -> None:
         parser.error(f"--delay must be 0..1 s, got {args.delay}")
     if args.load < 0:
         parser.error(f"--load must be 0 or more, got {args.load}")
+    if args.startup is not None:
+        node_imports()
+        controller_restarts(args.startup, args.load)
+        return
     if not args.no_images:
         image_costs()
     met = [

@@ -25,12 +25,14 @@ conditional (no robot inside its safety distance) there is a single pass.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import sparse
-from scipy.sparse.linalg import splu
 
 from nsblab.controller.tasks.base import TaskStep
+
+if TYPE_CHECKING:  # scipy.sparse is imported by the large teams that use it (~0.2 s at start)
+    from scipy import sparse
 
 DENSE_AUGMENTED_MAX = 240  # up to this many columns (2l) the augmented Gram is solved densely
 
@@ -118,6 +120,9 @@ class StackedProjector:
             gram = self.jacobian @ self.jacobian.T + damping**2 * np.eye(rows)
             self._solve = lambda y: np.linalg.solve(gram, y)
         else:
+            from scipy import sparse
+            from scipy.sparse.linalg import splu
+
             self.jacobian = _stacked_sparse(steps, rows)
             gram = self.jacobian @ self.jacobian.T + damping**2 * sparse.identity(rows)
             self._solve = splu(gram.tocsc(), permc_spec="COLAMD").solve
@@ -133,6 +138,8 @@ class StackedProjector:
 
 def _stacked_sparse(steps: Sequence[TaskStep], rows: int) -> sparse.csr_matrix:
     """[J_1; …; J_k] as one CSR matrix built from the tasks' non-zeros in a single pass."""
+    from scipy import sparse
+
     parts = [step.entries() for step in steps]
     offsets = np.cumsum([0] + [step.rows for step in steps[:-1]])
     r = np.concatenate([p[0] + o for p, o in zip(parts, offsets, strict=True)])

@@ -18,7 +18,6 @@ Gram matrix (diagonal, 2×2, or cyclic tridiagonal for the polygon, solved here 
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solveh_banded
 
 
 def damped_pinv(jacobian: np.ndarray, damping: float) -> np.ndarray:
@@ -55,6 +54,8 @@ def solve_cyclic_spd(diag: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.n
     Sherman–Morrison removes the rank-one term: G^{-1} y = x + z (wᵀx) / (d₀ − wᵀz) with
     x = B^{-1} y, z = B^{-1} w. Both right-hand sides share one factorisation.
     """
+    from scipy.linalg import solveh_banded  # large teams only: scipy.linalg costs ~0.15 s
+
     n = diag.shape[0]
     d0 = diag[0]
     corner = off[n - 1]

@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from nsblab.config.tasks import TaskParams
 
@@ -369,6 +368,10 @@ class MatrixStep(TaskStep):
         return (self.jac.T @ y).reshape(self.size, 2)
 
     def solve_gram(self, y: np.ndarray) -> np.ndarray:
+        # Imported here: the built-in tasks solve their own Gram, and a node starts ~0.15 s
+        # sooner without scipy.linalg.
+        from scipy.linalg import cho_factor, cho_solve
+
         if self._factor is None:
             gram = self.jac @ self.jac.T + self.damping**2 * np.eye(self.rows)
             self._factor = cho_factor(gram)

@@ -26,7 +26,6 @@ u_iᵀ v_rest,i ≥ Λ (d − σ_i); otherwise the row is active as above.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from nsblab.config.tasks import ObstacleAvoidanceParams
 from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep, robot_columns
@@ -69,6 +68,9 @@ def _nearest_robot_brute(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray
 
 
 def _nearest_robot_tree(p: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # Large teams only: scipy.spatial costs a node ~0.3 s at start.
+    from scipy.spatial import cKDTree
+
     # The two nearest centres to P_i include at least one that is not robot i's own C_i.
     dist, idx = cKDTree(centres).query(p, k=2)
     own_first = idx[:, 0] == np.arange(p.shape[0])
