@@ -421,6 +421,7 @@ def controller_restarts(rounds: int, load: int) -> None:
     the CPU s the new process had used by then (``/proc``), which load does not inflate."""
     overrides = {**SHORT_MISSION, "mission": {**SHORT_MISSION["mission"], "duration_s": 3600}}
     answers: list[float] = []
+    alive: list[float] = []  # when a controller's liveliness token appeared
     lock = threading.Lock()
     with tempfile.TemporaryDirectory(prefix="bench-restart-") as tmp:
         lab = EmulatedLab(Path(tmp), "paper", overrides)
@@ -429,7 +430,13 @@ def controller_restarts(rounds: int, load: int) -> None:
             with lock:
                 answers.append(time.time())
 
+        def token(node: str, up: bool) -> None:
+            if up and node == "controller":
+                with lock:
+                    alive.append(time.time())
+
         lab.bus.subscribe(lab.bus.keys.telemetry, Telemetry, heard)
+        lab.bus.watch_alive(token, history=False)
         print(f"\n== controller restart → first answer on the bus (--load {load}) ==")
         with lab:
             lab.mission("start")
@@ -437,12 +444,12 @@ def controller_restarts(rounds: int, load: int) -> None:
             busy = start_load(load)
             try:
                 for k in range(rounds):
-                    wall, cpu = _one_restart(lab, answers, lock)
+                    wall, cpu, up = _one_restart(lab, answers, alive, lock)
                     met = "✓" if wall <= FIRST_ANSWER_GOAL_S else "✗"
                     print(
                         f"  restart {k + 1}: first telemetry {1e3 * wall:6.0f} ms after the new "
-                        f"process started ({1e3 * cpu:.0f} ms of its CPU)  {met} ≤ "
-                        f"{FIRST_ANSWER_GOAL_S:g} s"
+                        f"process started (its session up at {1e3 * up:.0f} ms; "
+                        f"{1e3 * cpu:.0f} ms of its CPU)  {met} ≤ {FIRST_ANSWER_GOAL_S:g} s"
                     )
                     time.sleep(1.0)
             finally:
@@ -450,8 +457,9 @@ def controller_restarts(rounds: int, load: int) -> None:
 
 
 def _one_restart(
-    lab: EmulatedLab, answers: list[float], lock: threading.Lock
-) -> tuple[float, float]:
+    lab: EmulatedLab, answers: list[float], alive: list[float], lock: threading.Lock
+) -> tuple[float, float, float]:
+    """(first telemetry, its CPU by then, its liveliness token) s after the new process began."""
     child = next(c for c in lab.supervisor.children if c.spec.kind == "controller")
     assert child.process is not None
     old = child.process.pid
@@ -467,9 +475,10 @@ def _one_restart(
     while True:
         with lock:
             first = next((t for t in answers if t > started), None)
+            up = next((t for t in alive if t > started), float("nan"))
         if first is not None:
             cpu = cpu_seconds(pid)
-            return first - started, cpu if cpu is not None else float("nan")
+            return first - started, cpu if cpu is not None else float("nan"), up - started
         if time.time() - started > 60:
             raise SystemExit("the restarted controller sent no telemetry in 60 s")
         lab.supervisor.poll()
