@@ -130,6 +130,7 @@ class VirtualCamera(CameraGeometry):
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._textures: dict[tuple[int, int], np.ndarray] = {}
         self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
+        self._obstacles = obstacles(lab)
         self.sensor = (
             None
             if camera.sensor is None
@@ -363,13 +364,15 @@ class VirtualCamera(CameraGeometry):
         model = self.camera.sensor
         if model is None:
             return [0.0], (0.0, 0.0)
-        centre = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0]
-        readout = model.rolling_shutter_s * float(np.clip(centre[1] / self.height, 0.0, 1.0))
+        readout = 0.0
+        if model.rolling_shutter_s:
+            row = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0, 1] / self.height
+            readout = model.rolling_shutter_s * min(max(float(row), 0.0), 1.0)
         exposure = model.exposure_s
         if exposure <= 0 or (speed == 0 and omega == 0):
             return [readout], (readout, readout)
         turn_px = abs(omega) * radius_m * self._px_per_m(xy, z) * exposure
-        m = int(np.clip(math.ceil(turn_px / TURN_STEP_PX), 1, MAX_INSTANTS))
+        m = min(max(math.ceil(turn_px / TURN_STEP_PX), 1), MAX_INSTANTS)
         taus = [readout - exposure * (1.0 - (k + 0.5) / m) for k in range(m)]
         return taus, (readout - exposure, readout)
 
@@ -383,7 +386,7 @@ class VirtualCamera(CameraGeometry):
         """Each cluster of moving items redrawn in its region (x0, y0, image box): uint8 display
         values, or with a sensor model the linear mosaic."""
         canvas = None if self._maps is None else self._static_canvas.copy()
-        fixed = obstacles(self.lab)
+        fixed = self._obstacles
         redrawn, parts, drawn = [], [], {}
         for (x0, y0, x1, y1), inner, core, members in self._clusters(groups):
             if not nonempty(inner) or not nonempty(core):

@@ -106,13 +106,6 @@ def rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
 
 
-def at_height(xy: np.ndarray, z: float) -> np.ndarray:
-    out = np.empty((len(xy), 3))
-    out[:, :2] = xy
-    out[:, 2] = z
-    return out
-
-
 # --- drawable items -------------------------------------------------------------------------
 
 
@@ -129,8 +122,13 @@ class Prism:
     ) -> None:
         self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
         self.height = z1
-        self._points = np.vstack([at_height(footprint, z0), at_height(footprint, z1)])
-        self._bottom, self._top = np.split(self._points, 2)
+        n = len(footprint)  # bottom then top, filled in place (built per robot per frame)
+        self._points = np.empty((2 * n, 3))
+        self._points[:n, :2] = footprint
+        self._points[n:, :2] = footprint
+        self._points[:n, 2] = z0
+        self._points[n:, 2] = z1
+        self._bottom, self._top = self._points[:n], self._points[n:]
 
     def points(self) -> np.ndarray:
         return self._points
