@@ -507,24 +507,25 @@ class VirtualCamera(CameraGeometry):
         for item in items:
             item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
         inner = _within(core, box)
-        alpha = np.zeros((y1 - y0, x1 - x0, 1), np.float32)
+        alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
         alpha[inner] = self._coverage(mask, core)
+        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
+        alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
         behind = self._raw_light[y0:y1, x0:x1]
         if len(own) == len(items):
             light = region - (1.0 - alpha) * behind
         else:
             light = np.zeros_like(region)
-            seen = cv2.merge([mask] * 3)
+            seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
             light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
         smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)[..., None]
         return smeared - light - (spread - alpha) * behind
 
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
-        (float32 0…1, HxWx1)."""
-        averaged = area_average(mask)
-        return (averaged.astype(np.float32) * np.float32(1.0 / 255.0))[..., None]
+        (float32 0…1, HxW)."""
+        return area_average(mask).astype(np.float32) * np.float32(1.0 / 255.0)
 
     def _clusters(self, groups: Iterable[Exposure]):
         """Merge groups whose padded image boxes overlap; yield (padded box, inner box, core
@@ -605,7 +606,7 @@ class VirtualCamera(CameraGeometry):
         u = (np.arange(width) - cx) / (self.width / 2)
         v = (np.arange(height) - cy) / (self.height / 2)
         rho2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
-        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)[..., None]
+        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)
 
     def _optics(self, region: np.ndarray, x0: int, y0: int) -> np.ndarray:
         """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0).
@@ -614,6 +615,8 @@ class VirtualCamera(CameraGeometry):
         """
         h, w = region.shape[:2]
         gain = self._vignette[y0 : y0 + h, x0 : x0 + w]
+        if region.ndim == 3:  # NumPy broadcasting an HxWx1 over HxWx3 costs 3x
+            gain = cv2.merge([gain] * region.shape[2])
         if self.sensor is not None:
             out = region * gain
         else:

@@ -129,6 +129,7 @@ class Prism:
         self._points[:n, 2] = z0
         self._points[n:, 2] = z1
         self._bottom, self._top = self._points[:n], self._points[n:]
+        self._hull_on: tuple[object, np.ndarray] | None = None  # (to_canvas, hull): draw, cover
 
     def points(self) -> np.ndarray:
         return self._points
@@ -148,9 +149,14 @@ class Prism:
         fill(mask, self._hull(top, to_canvas) if self.z1 > self.z0 else top, value)
 
     def _hull(self, top: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
-        """The image of the prism's sides and top: the hull of its bottom's and top's images."""
+        """The image of the prism's sides and top: the hull of its bottom's and top's images
+        (kept for the canvas it was last drawn on: a region draws, then covers)."""
+        if self._hull_on is not None and self._hull_on[0] is to_canvas:
+            return self._hull_on[1]
         bottom = to_canvas(self._bottom)
-        return cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
+        hull = cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
+        self._hull_on = (to_canvas, hull)
+        return hull
 
 
 class Card:
