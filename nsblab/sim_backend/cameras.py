@@ -139,6 +139,7 @@ class VirtualCamera(CameraGeometry):
         self._check_marker_ids(lab)
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
+        self._homographies: dict[float, np.ndarray] = {}
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
@@ -172,7 +173,10 @@ class VirtualCamera(CameraGeometry):
         return self.project_ideal(xyz) - self._canvas_origin
 
     def canvas_homography(self, z: float) -> np.ndarray:
-        """Floor plane at height z → canvas pixels."""
+        """Floor plane at height z → canvas pixels (kept: a lab has a few heights)."""
+        known = self._homographies.get(z)
+        if known is not None:
+            return known
         shift = np.array(
             [
                 [1.0, 0.0, -self._canvas_origin[0]],
@@ -180,7 +184,8 @@ class VirtualCamera(CameraGeometry):
                 [0.0, 0.0, 1.0],
             ]
         )
-        return shift @ self.homography(z)
+        self._homographies[z] = shift @ self.homography(z)
+        return self._homographies[z]
 
     def _canvas_layout(self) -> tuple[np.ndarray, tuple[int, int], tuple | None]:
         """Canvas origin (undistorted pixel of canvas pixel 0), size, and remap maps (or None)."""
@@ -732,6 +737,6 @@ def line_kernel(travel: tuple[float, float]) -> np.ndarray | None:
     steps = ((np.arange(n) + 0.5) / n - 0.5)[:, None] * np.asarray(travel)[None, :]
     shifts = np.rint(steps).astype(int)
     r = int(np.abs(shifts).max())
-    kernel = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
-    np.add.at(kernel, (shifts[:, 1] + r, shifts[:, 0] + r), 1.0 / n)
-    return kernel
+    side = 2 * r + 1
+    hits = np.bincount((shifts[:, 1] + r) * side + shifts[:, 0] + r, minlength=side * side)
+    return (hits.astype(np.float32) * np.float32(1.0 / n)).reshape(side, side)

@@ -239,9 +239,22 @@ class Exposure:
         return Exposure([[item(i) for i in items] for items in self.instants], self.smear)
 
 
+_EDGES: dict[int, tuple[np.ndarray, dict]] = {}  # id → (texture, its border): a few textures
+
+
 def _edge(texture: np.ndarray) -> dict:
     """The warp's border for a texture: its edge texels repeated. A uniform edge (a marker's
     border or quiet zone) repeated is a constant, which OpenCV warps with ~1.5× cheaper."""
+    known = _EDGES.get(id(texture))
+    if known is not None and known[0] is texture:
+        return known[1]
+    if len(_EDGES) > 256:  # blank cards are new textures each frame
+        _EDGES.clear()
+    _EDGES[id(texture)] = (texture, _border(texture))
+    return _EDGES[id(texture)][1]
+
+
+def _border(texture: np.ndarray) -> dict:
     ring = np.concatenate([texture[0], texture[-1], texture[:, 0], texture[:, -1]])
     if (ring == ring[0]).all():
         return {"borderMode": cv2.BORDER_CONSTANT, "borderValue": ring[0].tolist()}
