@@ -95,20 +95,12 @@ class _Projector:
     Each array of points is projected once (items draw and then cover with the same arrays).
     """
 
-    def __init__(
-        self,
-        camera: VirtualCamera,
-        x0: int,
-        y0: int,
-        scale: int,
-        levels: np.ndarray | None = None,
-    ) -> None:
+    def __init__(self, camera: VirtualCamera, x0: int, y0: int, scale: int) -> None:
         offset = (scale - 1) / 2  # canvas pixel p covers image [x0 + p/s − ½, x0 + (p+1)/s − ½]
         self.affine = np.array(
             [[scale, 0.0, offset - scale * x0], [0.0, scale, offset - scale * y0], [0.0, 0.0, 1.0]]
         )
         self.camera = camera
-        self.levels = levels  # display value → canvas value (None: display values)
         self._projected: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id → (points, pixels)
 
     def __call__(self, xyz: np.ndarray) -> np.ndarray:
@@ -121,12 +113,6 @@ class _Projector:
 
     def homography(self, z: float) -> np.ndarray:
         return self.affine @ self.camera.canvas_homography(z)
-
-    def colour(self, bgr: tuple[int, int, int]) -> tuple[int, ...]:
-        """A display colour as the canvas holds it."""
-        if self.levels is None:
-            return bgr
-        return tuple(int(self.levels[c]) for c in bgr)
 
 
 class VirtualCamera(CameraGeometry):
@@ -153,9 +139,6 @@ class VirtualCamera(CameraGeometry):
         )
         self._raw = self._static_scene()
         self._raw_light = self._light(self._raw)
-        # what supersampled canvases are drawn on: 16-bit linear light with a sensor model
-        self._levels = None if self.sensor is None else self.sensor.linear16_table
-        self._raw_canvas = self._raw if self.sensor is None else self.sensor.to_linear16(self._raw)
         self._static_canvas = self._optics(self._raw_light, 0, 0)
         self._static = self._to_image(self._static_canvas)
         if self.sensor is not None:  # the frame is kept as the sensor's linear mosaic
@@ -354,8 +337,8 @@ class VirtualCamera(CameraGeometry):
 
     def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
         """The card's texture, grey (2-D: its channels are equal, and a grey warp costs a
-        third); with a sensor model in 16-bit linear light (as the canvas) and split into
-        TEXEL_SPLIT² sharp texels, so the bilinear warp spreads no edge over a visible width."""
+        third); with a sensor model split into TEXEL_SPLIT² sharp texels, so the bilinear warp
+        (which mixes display values) spreads no edge over a visible width."""
         key = (marker_id, quiet_cells)
         if key not in self._textures:
             texture = card_texture(self.dictionary, marker_id, quiet_cells)
@@ -363,11 +346,7 @@ class VirtualCamera(CameraGeometry):
                 texture = np.ascontiguousarray(texture[..., 0])
             if self.sensor is not None:
                 texture = cv2.resize(
-                    self.sensor.to_linear16(texture),
-                    None,
-                    fx=TEXEL_SPLIT,
-                    fy=TEXEL_SPLIT,
-                    interpolation=cv2.INTER_NEAREST,
+                    texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
                 )
             self._textures[key] = texture
         return self._textures[key]
@@ -451,6 +430,11 @@ class VirtualCamera(CameraGeometry):
         """What the optics act on: display values, or linear light with a sensor model."""
         return bgr if self.sensor is None else self.sensor.to_linear(bgr)
 
+    def _canvas_light(self, canvas: np.ndarray) -> np.ndarray:
+        """A supersampled canvas as what gets area-averaged: display values, or 16-bit linear
+        light with a sensor model (``SensorStage.to_linear16``)."""
+        return canvas if self.sensor is None else self.sensor.to_linear16(canvas)
+
     def _draw_region(
         self,
         members: list[Exposure],
@@ -466,13 +450,13 @@ class VirtualCamera(CameraGeometry):
         """
         x0, y0, x1, y1 = box
         background = cv2.resize(
-            self._raw_canvas[core[1] : core[3], core[0] : core[2]],
+            self._raw[core[1] : core[3], core[0] : core[2]],
             None,
             fx=SUPERSAMPLE,
             fy=SUPERSAMPLE,
             interpolation=cv2.INTER_NEAREST,
         )
-        to_canvas = _Projector(self, core[0], core[1], SUPERSAMPLE, self._levels)
+        to_canvas = _Projector(self, core[0], core[1], SUPERSAMPLE)
         count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
@@ -481,7 +465,7 @@ class VirtualCamera(CameraGeometry):
             canvas = background.copy() if count > 1 else background
             for item in items:
                 item.draw(canvas, to_canvas)
-            linear = canvas  # display values, or 16-bit linear light with a sensor model
+            linear = self._canvas_light(canvas)
             region = self._raw_light[y0:y1, x0:x1].copy()
             inner = _within(core, box)
             region[inner] = self._area(linear, core)

@@ -77,8 +77,6 @@ class ToCanvas(Protocol):
 
     def homography(self, z: float) -> np.ndarray: ...
 
-    def colour(self, bgr: tuple[int, int, int]) -> tuple[int, ...]: ...
-
 
 @lru_cache(maxsize=256)
 def card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarray:
@@ -143,8 +141,8 @@ class Prism:
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
         top = to_canvas(self._top)
         if self.side is not None and self.z1 > self.z0:
-            fill(canvas, self._hull(top, to_canvas), to_canvas.colour(self.side))
-        fill(canvas, top, to_canvas.colour(self.top))
+            fill(canvas, self._hull(top, to_canvas), self.side)
+        fill(canvas, top, self.top)
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
         top = to_canvas(self._top)
@@ -386,7 +384,7 @@ def blank(item: object) -> object:
     """A card with its marker covered (same white card, no marker); other items unchanged."""
     if not isinstance(item, Card):
         return item
-    texture = np.full_like(item.texture, item.texture[0, 0])  # its quiet zone's white
+    texture = np.full_like(item.texture, CARD_WHITE)
     return Card(texture, item.x, item.y, item.z, item.phi, item.side_m)
 
 

@@ -78,11 +78,6 @@ class SensorStage:
         """Display values (uint8) → linear light (float32, 0…1), the inverse of the gamma."""
         return cv2.LUT(bgr, self._linear)
 
-    @property
-    def linear16_table(self) -> np.ndarray:
-        """Display value (0…255) → linear light in LINEAR_LEVELS steps."""
-        return self._linear16
-
     def to_linear16(self, bgr: np.ndarray) -> np.ndarray:
         """Display values (uint8) → linear light in LINEAR_LEVELS steps (uint16)."""
         return cv2.LUT(bgr, self._linear16)
