@@ -79,6 +79,9 @@ class ObstacleAvoidanceParams(TaskParams):
     # just below d); set_based: and only while the lower-priority tasks alone would not open the
     # distance at the task's own rate Λ(d − σ) (inequality task, after Moe et al. 2016).
     activation: Literal["set_based", "distance"] = "set_based"
+    # nearest: one row per robot, for its nearest obstacle (the paper's punctual obstacle);
+    # all: one row for every obstacle within d (a crowd closing on one point stays apart).
+    obstacles: Literal["nearest", "all"] = "nearest"
 
 
 class CircumferenceParams(TaskParams):

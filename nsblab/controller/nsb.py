@@ -18,8 +18,12 @@ velocity per robot, projected, before any saturation scaling.
 
 ``compose`` settles the conditional rows of inequality tasks first (see
 ``tasks.obstacle_avoidance``): it composes once without them, lets each such task keep the rows
-that the lower-priority velocity Σ_{j>k} v̄_j makes necessary, and composes again. When no row is
-conditional (no robot inside its safety distance) there is a single pass.
+that the lower-priority velocity Σ_{j>k} v̄_j makes necessary, and composes again — and again
+while a row still released is not opened by the new composition (keeping a row changes what the
+lower tasks ask of the *other* robots: a rendezvous blocked at one robot pulls the others
+harder). Rows are only added, so it settles within a few passes (``SETTLE_PASSES``, then every
+candidate row is kept). When no row is conditional (no robot inside its safety distance) there
+is a single pass.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from scipy.sparse.linalg import splu
 from nsblab.controller.tasks.base import TaskStep
 
 DENSE_AUGMENTED_MAX = 240  # up to this many columns (2l) the augmented Gram is solved densely
+SETTLE_PASSES = 8  # compositions that may add released rows before all candidates are kept
 
 
 Combine = Callable[[Sequence[TaskStep]], np.ndarray]
@@ -42,12 +47,32 @@ def compose(steps: Sequence[TaskStep], combine: Combine) -> np.ndarray:
     """v̄ (n_tasks, l, 2) by ``combine`` (e.g. ``nested``), conditional rows settled first."""
     if not any(step.conditional for step in steps):
         return combine(steps)
-    first = combine([step.released() if step.conditional else step for step in steps])
-    refined = [
-        step.refine(first[k + 1 :].sum(axis=0)) if step.conditional else step
-        for k, step in enumerate(steps)
-    ]
-    return combine(refined)
+    kept = {k: np.zeros(s.rows, dtype=bool) for k, s in enumerate(steps) if s.conditional}
+    return _settle(steps, combine, kept, combine(_with_rows(steps, kept)))
+
+
+def _with_rows(steps: Sequence[TaskStep], kept: dict[int, np.ndarray]) -> list[TaskStep]:
+    return [step.subset(kept[k]) if k in kept else step for k, step in enumerate(steps)]
+
+
+def _settle(
+    steps: Sequence[TaskStep], combine: Combine, kept: dict[int, np.ndarray], out: np.ndarray
+) -> np.ndarray:
+    """Add the released rows that the composition ``out`` does not open, and compose again,
+    until every released row is opened by the lower-priority velocity it is composed with.
+
+    Rows are only ever added (a kept row stays kept), so this ends within m passes; after
+    ``SETTLE_PASSES`` every candidate row is kept (the paper's literal rule, always safe)."""
+    for _ in range(SETTLE_PASSES):
+        grown = False
+        for k, rows in kept.items():
+            need = rows | steps[k].needed(out[k + 1 :].sum(axis=0))
+            grown |= bool((need != rows).any())
+            kept[k] = need
+        if not grown:
+            return out
+        out = combine(_with_rows(steps, kept))
+    return combine(steps)
 
 
 def nested(steps: Sequence[TaskStep]) -> np.ndarray:
@@ -79,14 +104,15 @@ def compose_nested(steps: Sequence[TaskStep]) -> np.ndarray:
     outer, below = steps[:c], steps[c + 1 :]
     inner = [_through(step.velocity(), below[:j]) for j, step in enumerate(below)]
     rest = sum(_through(w, outer) for w in inner) if inner else np.zeros((steps[0].size, 2))
-    refined = steps[c].refine(rest)
+    kept = steps[c].needed(rest)
+    refined = steps[c].subset(kept)
     out = np.empty((len(steps), steps[0].size, 2))
     for k in range(c):
         out[k] = _through(steps[k].velocity(), steps[:k])
     out[c] = _through(refined.velocity(), outer)
     for j, w in enumerate(inner):
         out[c + 1 + j] = _through(refined.project(w), outer)
-    return out
+    return _settle(steps, nested, {c: kept}, out)
 
 
 def augmented(steps: Sequence[TaskStep], damping: float) -> np.ndarray:

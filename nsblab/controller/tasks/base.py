@@ -96,14 +96,24 @@ class TaskStep(ABC):
         """Whether some rows hold only while the lower-priority tasks need them (``refine``)."""
         return False
 
+    def needed(self, rest: np.ndarray) -> np.ndarray:
+        """Which rows ``rest`` (l, 2), the lower-priority velocity, makes necessary (bool (m,));
+        every row of a task without conditional rows."""
+        return np.ones(self.rows, dtype=bool)
+
+    def subset(self, keep: np.ndarray) -> TaskStep:
+        """The task with only the rows ``keep`` (bool (m,)); a task without conditional rows is
+        always whole."""
+        return self
+
     def released(self) -> TaskStep:
         """The task without its conditional rows (first pass of ``nsb.compose``)."""
-        return self
+        return self.subset(np.zeros(self.rows, dtype=bool))
 
     def refine(self, rest: np.ndarray) -> TaskStep:
         """The task with the conditional rows that ``rest`` (l, 2), the lower-priority
         velocity composed without them, makes necessary."""
-        return self
+        return self.subset(self.needed(rest))
 
     @abstractmethod
     def apply(self, v: np.ndarray) -> np.ndarray:
@@ -350,17 +360,16 @@ class MatrixStep(TaskStep):
     def conditional(self) -> bool:
         return self.set_based and self.rows > 0
 
-    def _subset(self, keep: np.ndarray) -> MatrixStep:
+    def subset(self, keep: np.ndarray) -> MatrixStep:
+        if not self.set_based:
+            return self
         rate = None if self.sigma_dot_d is None else self.sigma_dot_d[keep]
         out = MatrixStep(self.size, self.error[keep], self.jac[keep], self.gain, self.damping, rate)
         out.telemetry, out.bound = self.telemetry, self.bound
         return out
 
-    def released(self) -> MatrixStep:
-        return self._subset(np.zeros(self.rows, dtype=bool))
-
-    def refine(self, rest: np.ndarray) -> MatrixStep:
-        return self._subset(self.apply(rest) < self.gain * self.error)
+    def needed(self, rest: np.ndarray) -> np.ndarray:
+        return self.apply(rest) < self.gain * self.error
 
     def apply(self, v: np.ndarray) -> np.ndarray:
         return self.jac @ v.reshape(-1)
