@@ -138,6 +138,7 @@ def run_sim(args: argparse.Namespace) -> int:
         delay_s=lab.period_s if args.delay == ONE_PERIOD else args.delay,
         config_source=str(args.config),
         compensation=args.compensation,
+        mission=None if args.mission is None else args.mission.stem,
     )
     if args.robot is not None and args.robot not in [r.id for r in setup.lab.robots]:
         ids = [r.id for r in setup.lab.robots]
@@ -192,7 +193,8 @@ def _metres(value: float | None) -> str:
 
 
 def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
-    """A few lines for the terminal: what ran, the mission times, speeds, distances, errors."""
+    """A few lines for the terminal: what ran, the mission's phases, speeds, distances, errors
+    (and the paper's comparison, for the paper's escort only)."""
     c = summary["config"]
     errors = ", ".join(
         f"{k} {'-' if v is None else format(v, '.4f')}" for k, v in summary["final_errors"].items()
@@ -200,15 +202,12 @@ def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     team = f"{c['robots']} robots" + (f" (seed {c['seed']})" if c["seed"] is not None else "")
     if c.get("delay_s"):
         team += f", delay {c['delay_s'] * 1e3:.0f} ms ({c['compensation']})"
-    speed_up = summary.get("real_time_factor", math.nan)
+    speed_up = summary.get("real_time_factor") or math.nan
     lines = [
-        f"{c['scenario']}: {team}, {c['method']}/{c['space']}, {c['projection']} projection, "
+        f"{c['mission']}: {team}, {c['method']}/{c['space']}, {c['projection']} projection, "
         f"{summary['simulated_s']:.1f} s simulated in {summary.get('wall_time_s', math.nan):.2f} s"
         f" ({speed_up:.0f}x real time)",
-        f"  entrapment        {_seconds(summary['entrapment_time_s'])}"
-        f" (paper: {PAPER_ENTRAPMENT_S} s)",
-        f"  target arrived    {_seconds(summary['destination_reached_time_s'])},"
-        f" entrapped there (done) {_seconds(summary['done_time_s'])}",
+        *mission_lines(summary),
         f"  max speed         P {summary['max_robot_speed_m_s']:.3f} m/s (v_max "
         f"{c['v_max_m_s']:.3f}), wheel rim {summary['max_wheel_speed_m_s']:.3f} m/s, "
         f"commanded {summary['max_command_speed_m_s']:.3f} m/s",
@@ -221,6 +220,33 @@ def human_summary(summary: dict[str, Any], out: Path, files: int) -> str:
     ]
     lines += [f"  note: {note}" for note in summary.get("notes", [])]
     return "\n".join(lines)
+
+
+def mission_lines(summary: dict[str, Any]) -> list[str]:
+    """One line per phase of the mission (when it was entered and left, what ended it), then
+    the paper's comparison if the mission is the paper's escort (``config.paper_mission``)."""
+    c = summary["config"]
+    record = {p["name"]: p for p in summary.get("phases") or []}
+    lines = []
+    for name in c.get("phases", []):
+        phase = record.get(name)
+        if phase is None:
+            lines.append(f"  phase {name:<11} never entered")
+        elif phase["left_s"] is None:
+            lines.append(f"  phase {name:<11} from {phase['entered_s']:.2f} s to the end")
+        else:
+            lines.append(
+                f"  phase {name:<11} {phase['entered_s']:.2f} s → {phase['left_s']:.2f} s,"
+                f" ended by {', '.join(phase['ended_by'])}"
+            )
+    if c.get("paper_mission"):
+        lines += [
+            f"  entrapment        {_seconds(summary['entrapment_time_s'])}"
+            f" (paper: {PAPER_ENTRAPMENT_S} s)",
+            f"  target arrived    {_seconds(summary['destination_reached_time_s'])},"
+            f" entrapped there (done) {_seconds(summary['done_time_s'])}",
+        ]
+    return lines
 
 
 def _plot(args: argparse.Namespace) -> int:

@@ -92,7 +92,7 @@ def compare_table(runs: list[tuple[str, dict[str, Any]]]) -> str:
     )
     lines.append("")
     lines.append(
-        f"Scenario {c['scenario']}, {c['robots']} robots, {c['projection']} projection, "
+        f"Mission {c['mission']}, {c['robots']} robots, {c['projection']} projection, "
         f"{c['duration_s']:g} s; speeds in m/s; 'scaled' is the fraction of steps with "
         "ᾱ_k < 1; 'saturated steps' those where eq. (12) asked a wheel beyond its limit."
     )
@@ -176,7 +176,7 @@ def delay_table(runs: list[DelayRun]) -> str:
     c = runs[0][2]["config"]
     lines += ["", *goal_lines(runs), ""]
     lines.append(
-        f"Scenario {c['scenario']}, {c['robots']} robots, {c['method']}/{c['space']},"
+        f"Mission {c['mission']}, {c['robots']} robots, {c['method']}/{c['space']},"
         f" {c['duration_s']:g} s; Δ against the 0 ms run; escort RMS over the samples where the"
         " team escorts the target, of the true state; sign changes of each applied wheel speed"
         " with |w| ≥ 16 mm/s; v_max"

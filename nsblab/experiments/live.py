@@ -30,7 +30,7 @@ from nsblab.bus.messages import LastCommand, PoseSet, RobotState, SimTruth, Tele
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.experiments.figures import write_figures
-from nsblab.experiments.metrics import summarize
+from nsblab.experiments.metrics import run_config, run_summary, trace_events
 from nsblab.experiments.trace import Source, TraceBuilder, save_trace
 
 
@@ -208,12 +208,28 @@ class LiveRecorder:
         with self._lock:
             return self.builder.trace()
 
-    def write_run(self, run_dir: Path) -> dict[str, Any]:
-        """summary.json, trace.npz and the figures of the run; returns the summary."""
-        summary: dict[str, Any] = {"loop": self.loop_figures()}
-        if self.rows:
+    def write_run(
+        self, run_dir: Path, events: list[tuple[float | None, str]] | None = None
+    ) -> dict[str, Any]:
+        """summary.json, trace.npz and the figures of the run; returns the summary.
+
+        The summary has ``metrics.run_summary``'s keys, as offline; its ``mission_events`` are
+        ``events`` if given, else those the trace shows (phases, entrapment, arrival). The speed
+        maxima also count the truths heard between control cycles."""
+        where = "emulated" if self.builder.source == "truth" else "lab"
+        config = run_config(self.lab, where)
+        loop = self.loop_figures()
+        if not self.rows:
+            summary = run_summary(None, self.lab, config, events=events or [], loop=loop)
+        else:
             trace = self.trace()
-            summary = {**summarize(trace, {"mode": "live", "lab": self.lab.lab}), **summary}
+            summary = run_summary(
+                trace,
+                self.lab,
+                config,
+                events=trace_events(trace) if events is None else events,
+                loop=loop,
+            )
             summary["max_robot_speed_m_s"] = max(
                 summary["max_robot_speed_m_s"], self.truth_speeds_max
             )

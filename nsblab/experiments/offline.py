@@ -42,7 +42,7 @@ from nsblab.controller.controller import Controller
 from nsblab.controller.mission import Mission
 from nsblab.controller.prediction import Predictor, next_waypoint
 from nsblab.errors import UserError
-from nsblab.experiments.metrics import summarize
+from nsblab.experiments.metrics import run_config, run_summary
 from nsblab.experiments.trace import Trace, save_trace, trace_constants
 from nsblab.khepera.kinematics import control_points, to_wheels
 from nsblab.sim_backend.world import World, overlapping_robots, random_start_poses, start_poses
@@ -68,6 +68,7 @@ class SimSetup:
     delay_s: float = 0.0
     config_source: str = "paper"
     compensation: str = "predict"
+    mission: str | None = None  # the mission's name (a mission file's stem), None: the lab's
 
     def with_saturation(self, method: str, space: str) -> SimSetup:
         return dataclasses.replace(self, method=method, space=space)
@@ -76,31 +77,21 @@ class SimSetup:
         return dataclasses.replace(self, delay_s=delay_s, compensation=compensation)
 
     def describe(self) -> dict[str, Any]:
-        """The configuration used, as written into ``summary.json``."""
-        return {
-            "scenario": self.scenario,
-            "config": self.config_source,
-            "lab": self.lab.lab,
-            "method": self.method,
-            "space": self.space,
-            "projection": self.projection,
-            "robots": len(self.lab.robots),
-            "robot_ids": [r.id for r in self.lab.robots],
-            "v_max_m_s": max(r.v_max_m_s for r in self.lab.robots),
-            "wheel_speed_max_m_s": max(
-                max(-r.wheel_speed_min_m_s, r.wheel_speed_max_m_s) for r in self.lab.robots
-            ),
-            "wheel_speed_physical_max_m_s": max(
-                r.wheel_speed_physical_max_m_s for r in self.lab.robots
-            ),
-            "physical_max_units": max(r.physical_max_units for r in self.lab.robots),
-            "seed": self.seed,
-            "duration_s": self.duration_s,
-            "period_s": self.lab.period_s,
-            "delay_s": self.delay_s,
-            "compensation": self.compensation,
-            "start_poses": np.round(self.poses, 6).tolist(),
-        }
+        """The configuration used, as written into ``summary.json`` (``metrics.run_config``)."""
+        return run_config(
+            self.lab,
+            "offline",
+            mission=self.mission,
+            duration_s=self.duration_s,
+            method=self.method,
+            space=self.space,
+            projection=self.projection,
+            seed=self.seed,
+            delay_s=self.delay_s,
+            compensation=self.compensation,
+            start_poses=self.poses,
+            source=self.config_source,
+        )
 
 
 @dataclasses.dataclass
@@ -148,6 +139,7 @@ def prepare(
     delay_s: float = 0.0,
     config_source: str = "paper",
     compensation: str = "predict",
+    mission: str | None = None,
 ) -> SimSetup:
     """Check the choices and build the team and its start poses.
 
@@ -189,6 +181,7 @@ def prepare(
         float(delay_s),
         config_source,
         compensation,
+        mission,
     )
 
 
@@ -282,15 +275,14 @@ def simulate(setup: SimSetup, stop_when_done: float | None = None) -> SimResult:
         recorder.add(t, measured, target, world, out, command, mission, step_us, errors, state)
         _advance(world, schedule, (k + 1) * period)
         if stop_when_done is not None and _done_for(mission, t, stop_when_done):
-            steps = k + 1
             break
     wall = time.perf_counter() - wall
     trace = recorder.arrays()
-    summary = summarize(trace, setup.describe())
-    summary["notes"] = formation_notes(lab)
-    summary["wall_time_s"] = wall
-    summary["real_time_factor"] = steps * period / max(wall, 1e-9)
-    return SimResult(setup, trace, summary, list(mission.events))
+    events = list(mission.events)
+    summary = run_summary(
+        trace, lab, setup.describe(), events=events, notes=formation_notes(lab), wall_time_s=wall
+    )
+    return SimResult(setup, trace, summary, events)
 
 
 def _done_for(mission: Mission, t: float, seconds: float) -> bool:
@@ -422,10 +414,6 @@ def write_run(result: SimResult, out_dir: Path) -> list[Path]:
     """Write ``summary.json`` and ``trace.npz`` of one run into out_dir; returns the paths."""
     out_dir.mkdir(parents=True, exist_ok=True)
     summary_path, trace_path = out_dir / "summary.json", out_dir / "trace.npz"
-    summary = {
-        **result.summary,
-        "mission_events": [{"t": t, "event": what} for t, what in result.mission_events],
-    }
-    summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", "utf-8")
+    summary_path.write_text(json.dumps(result.summary, indent=2, allow_nan=False) + "\n", "utf-8")
     save_trace(result.trace, trace_path)
     return [summary_path, trace_path]

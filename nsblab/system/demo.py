@@ -15,7 +15,6 @@ robot, the other nodes follow, and the summary is still written.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import shlex
@@ -26,6 +25,7 @@ from typing import Any
 
 from nsblab.config import load_config
 from nsblab.errors import UserError
+from nsblab.experiments.commands import mission_lines
 from nsblab.lifecycle import stop_on_signals
 from nsblab.logs import setup_logging
 from nsblab.system.daemon import start_recorder
@@ -106,6 +106,7 @@ def follow(lab: EmulatedLab, stop: threading.Event) -> None:
     """Print progress once a second until the mission is done, its duration has passed or a
     stop signal came."""
     duration = lab.lab.mission.duration_s
+    last = lab.lab.mission.phase_list()[-1].name
     started = time.monotonic()
     next_print = started
     done_at: float | None = None
@@ -117,9 +118,9 @@ def follow(lab: EmulatedLab, stop: threading.Event) -> None:
         if now >= next_print:
             print(lab.recorder.progress_line(now - started), flush=True)
             next_print += 1.0
-        if done_at is None and lab.recorder.mission == "done":
+        if done_at is None and lab.recorder.mission == last:
             done_at = now
-            print("mission done: the target is escorted to its destination")
+            print(f"mission done: its last phase, {last}, entered")
         if done_at is not None and now - done_at > 1.0:
             return
         if now - started > duration:
@@ -135,8 +136,8 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
     def fmt(value: Any, unit: str = "", scale: float = 1.0) -> str:
         return "—" if value is None else f"{value * scale:.3g}{unit}"
 
-    times = ("entrapment_time_s", "destination_reached_time_s", "done_time_s")
-    print(json.dumps({k: summary.get(k) for k in times}))
+    if summary.get("config"):
+        print("\n".join(line.strip() for line in mission_lines(summary)))
     print(
         f"max robot speed {fmt(summary.get('max_robot_speed_m_s'), ' cm/s', 100)}, "
         f"min robot distance {fmt(summary.get('min_robot_distance_m'), ' cm', 100)}, "

@@ -12,10 +12,11 @@
   the same phases (checked against the controller's reply; the bus cannot load code).
 
 Every run returns a ``RunResult``: the trace (``experiments.trace.Trace`` keys, the same dtype
-kinds and per-row shapes in all three places), the summary (``experiments.metrics.summarize``
-plus ``phases``: when each phase was entered and left and what ended it, read off the trace the
-same way everywhere), the mission's events and the output folder. By nature t is k·T offline
-and the telemetry's stamps live, and live speeds are the emulator's truth or the drivers'.
+kinds and per-row shapes in all three places), the summary (``experiments.metrics.run_summary``:
+the metrics, ``phases``, ``mission_events``, ``notes``, ``loop``, … — one schema in every place,
+``nsblab sim`` and ``nsblab demo`` included, docs/summary.md), the mission's events and the
+output folder. By nature t is k·T offline and the telemetry's stamps live, and live speeds are
+the emulator's truth or the drivers'.
 
 A mission is a mapping of mission fields (``target_start``, ``waypoints``, ``phases``, …), a
 YAML file of one (or of a ``mission:`` section), or None for the lab file's own; it replaces the
@@ -33,7 +34,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import yaml
 
 from nsblab.bus.messages import MissionCommand, MissionState
@@ -45,12 +45,11 @@ from nsblab.config.loader import (
     resolve_config_path,
     validate_config,
 )
-from nsblab.config.mission import Condition
 from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.experiments import offline
 from nsblab.experiments.figures import write_figures
-from nsblab.experiments.metrics import summarize
+from nsblab.experiments.metrics import run_config, run_summary
 from nsblab.experiments.trace import Trace, save_trace
 
 Where = Literal["offline", "emulated", "lab"]
@@ -120,15 +119,16 @@ class Experiment:
         if not (math.isfinite(duration) and duration > 0):
             raise UserError(f"duration_s must be a positive number of seconds, got {duration_s}")
         choices = {"method": method, "space": space, "projection": projection}
+        name = mission_name(mission)
         if where == "offline":
-            trace, events = _offline(lab, duration, stop_when_done, seed, choices)
+            trace, summary, events = _offline(lab, name, duration, stop_when_done, seed, choices)
         else:
             if seed is not None or any(choices.values()):
                 raise UserError(f"seed, method, space, projection: offline choices, not {where}")
             run_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="nsblab-"))
-            trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
-        summary = summarize(trace, describe(lab, where, choices, duration))
-        summary["phases"] = phase_record(trace, lab)
+            trace, events, loop = _live(where, lab, data, run_dir, duration, stop_when_done)
+            config = run_config(lab, where, mission=name, duration_s=duration)
+            summary = run_summary(trace, lab, config, events=events, loop=loop)
         result = RunResult(where, trace, summary, events, Path(out) if out is not None else None)
         if out is not None:
             write_result(result, Path(out), figures)
@@ -139,36 +139,30 @@ def _mission_spec(mission: str | Path | dict[str, Any]) -> dict[str, Any]:
     return dict(mission) if isinstance(mission, dict) else read_mission_file(Path(mission))
 
 
-def describe(lab: Lab, where: str, choices: dict[str, str | None], duration: float) -> dict:
-    """The run's configuration as the summary holds it, alike in the three places."""
-    saturation = lab.controller.saturation
-    return {
-        "where": where,
-        "lab": lab.lab,
-        "phases": [p.name for p in lab.mission.phase_list()],
-        "method": choices["method"] or saturation.method,
-        "space": choices["space"] or saturation.space,
-        "projection": choices["projection"] or lab.controller.projection,
-        "robot_ids": [r.id for r in lab.robots],
-        "duration_s": duration,
-        "period_s": lab.period_s,
-    }
+def mission_name(mission: str | Path | dict[str, Any] | None) -> str | None:
+    """The summary's name of a mission: a file's stem, "the mission given" for a mapping, None
+    for the lab file's own (``metrics.run_config`` names the paper's escort by its content)."""
+    if mission is None:
+        return None
+    return "the mission given" if isinstance(mission, dict) else Path(mission).stem
 
 
 # --- the three places -------------------------------------------------------------------------
 
 
 def _offline(
-    lab: Lab, duration: float, stop: float | None, seed: int | None, choices: dict
-) -> tuple[Trace, list[tuple[float | None, str]]]:
-    setup = offline.prepare(lab, seed=seed, duration_s=duration, config_source=lab.lab, **choices)
+    lab: Lab, name: str | None, duration: float, stop: float | None, seed: int | None, choices: dict
+) -> tuple[Trace, dict[str, Any], list[tuple[float | None, str]]]:
+    setup = offline.prepare(
+        lab, seed=seed, duration_s=duration, config_source=lab.lab, mission=name, **choices
+    )
     result = offline.simulate(setup, stop_when_done=stop)
-    return result.trace, result.mission_events
+    return result.trace, result.summary, result.mission_events
 
 
 def _live(
     where: str, lab: Lab, data: dict, run_dir: Path, duration: float, stop: float | None
-) -> tuple[Trace, list[tuple[float | None, str]]]:
+) -> tuple[Trace, list[tuple[float | None, str]], dict[str, Any]]:
     from nsblab.bus.address import reach_overrides
     from nsblab.bus.session import Bus
     from nsblab.experiments.live import LiveRecorder
@@ -180,7 +174,7 @@ def _live(
         source.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
         with EmulatedLab(run_dir / "emulated", source) as emulated:
             events = _drive(emulated.mission, lab, duration, stop)
-            return emulated.recorder.trace(), events
+            return emulated.recorder.trace(), events, emulated.recorder.loop_figures()
     with Bus(lab, f"experiment-{id(lab):x}", announce=False, **reach_overrides(lab)) as bus:
         recorder = LiveRecorder(lab, bus, source="vision")
         if not bus.wait_queryable(bus.keys.mission, 5.0):
@@ -191,7 +185,7 @@ def _live(
             return bus.request(bus.keys.mission, command, MissionState, timeout_s=5.0)
 
         events = _drive(ask, lab, duration, stop)
-        return recorder.trace(), events
+        return recorder.trace(), events, recorder.loop_figures()
 
 
 def _drive(
@@ -230,68 +224,11 @@ def _drive(
     return events
 
 
-# --- the phases, from the trace ---------------------------------------------------------------
-
-
-def phase_record(trace: Trace, lab: Lab) -> list[dict[str, Any]]:
-    """Each phase entered: its name, when it was entered and left (s, None if not), and which
-    parts of its condition held when it was left (``ended_by``), read off the trace rows."""
-    phases = lab.mission.phase_list()
-    names = [str(n) for n in trace["state_names"]]
-    states, t = trace["state"], trace["t"]
-    record = []
-    for k in range(len(states)):
-        if k and states[k] == states[k - 1]:
-            continue
-        name = names[int(states[k])]
-        if record and record[-1]["left_s"] is None:
-            record[-1]["left_s"] = float(t[k])
-            record[-1]["ended_by"] = _ended_by(trace, k, record[-1], phases)
-        if name in (p.name for p in phases):
-            record.append({"name": name, "entered_s": float(t[k]), "left_s": None, "ended_by": []})
-    return record
-
-
-def _ended_by(trace: Trace, k: int, entry: dict, phases: list) -> list[str]:
-    """The leaves of the phase's ``until`` that held at row k, the first row after it."""
-    phase = next(p for p in phases if p.name == entry["name"])
-    tasks = [str(n) for n in trace["task_names"]]
-    previous = trace["errors"][max(k - 1, 0)]
-    held = []
-    for leaf in phase.until.nodes():
-        if leaf.kind in ("all", "any", "never"):
-            continue
-        if _leaf_held(leaf, trace, k, entry, tasks, previous):
-            held.append(leaf.text())
-    return held or ["operator" if phase.until.uses("operator") else "stop"]
-
-
-def _leaf_held(
-    leaf: Condition, trace: Trace, k: int, entry: dict, tasks: list[str], errors: np.ndarray
-) -> bool:
-    if leaf.kind == "errors_below":
-        return all(
-            name in tasks and errors[tasks.index(name)] < bound for name, bound in leaf.thresholds
-        )
-    if leaf.kind == "timeout_s":
-        assert leaf.timeout_s is not None
-        return float(trace["t"][k]) - entry["entered_s"] >= leaf.timeout_s - 1e-9
-    if leaf.kind == "arrived":
-        return bool(trace["target_arrived"][k])
-    if leaf.kind == "entrapped":
-        return bool(trace["entrapped"][k])
-    return leaf.kind == "always"
-
-
 def write_result(result: RunResult, out: Path, figures: bool) -> list[Path]:
     """summary.json and trace.npz (and the figures) of a run into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    summary = {
-        **result.summary,
-        "mission_events": [{"t": t, "event": what} for t, what in result.events],
-    }
     paths = [out / "summary.json", out / "trace.npz"]
-    paths[0].write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", "utf-8")
+    paths[0].write_text(json.dumps(result.summary, indent=2, allow_nan=False) + "\n", "utf-8")
     save_trace(result.trace, paths[1])
     if figures:
         paths += write_figures(result.trace, out)
