@@ -28,7 +28,6 @@ rows kept, already open its distance at least at the task's own rate: u_iᵀ v_r
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from nsblab.config.tasks import ObstacleAvoidanceParams
 from nsblab.controller.tasks.base import Formation, Task, TaskContext, TaskStep, robot_columns
@@ -101,6 +100,9 @@ def _robot_pairs_tree(
     p: np.ndarray, centres: np.ndarray, distance: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """The same pairs from a k-d tree of the centres (O(l log l) for spread-out teams)."""
+    # Large teams only: scipy.spatial costs a node ~0.3 s at start.
+    from scipy.spatial import cKDTree
+
     hits = cKDTree(centres).query_ball_point(p, distance)
     i = np.repeat(np.arange(p.shape[0]), [len(h) for h in hits])
     j = np.array([k for h in hits for k in sorted(h)], dtype=int)
