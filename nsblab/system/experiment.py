@@ -36,7 +36,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 
@@ -55,6 +55,9 @@ from nsblab.experiments import offline
 from nsblab.experiments.figures import write_figures
 from nsblab.experiments.metrics import run_config, run_summary
 from nsblab.experiments.trace import Trace, save_trace
+
+if TYPE_CHECKING:  # imported by live runs only (_live)
+    from nsblab.experiments.live import LiveRecorder
 
 Where = Literal["offline", "emulated", "lab"]
 PLACES: tuple[str, ...] = ("offline", "emulated", "lab")
@@ -194,7 +197,7 @@ def _live(
         source.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
         with EmulatedLab(run_dir / "emulated", source) as emulated:
             events = _drive(emulated.mission, lab, duration, stop)
-            return emulated.recorder.trace(), events, emulated.recorder.loop_figures()
+            return _recorded(emulated.recorder, where), events, emulated.recorder.loop_figures()
     with Bus(lab, f"experiment-{id(lab):x}", announce=False, **reach_overrides(lab)) as bus:
         recorder = LiveRecorder(lab, bus, source="vision")
         if not bus.wait_queryable(bus.keys.mission, 5.0):
@@ -205,7 +208,15 @@ def _live(
             return bus.request(bus.keys.mission, command, MissionState, timeout_s=5.0)
 
         events = _drive(ask, lab, duration, stop)
-        return recorder.trace(), events, recorder.loop_figures()
+        return _recorded(recorder, where), events, recorder.loop_figures()
+
+
+def _recorded(recorder: LiveRecorder, where: str) -> Trace:
+    """The live run's trace; a run in which no control cycle ran is a UserError saying so."""
+    try:
+        return recorder.trace()
+    except ValueError as error:  # no row: the poses came too late or never (see nodes.log)
+        raise UserError(f"{where} run: {error} (the poses arrived late or never)") from None
 
 
 def _drive(

@@ -1,17 +1,39 @@
 """Issue 20 item 9: a rendezvous phase after the paper lab's entrapment, with the top-priority
-obstacle avoidance (d = 0.20 m) above a rendezvous at a point. Offline, the whole phase.
+obstacle avoidance (d = 0.20 m) above a rendezvous at a point — the phase docs/tasks.md shows
+("Obstacle avoidance at the top of the hierarchy"), read from the page. Offline, the whole phase.
 
 With ``obstacles: all`` (a row for every obstacle within d) the inequality σ ≥ d holds within
 TOLERANCE_M over the whole phase; with the paper's one row per robot (``nearest``) a crowd at
-one point stays ~5–10 cm inside d — the limitation docs/tasks.md explains."""
+one point stays ~9 cm inside d — the limitation docs/tasks.md explains. The first test also
+fails without the kept rows settled to a fixed point (``nsb._settle``): 5.3 cm measured."""
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import numpy as np
+import yaml
 
 import nsblab
 
-TOLERANCE_M = 0.012  # measured 9.8 mm (the entry transient; 3 mm at the end)
+TOLERANCE_M = 0.012  # measured 9.8 mm (the robots closing in at the start; 3 mm at the end)
+GUIDE = Path(__file__).resolve().parents[2] / "docs" / "tasks.md"
+
+
+def guide_section() -> str:
+    text = GUIDE.read_text(encoding="utf-8")
+    return text.split("## Obstacle avoidance at the top of the hierarchy", 1)[1]
+
+
+def guide_phase(obstacles: str) -> dict:
+    """The guide's rendezvous phase, with its obstacle rule set to ``obstacles``."""
+    block = re.search(r"```yaml\n(.*?)```", guide_section(), flags=re.S)
+    assert block is not None
+    (phase,) = yaml.safe_load(block.group(1))
+    assert phase["tasks"][0]["obstacles"] == "all"
+    phase["tasks"][0]["obstacles"] = obstacles
+    return phase
 
 
 def mission(obstacles: str) -> dict:
@@ -20,19 +42,7 @@ def mission(obstacles: str) -> dict:
         "duration_s": 30,
         "phases": [
             {"name": "entrapping", "target": "still", "until": "entrapped"},
-            {
-                "name": "meet",
-                "tasks": [
-                    {
-                        "type": "obstacle_avoidance",
-                        "gain": 1.0,
-                        "safety_distance_m": 0.20,
-                        "obstacles": obstacles,
-                    },
-                    {"type": "rendezvous", "gain": 1.0, "at": {"x": 0.80, "y": 0.75}},
-                ],
-                "until": {"timeout_s": 20},
-            },
+            guide_phase(obstacles),
             {"name": "done", "until": "never"},
         ],
     }
@@ -45,6 +55,10 @@ def worst_violation(obstacles: str) -> float:
     column = [str(n) for n in trace["task_names"]].index("obstacle_avoidance")
     assert meet.sum() > 250  # the phase ran its 20 s
     return float(np.nanmax(trace["errors"][meet, column]))
+
+
+def test_the_guide_states_this_tolerance() -> None:
+    assert f"≤ {TOLERANCE_M * 1e3:.0f} mm over its 20 s" in guide_section()
 
 
 def test_every_obstacle_within_d_keeps_the_crowd_apart() -> None:

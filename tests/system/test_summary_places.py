@@ -11,7 +11,12 @@ import pytest
 import yaml
 
 import nsblab
+from nsblab.bus.session import Bus
+from nsblab.config import load_config
+from nsblab.errors import UserError
+from nsblab.experiments.live import LiveRecorder
 from nsblab.experiments.metrics import SUMMARY_KEYS
+from nsblab.system.experiment import _recorded
 from nsblab.system.supervisor import nsblab_command
 
 pytestmark = pytest.mark.slow  # real processes and wall-clock waits
@@ -61,3 +66,20 @@ def test_the_demos_summary_has_the_same_keys(tmp_path: Path) -> None:
     assert [p["name"] for p in summary["phases"]] == ["sit", "end"]
     assert "mission done: its last phase, end, entered" in done.stdout
     assert "phase sit" in done.stdout and "paper" not in done.stdout.split("run folder")[0][-400:]
+
+
+def test_a_live_run_without_a_cycle(tmp_path: Path) -> None:
+    """Poses that never come (a loaded PC's vision seconds behind, seen): the demo's summary
+    still has every key, and ``Experiment.run`` says so in one line, not a traceback."""
+    lab = load_config("paper")
+    zenoh = lab.zenoh.model_copy(update={"listen": ["tcp/127.0.0.1:0"], "connect": []})
+    lab = lab.model_copy(update={"zenoh": zenoh, "lab": "idle"})
+    with Bus(lab, "idle") as bus:
+        recorder = LiveRecorder(lab, bus)
+        summary = recorder.write_run(tmp_path)
+        with pytest.raises(UserError, match=r"^emulated run: no control cycle of the whole team"):
+            _recorded(recorder, "emulated")
+    assert list(summary) == list(SUMMARY_KEYS)
+    assert summary["phases"] == [] and summary["notes"]
+    written = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
+    assert list(written) == list(SUMMARY_KEYS)
