@@ -72,14 +72,21 @@ def test_sim_and_the_api_write_the_same_keys(user_folder: Path, capsys, tmp_path
     ]
     assert cli["config"]["mission"] == api.summary["config"]["mission"] == "mission"
     assert cli["simulated_s"] == pytest.approx(14.0)
+    with np.load(tmp_path / "cli" / "trace.npz") as trace:
+        assert set(trace.files) <= documented_keys()
+
+
+def documented_keys() -> set[str]:
+    """The keys docs/summary.md's tables describe (their first column)."""
+    page = (DOCS / "summary.md").read_text(encoding="utf-8")
+    return set(re.findall(r"^\| `([a-z_.]+)`", page, flags=re.M))
 
 
 def test_every_key_is_documented() -> None:
-    page = (DOCS / "summary.md").read_text(encoding="utf-8")
-    documented = set(re.findall(r"^\| `([a-z_.]+)`", page, flags=re.M))
+    documented = documented_keys()
     lab = load_config("paper")
     config = run_config(lab, "offline")
-    keys = set(SUMMARY_KEYS) | {f"config.{k}" for k in config} | {"loop.cpu_cores"}
+    keys = set(SUMMARY_KEYS) | {f"config.{k}" for k in config}
     assert keys <= documented, sorted(keys - documented)
     assert "summary.md" in (DOCS / "simulation.md").read_text(encoding="utf-8")
     assert "docs/summary.md" in (DOCS.parent / "README.md").read_text(encoding="utf-8")

@@ -4,6 +4,7 @@ write the summary keys an offline run writes (docs/summary.md), with the mission
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -52,9 +53,11 @@ def test_the_demos_summary_has_the_same_keys(tmp_path: Path) -> None:
     lab = tmp_path / "lab.yaml"
     _lab, data = nsblab.Experiment("paper").with_mission(SHORT)
     lab.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
-    run = tmp_path / "run"
-    done = subprocess.run(
+    run, elsewhere = tmp_path / "run", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    done = subprocess.run(  # from a folder of its own, as a user would
         nsblab_command("demo", "--config", str(lab), "--out", str(run)),
+        cwd=elsewhere,
         capture_output=True,
         text=True,
         timeout=240,
@@ -83,3 +86,6 @@ def test_a_live_run_without_a_cycle(tmp_path: Path) -> None:
     assert summary["phases"] == [] and summary["notes"]
     written = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
     assert list(written) == list(SUMMARY_KEYS)
+    page = (Path(__file__).resolve().parents[2] / "docs" / "summary.md").read_text("utf-8")
+    documented = set(re.findall(r"^\| `([a-z_.]+)`", page, flags=re.M))
+    assert {f"loop.{key}" for key in summary["loop"]} <= documented
