@@ -68,7 +68,9 @@ def test_the_demos_summary_has_the_same_keys(tmp_path: Path) -> None:
     assert summary["config"]["mission"] == "the lab file's mission"
     assert [p["name"] for p in summary["phases"]] == ["sit", "end"]
     assert "mission done: its last phase, end, entered" in done.stdout
-    assert "phase sit" in done.stdout and "paper" not in done.stdout.split("run folder")[0][-400:]
+    last_lines = done.stdout.rsplit("mission done", 1)[1]  # the summary the demo prints
+    assert "phase sit" in last_lines and "ended by 3 s" in last_lines
+    assert "paper" not in last_lines and "entrapment" not in last_lines
 
 
 def test_a_live_run_without_a_cycle(tmp_path: Path) -> None:
