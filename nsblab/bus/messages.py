@@ -345,7 +345,8 @@ class EStop(Message):
 
 class NodeStats(Message):
     """Reply of ``node/{name}/stats``: what a node's bus received, dropped as invalid, and the
-    messages whose handler failed, per kind — so malformed traffic is observable, not silent."""
+    messages whose handler failed, per kind — so malformed traffic is observable, not silent —
+    and the CPU the node's process (and its helper processes) used."""
 
     KIND: ClassVar[str] = "node_stats"
     kind: Literal["node_stats"] = "node_stats"
@@ -354,6 +355,11 @@ class NodeStats(Message):
     received: dict[Name, Count] = Field(default_factory=dict)
     dropped: dict[Name, Count] = Field(default_factory=dict)
     handler_errors: dict[Name, Count] = Field(default_factory=dict)
+    # Optional (an older node sends none): CPU seconds of all the node's threads and wall
+    # seconds since it started, and the CPU seconds of helper processes it owns (nsblab.bus.cpu).
+    cpu_s: NonNegative | None = None
+    wall_s: NonNegative | None = None
+    children: dict[Name, NonNegative] = Field(default_factory=dict)
 
 
 # --- emulated lab ---------------------------------------------------------------------------

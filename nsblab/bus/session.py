@@ -17,12 +17,13 @@ import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
 from nsblab.bus.connection import BusError, open_session
+from nsblab.bus.cpu import process_cpu_s, process_wall_s
 from nsblab.bus.keys import Keys, check_chunk
 from nsblab.bus.messages import FRAME_HEADER, RAW_HEADER, Message, MessageError, NodeStats, decode
 from nsblab.config.schema import Lab
@@ -78,7 +79,8 @@ class DropStats:
         self.handler_errors: Counter[str] = Counter()
         self._logged: set[tuple[str, str]] = set()
 
-    def snapshot(self, node: str) -> NodeStats:
+    def snapshot(self, node: str, **cpu: Any) -> NodeStats:
+        """The counters as a message; ``cpu``: the NodeStats CPU fields to report with them."""
         with self._lock:
             return NodeStats(
                 node=node,
@@ -86,6 +88,7 @@ class DropStats:
                 received=dict(self.received),
                 dropped=dict(self.dropped),
                 handler_errors=dict(self.handler_errors),
+                **cpu,
             )
 
     def count_received(self, kind: str) -> None:
@@ -256,6 +259,7 @@ class Bus:
         self.max_bytes = payload_bounds(lab)
         self.session = open_session(lab.zenoh, node=node, **overrides)
         self._closers: list[Callable[[], None]] = []
+        self._children: Callable[[], Mapping[str, float | None]] | None = None
         if announce:
             token = self.session.liveliness().declare_token(self.keys.alive(node))
             self._closers.append(token.undeclare)
@@ -378,8 +382,27 @@ class Bus:
             _undeclare(querier.undeclare)
 
     def node_stats(self) -> NodeStats:
-        """This node's bus counters as a message (what ``node/{name}/stats`` answers)."""
-        return self.stats.snapshot(self.node)
+        """This node's bus counters and CPU as a message (what ``node/{name}/stats`` answers)."""
+        return self.stats.snapshot(
+            self.node,
+            cpu_s=process_cpu_s(),
+            wall_s=process_wall_s(),
+            children=self._children_cpu(),
+        )
+
+    def report_children(self, cpu_of: Callable[[], Mapping[str, float | None]]) -> None:
+        """Report ``cpu_of()`` — CPU seconds per helper process of this node, None for one that
+        cannot be read — in this node's stats (``children``)."""
+        self._children = cpu_of
+
+    def _children_cpu(self) -> dict[str, float]:
+        if self._children is None:
+            return {}
+        try:
+            return {k: v for k, v in self._children().items() if v is not None}
+        except Exception:  # a stats query must still answer
+            log.exception("reading the CPU of this node's helper processes failed")
+            return {}
 
     def stats_of(self, node: str, timeout_s: float = 2.0) -> NodeStats:
         """Ask ``node`` for its bus counters; BusError if it does not answer in time."""
@@ -393,14 +416,33 @@ class Bus:
     def _serve_stats(self) -> None:
         def on_query(query: zenoh.Query) -> None:
             try:
-                query.reply(query.key_expr, self.node_stats().encode())
+                # On its own key: a query of ``node/*/stats`` gets one reply per node (replies on
+                # the query's wildcard itself would be consolidated into one).
+                query.reply(key, self.node_stats().encode())
             except Exception:  # never raise into Zenoh's thread
                 log.exception("stats query failed")
             finally:
                 query.drop()
 
-        queryable = self.session.declare_queryable(self.keys.stats(self.node), on_query)
+        key = self.keys.stats(self.node)
+        queryable = self.session.declare_queryable(key, on_query)
         self._closers.append(queryable.undeclare)
+
+    def all_stats(self, timeout_s: float = 1.0) -> list[NodeStats]:
+        """Every node's stats that answer ``node/*/stats`` within ``timeout_s``; an invalid
+        reply is left out."""
+        reports = []
+        replies = self.session.get(
+            self.keys.stats_all, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                reports.append(decode(reply.ok.payload.to_bytes(), NodeStats))
+            except MessageError:
+                continue
+        return reports
 
     def watch_alive(self, handler: Callable[[str, bool], None], history: bool = True) -> None:
         """``handler(node, alive)`` on every node's token appearing (True) or vanishing (False).

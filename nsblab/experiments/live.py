@@ -14,7 +14,9 @@ start less the localizer's end), the control step (``cycle_s``), controller → 
 (``received − sent``), held until the instant (``stamp − received``) and the write's round
 trip (``acked_s``). ``jitter_ms`` is each on-time write's distance from its scheduled instant
 ``|stamp − apply_at|``; late writes (the command reached the driver after its instant) are
-counted in ``late_commands`` instead, from the drivers' own counters.
+counted in ``late_commands`` instead, from the drivers' own counters. ``cpu_cores`` is what
+each process of the lab cost from the mission's start to its end, in cores (CPU s per wall s,
+``nsblab.bus.cpu``), as the lab measured it (None when it did not).
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ class LiveRecorder:
         self.mission = "waiting"
         self.task_names: list[str] = []
         self.last_errors: list[float] = []
+        self.cpu_cores: dict[str, Any] | None = None  # set by the lab (nsblab.bus.cpu)
         bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
         bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
         bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
@@ -167,6 +170,7 @@ class LiveRecorder:
                 "latency_ms": quantiles(self.latencies_s, 1e3),
                 "commands_retried": sum(s.retries for s in states),
                 "commands_failed": sum(s.failures for s in states),
+                "cpu_cores": self.cpu_cores,
             }
 
     def _jitter_s(self) -> list[float]:

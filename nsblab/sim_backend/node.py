@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from nsblab.bus.cpu import pid_cpu_s
 from nsblab.bus.messages import (
     CameraFrame,
     SimFault,
@@ -78,6 +79,7 @@ class EmulatorNode:
             for k, c in enumerate(mounted)
         ]
         self._grids = [(c.period_s, c.capture_offset_s) for c in mounted]
+        bus.report_children(self.cameras_cpu)
         self._staging = Staging()  # what a test staged in the lab (sim/scene)
         self._truth = bus.publisher(bus.keys.truth, SimTruth)
         self._frames = {c.id: bus.publisher(bus.keys.camera(c.id), CameraFrame) for c in mounted}
@@ -306,6 +308,14 @@ class EmulatorNode:
                 world.target.moving = False
 
         self.emulator.with_world(steer)
+
+    def cameras_cpu(self) -> dict[str, float | None]:
+        """CPU seconds of each camera process (``camera-{id}``), for this node's stats."""
+        return {
+            f"camera-{camera.camera_id}": pid_cpu_s(camera.pid)
+            for camera in self.cameras
+            if isinstance(camera, CameraProcess) and camera.pid is not None
+        }
 
     def stats(self) -> dict[str, int]:
         return {

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from nsblab.bus.cpu import LAB_GOAL_CORES, cores_line
 from nsblab.config import load_config
 from nsblab.errors import UserError
 from nsblab.lifecycle import stop_on_signals
@@ -65,6 +66,7 @@ def run_demo(args: argparse.Namespace) -> int:
             started = lab.mission("start")
             print(f"mission started ({started.state}); Ctrl-C stops every robot")
             follow(lab, stop)
+            lab.measure_cpu()  # before the nodes stop: the mission's steady part
         if stop.is_set():
             print("interrupted: stopping the robots")
     finally:
@@ -144,6 +146,8 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
         f"latency median {fmt(latency.get('median'), ' ms')} p99 {fmt(latency.get('p99'), ' ms')}"
     )
     print(loop_line(loop))
+    if loop.get("cpu_cores"):
+        print(cores_line(loop["cpu_cores"], LAB_GOAL_CORES))
     print(f"run folder: {run_dir} (summary.json, trace.npz, figures, nodes.log)")
 
 

@@ -22,6 +22,14 @@ import yaml
 
 from nsblab.bus import address
 from nsblab.bus.connection import BusError
+from nsblab.bus.cpu import (
+    cores_report,
+    pid_cpu_s,
+    pid_wall_s,
+    process_cpu_s,
+    process_wall_s,
+    sample_of,
+)
 from nsblab.bus.messages import MissionCommand, MissionState
 from nsblab.bus.session import Bus
 from nsblab.config import deep_merge, resolve_config_path, validate_config
@@ -174,6 +182,7 @@ class EmulatedLab:
             )
         self.recorder = LiveRecorder(self.lab, self.bus)
         self.alive: set[str] = set()
+        self._cpu_start: dict[str, tuple[float, float]] | None = None
         self.bus.watch_alive(self._on_alive)
         self.supervisor = Supervisor(
             self._specs(node_args or {}, node_env or {}, via_daemon),
@@ -250,7 +259,7 @@ class EmulatedLab:
     def mission(self, action: str, **fields: Any) -> MissionState:
         """Send a mission command (start, pause, resume, move_target, state) to the controller."""
         try:
-            return self.bus.request(
+            state = self.bus.request(
                 self.bus.keys.mission,
                 MissionCommand(action=action, by="hub", **fields),
                 MissionState,
@@ -258,8 +267,33 @@ class EmulatedLab:
             )
         except BusError as exc:
             raise UserError(f"mission {action}: {exc}") from exc
+        if action == "start" and state.accepted and self._cpu_start is None:
+            self._cpu_start = self.cpu_sample()  # the steady part: start-up is behind us
+        return state
+
+    def cpu_sample(self, timeout_s: float = 1.0) -> dict[str, tuple[float, float]]:
+        """(cpu_s, wall_s) of every process of the lab now (``nsblab.bus.cpu``): each node
+        that answers ``node/*/stats`` with its helper processes, this process (``hub``: the
+        supervisor, the hub session, the recorder) and the router process if there is one."""
+        sample = sample_of(self.bus.all_stats(timeout_s))
+        sample[self.bus.node] = (process_cpu_s(), process_wall_s())
+        if self.router is not None:
+            cpu, wall = pid_cpu_s(self.router.pid), pid_wall_s(self.router.pid)
+            if cpu is not None and wall is not None:
+                sample["router"] = (cpu, wall)
+        return sample
+
+    def measure_cpu(self) -> dict | None:
+        """The lab's cores per node from the mission's start to now, kept as the recorder's
+        ``cpu_cores`` (``loop.cpu_cores`` of summary.json); None before a mission started."""
+        if self._cpu_start is not None and self.recorder.cpu_cores is None:
+            self.recorder.cpu_cores = cores_report(self._cpu_start, self.cpu_sample())
+        return self.recorder.cpu_cores
 
     def stop(self) -> dict[str, int | None]:
+        if not self.supervisor.stopping:
+            with contextlib.suppress(Exception):  # a figure; never in the way of the stop
+                self.measure_cpu()
         codes = self.supervisor.stop()
         self.bus.close()
         if self.router is not None:
