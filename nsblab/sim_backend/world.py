@@ -189,43 +189,56 @@ class World:
     def proximity(self, i: int, noise_std: float = 0.0) -> list[int]:
         """Eight IR proximity readings (0..1023, larger is closer) from robots, walls and target."""
         robot = self.robots[i]
-        x, y, theta = self.poses[i]
+        x, y, theta = (float(v) for v in self.poses[i])
+        circles = self._circles_around(i)
         readings = np.full(len(IR_ANGLES), IR_BASELINE)
         for k, angle in enumerate(IR_ANGLES):
-            direction = theta + angle
-            sensor = np.array([x, y]) + robot.body_radius_m * np.array(
-                [math.cos(direction), math.sin(direction)]
-            )
-            distance = self._nearest_along(i, sensor, direction)
+            direction = theta + float(angle)
+            ray = (math.cos(direction), math.sin(direction))
+            sensor = (x + robot.body_radius_m * ray[0], y + robot.body_radius_m * ray[1])
+            distance = self._nearest_along(sensor, ray, circles)
             if distance is not None:
                 readings[k] += ir_response(np.array(distance))
         if noise_std > 0:
             readings += self._rng.normal(0.0, noise_std, readings.shape)
         return [int(v) for v in np.clip(np.rint(readings), 0, IR_MAX)]
 
-    def _nearest_along(self, i: int, sensor: np.ndarray, direction: float) -> float | None:
-        """Distance from a sensor to the nearest surface within its cone, or None."""
-        ray = np.array([math.cos(direction), math.sin(direction)])
-        best = math.inf
+    def _circles_around(self, i: int) -> list[tuple[float, float, float]]:
+        """(x, y, radius) of every disc robot ``i`` can see: the others, the target, obstacles."""
         circles = [
-            (self.poses[j, :2], self.robots[j].body_radius_m)
+            (float(self.poses[j, 0]), float(self.poses[j, 1]), self.robots[j].body_radius_m)
             for j in range(len(self.robots))
             if j != i
         ]
-        circles.append((self.target.position, self.target.radius_m))
-        circles += [(np.array([o.x, o.y]), o.radius_m) for o in self.lab.arena.obstacles]
-        for centre, radius in circles:
-            offset = centre - sensor
-            gap = float(np.hypot(*offset))
+        target = self.target.position
+        circles.append((float(target[0]), float(target[1]), self.target.radius_m))
+        circles += [(o.x, o.y, o.radius_m) for o in self.lab.arena.obstacles]
+        return circles
+
+    def _nearest_along(
+        self,
+        sensor: tuple[float, float],
+        ray: tuple[float, float],
+        circles: list[tuple[float, float, float]],
+    ) -> float | None:
+        """Distance from a sensor to the nearest surface within its cone, or None.
+
+        Plain floats, not numpy: eight rays by a handful of discs, a few hundred times a
+        second, cost more in numpy's per-call overhead than in arithmetic.
+        """
+        best = math.inf
+        for cx, cy, radius in circles:
+            ox, oy = cx - sensor[0], cy - sensor[1]
+            gap = math.hypot(ox, oy)
             if gap <= radius:
                 return 0.0
-            if math.acos(np.clip(offset @ ray / gap, -1, 1)) <= IR_CONE:
+            if math.acos(min(max((ox * ray[0] + oy * ray[1]) / gap, -1.0), 1.0)) <= IR_CONE:
                 best = min(best, gap - radius)
         for wall_distance in self._wall_hits(sensor, ray):
             best = min(best, wall_distance)
         return best if best < 0.3 else None
 
-    def _wall_hits(self, sensor: np.ndarray, ray: np.ndarray) -> list[float]:
+    def _wall_hits(self, sensor: tuple[float, float], ray: tuple[float, float]) -> list[float]:
         width, height = self.lab.arena.width_m, self.lab.arena.height_m
         hits = []
         for axis, bound in ((0, 0.0), (0, width), (1, 0.0), (1, height)):
