@@ -5,7 +5,8 @@
 through the router); given ``connect`` endpoints are added to the file's instead (see
 :mod:`nsblab.bus.address`). It subscribes to everything the model reads, watches liveliness and
 asks the controller for the mission state every ``MISSION_POLL_S`` (telemetry carries the
-phase too, but not while the controller is idle).
+phase too, but not while the controller is idle), and every node for its stats every
+``CPU_POLL_S`` (the CPU each process used; a slow poll, so the monitor stays cheap).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from nsblab.config.schema import Lab
 from nsblab.monitor.model import LabModel
 
 MISSION_POLL_S = 2.0
+CPU_POLL_S = 5.0  # the nodes' CPU: a round of stats queries, a few ms of this process's CPU
+STATS_TIMEOUT_S = 1.0
 MISSION_TIMEOUT_S = 2.0
 
 
@@ -83,11 +86,19 @@ class MonitorClient:
         return [n for n in self.model.snapshot().header.nodes if n != self.bus.node]
 
     def _poll(self) -> None:
+        next_cpu = time.monotonic()
         while not self._stop.is_set():
             # No controller (yet): telemetry or the next poll will tell.
             with contextlib.suppress(BusError):
                 self.mission("state")
-            self._stop.wait(MISSION_POLL_S)
+            if time.monotonic() >= next_cpu:
+                self.poll_cpu()
+                next_cpu = time.monotonic() + CPU_POLL_S
+            self._stop.wait(min(MISSION_POLL_S, max(next_cpu - time.monotonic(), 0.0)))
+
+    def poll_cpu(self) -> None:
+        """Ask every node for its stats (its CPU) and hand them to the model."""
+        self.model.on_stats(self.bus.all_stats(STATS_TIMEOUT_S))
 
     def mission(self, action: str) -> MissionState:
         """Send ``action`` (start, pause, resume, state) to the controller; its reply.

@@ -14,6 +14,9 @@ Derived figures (T = ``lab.period_s``, the expected pose rate is 1/T ≈ 14.3 Hz
 - controller **interval** and **jitter** = mean and standard deviation of the gaps between
   successive telemetry stamps (the last ``HISTORY`` cycles); a cycle **overruns** when its
   compute time ``cycle_s`` > T;
+- **cpu** = cores (CPU s per wall s) of each process of the lab between the last two rounds of
+  ``node/*/stats`` replies (``nsblab.bus.cpu``), summed per budget part (cameras, vision,
+  emulator, …) and in total;
 - the pose stream overruns when its mean gap (capture stamps, last ``RATE_WINDOW_S``) exceeds
   T·(1 + ``OVERRUN_TOLERANCE``): one late frame is jitter, a slow stream is an overrun.
 
@@ -34,10 +37,12 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Literal
 
+from nsblab.bus.cpu import budget, cores_between, sample_of
 from nsblab.bus.messages import (
     ESTOP_PHASE,
     EStop,
     MissionState,
+    NodeStats,
     PoseSet,
     RobotState,
     Telemetry,
@@ -138,6 +143,17 @@ class ControllerView:
 
 
 @dataclass
+class CpuView:
+    """Cores per budget part and in total over ``span_s`` before ``at`` (None: not measured
+    yet, it takes two rounds of stats)."""
+
+    total: float | None = None
+    nodes: dict[str, float] = field(default_factory=dict)
+    span_s: float | None = None
+    at: float | None = None
+
+
+@dataclass
 class Header:
     lab: str
     time: str
@@ -152,6 +168,7 @@ class Header:
     expected_rate_hz: float
     stale_after_s: float
     phase_note: str = ""  # "phase 2/3 — until arrived and entrapped: arrived ✓, entrapped ✗ (…)"
+    cpu: CpuView = field(default_factory=CpuView)
 
 
 @dataclass
@@ -268,6 +285,8 @@ class LabModel:
         self._estop: EStop | None = None
         self._nodes: set[str] = set()
         self._received: dict[str, int] = {}
+        self._cpu_sample: tuple[float, dict[str, tuple[float, float]]] | None = None
+        self._cpu = CpuView()
 
     # --- inputs (any thread) ----------------------------------------------------------------
 
@@ -354,6 +373,20 @@ class LabModel:
             else:
                 self._nodes.discard(node)
 
+    def on_stats(self, reports: Iterable[NodeStats], now: float | None = None) -> None:
+        """One round of ``node/*/stats`` replies: the cores since the previous round."""
+        now = self._now(now)
+        sample = sample_of(reports)
+        with self._lock:
+            previous = self._cpu_sample
+            self._cpu_sample = (now, sample)
+            if previous is None:
+                return
+            parts = budget(cores_between(previous[1], sample))
+            self._cpu = CpuView(
+                total=sum(parts.values()), nodes=parts, span_s=now - previous[0], at=now
+            )
+
     def _set_mission(self, phase: str, stamp: float) -> None:
         if stamp >= self._mission_stamp:
             self._mission, self._mission_stamp = phase, stamp
@@ -431,6 +464,7 @@ class LabModel:
             expected_rate_hz=1.0 / self.period_s,
             stale_after_s=self.stale_after_s,
             phase_note=self._phase_note,
+            cpu=CpuView(self._cpu.total, dict(self._cpu.nodes), self._cpu.span_s, self._cpu.at),
         )
 
     def _vision_view(self, now: float) -> VisionView:

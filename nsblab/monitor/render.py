@@ -11,7 +11,8 @@ from rich.console import Group
 from rich.table import Table
 from rich.text import Text
 
-from nsblab.monitor.model import Alert, Header, RobotView, Snapshot
+from nsblab.bus.cpu import LAB_GOAL_CORES, NODE_GOAL_CORES
+from nsblab.monitor.model import Alert, CpuView, Header, RobotView, Snapshot
 
 NONE = "–"
 ROBOT_COLUMNS = (
@@ -29,6 +30,7 @@ ROBOT_COLUMNS = (
     "stopped",
     "late %",
 )
+LARGE_PARTS = ("cameras", "vision")  # budgeted per frame (DESIGN.md), not as a small node
 LATE_ALERT = 0.005  # the goal: at most 0.5 % of the commands written late
 BAR = " ▁▂▃▄▅▆▇█"
 IR_FULL_SCALE = 1023
@@ -55,6 +57,23 @@ def header_text(header: Header) -> Text:
         text.append("released", style="green")
     text.append(f"  {header.time}")
     text.append(f"  nodes: {', '.join(header.nodes) or 'none'}", style="cyan")
+    if header.cpu.total is not None:
+        text.append("\n").append(cpu_text(header.cpu))
+    return text
+
+
+def cpu_text(cpu: CpuView) -> Text:
+    """`` cpu 0.62 core / 0.8 (cameras 0.21, vision 0.18, …)``: red over the lab's goal, a part
+    yellow over a small node's (``nsblab.bus.cpu``)."""
+    text = Text(" cpu ")
+    total = cpu.total or 0.0
+    text.append(f"{total:.2f} core", style="bold red" if total > LAB_GOAL_CORES else "bold")
+    text.append(f" (goal ≤ {LAB_GOAL_CORES:g}): ")
+    for k, (name, cores) in enumerate(cpu.nodes.items()):
+        if k:
+            text.append(", ")
+        small = name not in LARGE_PARTS and cores > NODE_GOAL_CORES
+        text.append(f"{name} {cores:.2f}", style="yellow" if small else "")
     return text
 
 

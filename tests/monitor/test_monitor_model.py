@@ -14,6 +14,7 @@ from nsblab.bus.messages import (
     EStop,
     LastCommand,
     MissionState,
+    NodeStats,
     Odometry,
     PoseSet,
     RobotPose,
@@ -362,3 +363,35 @@ def test_late_commands_and_the_delay_are_shown(model):
     console.print(snapshot_renderable(snap))
     delay_ms = 1e3 * model.lab.controller.actuation_delay_s
     assert f"delay {delay_ms:.0f} ms {model.lab.controller.compensation}" in console.export_text()
+
+
+def node_stats(node: str, cpu_s: float, wall_s: float, **children: float) -> NodeStats:
+    return NodeStats(node=node, stamp=T0, cpu_s=cpu_s, wall_s=wall_s, children=children)
+
+
+def test_cpu_per_budget_part_between_two_rounds_of_stats(model):
+    model.on_stats([node_stats("emulator", 1.0, 10.0, **{"camera-left": 2.0})], now=T0)
+    assert model.snapshot(now=T0).header.cpu.total is None  # one round: no rate yet
+    model.on_stats(
+        [
+            node_stats("emulator", 1.2, 15.0, **{"camera-left": 3.0, "camera-right": 4.0}),
+            node_stats("driver-2", 0.5, 5.0),
+            NodeStats(node="old-node", stamp=T0),  # an older node reports no CPU
+        ],
+        now=T0 + 5,
+    )
+    cpu = model.snapshot(now=T0 + 5).header.cpu
+    # camera-left 1 s over 5 s; camera-right (at its node's wall) and driver-2 are new: counted
+    # from their start
+    assert cpu.nodes == pytest.approx({"cameras": 0.2 + 4 / 15, "driver": 0.1, "emulator": 0.04})
+    assert list(cpu.nodes) == ["cameras", "driver", "emulator"]  # largest first
+    assert cpu.total == pytest.approx(0.2 + 4 / 15 + 0.14)
+    assert cpu.span_s == pytest.approx(5.0)
+    line = header_text(model.snapshot(now=T0 + 5).header).plain
+    assert "cpu 0.61 core (goal ≤ 0.8): cameras 0.47, driver 0.10, emulator 0.04" in line
+
+
+def test_a_restarted_node_counts_from_its_own_start(model):
+    model.on_stats([node_stats("controller", 30.0, 100.0)], now=T0)
+    model.on_stats([node_stats("controller", 0.3, 2.0)], now=T0 + 5)
+    assert model.snapshot(now=T0 + 5).header.cpu.nodes == {"controller": pytest.approx(0.15)}
