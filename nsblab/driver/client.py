@@ -102,17 +102,21 @@ class RttWindow:
 
     def __init__(self, size: int = RTT_WINDOW) -> None:
         self._values: deque[float] = deque(maxlen=size)
+        self._ordered: list[float] | None = None  # sorted once per new value, not per query
         self.last: float | None = None
 
     def add(self, rtt_s: float) -> None:
         self._values.append(rtt_s)
+        self._ordered = None
         self.last = rtt_s
 
     def quantile(self, q: float) -> float | None:
         """Nearest-rank quantile: the smallest value with at least q·n values at or below it."""
         if not self._values:
             return None
-        ordered = sorted(self._values)
+        if self._ordered is None:
+            self._ordered = sorted(self._values)
+        ordered = self._ordered
         return ordered[max(0, math.ceil(q * len(ordered)) - 1)]
 
 

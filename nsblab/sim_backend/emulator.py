@@ -6,9 +6,12 @@ the robot's ``LinkModel`` (byte timing, Bluetooth latency, dropped/corrupted rep
 A driver cannot tell it from a robot behind ``/dev/rfcommN``.
 
 Time: in real-time mode World time is wall-clock seconds since ``start``; the World is exact
-between commands, so it is advanced to "now" before each command and on a ``TICK_S`` background
-tick that also runs the firmware's position controller and the config's timed faults. With
-``realtime=False`` time only moves through ``step`` (deterministic tests).
+between commands, so it is advanced to "now" before each command and on a background tick that
+also runs the firmware's position controller and the config's timed faults: every ``TICK_S``
+while a robot moves in position mode, else at the next timed fault but at least every
+``IDLE_TICK_S`` (the World is exact on its arcs, so a tick with nothing to control changes
+nothing: a waking thread costs CPU). With ``realtime=False`` time only moves through ``step``
+(deterministic tests).
 
 Faults at run time: ``inject(robot_id, drop_reply=0.05, ...)`` changes link settings,
 ``disconnect(robot_id, seconds)`` and ``reboot(robot_id)`` act at once. A disconnected robot
@@ -44,7 +47,10 @@ from nsblab.sim_backend.world import World
 log = logging.getLogger(__name__)
 
 Transport = Literal["pty", "tcp"]
-POLL_S = 0.02  # how often an idle robot thread looks at its faults and stop flag
+POLL_S = 0.02  # how often a robot thread looks at its link while it is down or booting
+IDLE_POLL_S = 0.1  # … and at its faults and stop flag otherwise (a request wakes it at once)
+IDLE_TICK_S = 0.05  # the background tick with no position move and no fault due sooner
+SLEEP_UNDER_S = 0.05  # a link delay shorter than this is slept, not waited on the stop flag
 HISTORY_LENGTH = 100_000
 
 
@@ -183,7 +189,7 @@ class RobotPort:
         while not stop.is_set():
             try:
                 self._service()
-                data = self.endpoint.read(POLL_S)
+                data = self.endpoint.read(POLL_S if self._pending() else IDLE_POLL_S)
                 if data:
                     self._receive(data)
             except Exception:  # a bug must not kill the robot: log, count, carry on
@@ -208,6 +214,10 @@ class RobotPort:
             if connected:
                 self._send(kp.REBOOT_BANNER)
 
+    def _pending(self) -> bool:
+        """A link change to apply soon: a disconnect or a boot to finish, an endpoint to resume."""
+        return self._suspended or self._booting_until is not None or not self.connected
+
     def _receive(self, data: bytes) -> None:
         self.counters.bytes_in += len(data)
         if self._deaf():
@@ -219,13 +229,13 @@ class RobotPort:
     def _serve(self, line: bytes) -> None:
         """Execute one line once it is fully on the wire, then send its reply as the link would."""
         stop = self.emulator._stopping
-        stop.wait(self.link.wire_time(len(line) + 1))
+        _pause(stop, self.link.wire_time(len(line) + 1))
         reply = self.emulator.handle_line(self.robot.id, line)
         plan = self.link.plan(reply)
         if plan.stalled:
             self.counters.stalls += 1
         if plan.delay_s > 0:
-            stop.wait(plan.delay_s)
+            _pause(stop, plan.delay_s)
         if plan.data is None or self._deaf() or stop.is_set():
             self.counters.replies_dropped += 1  # lost on the air, or while the radio was down
             return
@@ -296,6 +306,8 @@ class Emulator:
         self.lock = threading.RLock()  # guards the World and every firmware
         self.ports: dict[int, RobotPort] = {}
         self._stopping = threading.Event()
+        self._wake_tick = threading.Event()  # a move started while the tick was idle
+        self._tick_idle = False
         self._ticker: threading.Thread | None = None
         self._t0 = 0.0
         self._started = False
@@ -340,6 +352,7 @@ class Emulator:
         if not self._started:
             return
         self._stopping.set()
+        self._wake_tick.set()
         for port in self.ports.values():
             port.join(2.0)
         if self._ticker is not None:
@@ -378,14 +391,35 @@ class Emulator:
 
     def _tick_loop(self) -> None:
         next_tick = time.monotonic()
+        interval = TICK_S
         while not self._stopping.is_set():
-            next_tick = max(next_tick + TICK_S, time.monotonic())
-            self._stopping.wait(next_tick - time.monotonic())
+            next_tick = max(next_tick + interval, time.monotonic())
+            if self._wake_tick.wait(next_tick - time.monotonic()):
+                self._wake_tick.clear()
+                next_tick = time.monotonic()
             try:
                 with self.lock:
-                    self._tick(self._advance())
+                    now = self._advance()
+                    self._tick(now)
+                    interval = self._tick_interval(now)
+                    self._tick_idle = interval > TICK_S
             except Exception:
                 log.exception("emulator tick failed")
+                interval = TICK_S
+
+    def _tick_interval(self, now: float) -> float:
+        """``TICK_S`` while a firmware runs its position loop, else until the next timed fault,
+        between ``TICK_S`` and ``IDLE_TICK_S`` (under the World's lock; a request that starts
+        a move wakes the tick at once, ``handle_line``)."""
+        if any(port.firmware.state.move is not None for port in self.ports.values()):
+            return TICK_S
+        upcoming = [
+            at - now
+            for port in self.ports.values()
+            for at in (port.schedule.disconnect_at_s, port.schedule.reboot_at_s)
+            if at is not None
+        ]
+        return min(max(min(upcoming, default=IDLE_TICK_S), TICK_S), IDLE_TICK_S)
 
     def _tick(self, now: float) -> None:
         for port in self.ports.values():
@@ -416,7 +450,11 @@ class Emulator:
         """
         port = self._port(robot_id)
         with self.lock:
-            return port.execute(line, self._advance())
+            reply = port.execute(line, self._advance())
+            if self._tick_idle and port.firmware.state.move is not None:
+                self._tick_idle = False
+                self._wake_tick.set()  # its position loop starts now, not at an idle tick
+            return reply
 
     # --- faults -----------------------------------------------------------------------------
 
@@ -497,3 +535,12 @@ class Emulator:
         except KeyError:
             known = ", ".join(map(str, self.ports)) or "none (not started)"
             raise KeyError(f"no emulated robot {robot_id} (robots: {known})") from None
+
+
+def _pause(stop: threading.Event, seconds: float) -> None:
+    """Wait ``seconds`` of link time: a short one slept (a timed wait on an Event costs twice
+    the CPU of a sleep), a long one (a stall) on ``stop`` so a shutdown cuts it short."""
+    if seconds < SLEEP_UNDER_S:
+        time.sleep(seconds)
+    else:
+        stop.wait(seconds)
