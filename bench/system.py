@@ -16,14 +16,16 @@ lab PC), and the bench prints, from what it hears on the bus:
   (time-triggered actuation, issue #12), and the late and expired commands the drivers counted;
 - capture instants skipped by the emulator's cameras (per camera Σ(round(Δstamp/T) − 1)),
   pose sets lost (gaps in ``seq``), commands retried/failed;
-- CPU use of each node process and of the emulator's camera processes (``/proc/<pid>/stat``,
-  % of one core).
+- CPU of each part of the lab (cores: CPU seconds per wall second, from every node's
+  ``node/*/stats`` and this process, which holds the supervisor and the hub) and the total
+  against the budget of issue #19: ≤ 0.8 core for the lab, ≤ 0.05 for each small node.
 
 It also times, in this process, what the emulator's cameras cost per frame set (render and
 JPEG encode of both cameras) and the JPEG decode in the vision node, to separate the inherent
 image work from loop overhead. Goals (issue #12), printed with ✓/✗: write jitter p99 ≤ 2 ms
 quiet and ≤ 3 ms with ``--load 1``, late commands ≤ 0.5 % with the built-in L, no capture
-instant skipped and no pose set lost, capture → command at the driver p99 < L. Timings on a shared
+instant skipped and no pose set lost, capture → command at the driver p99 < L, the lab's CPU
+≤ 0.8 core. Timings on a shared
 2-core machine are pessimistic.
 
     OMP_NUM_THREADS=1 python bench/system.py --duration 60 --modes peer --frames jpeg --load 1
@@ -48,6 +50,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.probe
 
+from nsblab.bus.cpu import LAB_GOAL_CORES, NODE_GOAL_CORES, cores_report
 from nsblab.bus.messages import (
     FRAME_HEADER,
     LastCommand,
@@ -58,9 +61,9 @@ from nsblab.bus.messages import (
 )
 from nsblab.config import load_config
 from nsblab.system.lab import EmulatedLab
-from tests.support.probe import SHORT_MISSION, child_pids, cmdline
+from tests.support.probe import SHORT_MISSION
 
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+BIG_PARTS = ("cameras", "vision")  # their own goals are per frame (bench/render.py, vision.py)
 GOALS = ({"x": 0.80, "y": 0.95}, {"x": 0.80, "y": 1.10})
 # A busy process at normal priority: never real-time, whatever the bench itself runs at.
 BUSY = (
@@ -82,16 +85,6 @@ def stop_load(load: list[subprocess.Popen]) -> None:
         process.kill()
     for process in load:
         process.wait()
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """utime + stime of a process, s (fields 14 and 15 of /proc/<pid>/stat)."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text.rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
 class LoopProbe:
@@ -268,21 +261,6 @@ def _quantiles(values: list[float]) -> dict[str, float]:
     }
 
 
-def node_pids(lab: EmulatedLab) -> dict[str, int]:
-    pids = {c.spec.kind: c.process.pid for c in lab.supervisor.children if c.process}
-    if lab.router is not None:
-        pids["router"] = lab.router.pid
-    for pid in list(pids.values()):
-        for child in child_pids(pid):  # python -m nsblab may fork nothing; kept for daemons
-            argv = cmdline(child)
-            if "node" in argv:
-                pids[argv[argv.index("node") + 1]] = child
-    cameras = [c for c in child_pids(pids.get("emulator", -1)) if "spawn_main" in str(cmdline(c))]
-    for k, child in enumerate(cameras):  # the emulator's camera processes
-        pids[f"emulator camera {k + 1}"] = child
-    return pids
-
-
 def run_lab(
     mode: str, frames: str, duration_s: float, warmup_s: float, load: int, delay_s: float | None
 ) -> bool:
@@ -301,10 +279,9 @@ def run_lab(
         with lab:
             lab.mission("start")
             time.sleep(warmup_s)
-            pids = node_pids(lab)
             busy = start_load(load)
             try:
-                cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}
+                cpu0 = lab.cpu_sample()
                 probe.measuring = True
                 started = time.monotonic()
                 goal = 0
@@ -317,7 +294,7 @@ def run_lab(
                 probe.measuring = False
                 wall = time.monotonic() - started
                 probe.wall_s = wall
-                cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
+                cpu1 = lab.cpu_sample()
             finally:
                 stop_load(busy)
         delay_ms = lab.lab.controller.actuation_delay_s * 1e3
@@ -326,11 +303,13 @@ def run_lab(
             f"L {delay_ms:.0f} ms =="
         )
         figures = probe.figures(lab.lab.period_s)
-        _print(figures, cpu0, cpu1, wall)
-        return _print_goals(figures, load, lab.lab.controller.actuation_delay_s)
+        _print(figures)
+        cores = cores_report(cpu0, cpu1)
+        _print_cores(cores)
+        return _print_goals(figures, cores, load, lab.lab.controller.actuation_delay_s)
 
 
-def _print(figures, cpu0, cpu1, wall) -> None:
+def _print(figures: dict) -> None:
     for name, value in figures.items():
         if isinstance(value, dict):
             print(
@@ -339,13 +318,17 @@ def _print(figures, cpu0, cpu1, wall) -> None:
             )
         else:
             print(f"  {name:<44} {value:.1f}")
-    for kind in sorted(cpu0):
-        a, b = cpu0[kind], cpu1.get(kind)
-        if a is not None and b is not None:
-            print(f"  CPU {kind:<40} {100 * (b - a) / wall:6.1f} % of one core")
 
 
-def _print_goals(figures: dict, load: int, delay_s: float) -> bool:
+def _print_cores(cores: dict) -> None:
+    """Cores per budget part, the small nodes against their own goal, and the total."""
+    for part, value in cores["nodes"].items():
+        goal = "" if part in BIG_PARTS else f"   (goal ≤ {NODE_GOAL_CORES:g})"
+        print(f"  CPU {part:<40} {value:6.3f} core{goal}")
+    print(f"  CPU {'TOTAL':<40} {cores['total']:6.3f} core   (goal ≤ {LAB_GOAL_CORES:g})")
+
+
+def _print_goals(figures: dict, cores: dict, load: int, delay_s: float) -> bool:
     """The goals of issue #12 with ✓/✗; True if all are met."""
     jitter_p99 = figures[JITTER]["p99"]
     jitter_goal = 2.0 if load == 0 else 3.0
@@ -356,6 +339,7 @@ def _print_goals(figures: dict, load: int, delay_s: float) -> bool:
         ("no capture instant skipped", figures[SKIPPED] == 0),
         ("no pose set lost", figures["pose sets lost"] == 0),
         (f"capture → driver p99 < L = {delay_s * 1e3:.0f} ms", to_driver_p99 < delay_s * 1e3),
+        (f"lab CPU ≤ {LAB_GOAL_CORES:g} core", cores["total"] <= LAB_GOAL_CORES),
     ]
     print("  goals:")
     for text, met in goals:

@@ -9,8 +9,10 @@ after its instant is written at once and counted ``late``; one superseded, overd
 the timeout, or beyond ``HOLD_LIMIT_S`` (the clocks are out of step) is never written and
 counted ``expired``. A command without ``apply_at`` is written at once, as before.
 
-In the spare time between instants the worker polls odometry (``H``) and proximity (``N``), only
-when the poll can finish before the next instant. A robot is stopped — and held stopped until a
+In the spare time between instants the worker polls odometry (``H``) or proximity (``N``), one of
+them a period (each every second period: only the monitor and the records read them, and every
+exchange costs CPU on both ends of the link), only when the poll can finish before the next
+instant. A robot is stopped — and held stopped until a
 fresh command arrives — when no command has taken effect for ``command_timeout_periods``
 periods after the newest one's instant; every robot is stopped at once on e-stop (latched
 until reset; held commands are dropped) and on shutdown, never waiting for an instant. A robot
@@ -185,7 +187,7 @@ class RobotWorker:
             if time.monotonic() >= self._next_poll:
                 if self._has_spare_time():
                     self._poll_sensors()
-                self._next_poll = time.monotonic() + self.period_s / 2  # no spare time: later
+                self._next_poll = time.monotonic() + self.period_s  # polled or not: next period
             if time.monotonic() >= self._next_state or wrote:
                 self._publish_state()
                 self._next_state = time.monotonic() + self.period_s
