@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 Transport = Literal["pty", "tcp"]
 POLL_S = 0.02  # how often a robot thread looks at its link while it is down or booting
 IDLE_POLL_S = 0.1  # … and at its faults and stop flag otherwise (a request wakes it at once)
-IDLE_TICK_S = 0.05  # the background tick with no position move and no fault due sooner
+IDLE_TICK_S = 0.5  # the background tick with no position move and no fault due sooner
 SLEEP_UNDER_S = 0.05  # a link delay shorter than this is slept, not waited on the stop flag
 HISTORY_LENGTH = 100_000
 

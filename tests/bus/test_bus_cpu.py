@@ -19,6 +19,7 @@ from nsblab.bus.cpu import (
     pid_cpu_s,
     process_cpu_s,
     process_wall_s,
+    sample_of,
 )
 from nsblab.bus.messages import NodeStats, decode
 from nsblab.config import Lab
@@ -105,3 +106,35 @@ def test_every_node_answers_its_cpu_and_its_childrens(
     for report in reports.values():  # one process: both report its CPU and age
         assert 0 < report.cpu_s <= process_cpu_s()
         assert 0 < report.wall_s <= process_wall_s() + 0.02
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_busy_helper_reports_more_cores_than_an_idle_one(
+    make_lab: Callable[..., Lab], open_bus: Callable[..., Bus], endpoint, wait_for
+) -> None:
+    """Through a node's stats as the lab reads them: its helper processes' CPU, two rounds."""
+    spin = "while True: pass\n"
+    idle = "import time\ntime.sleep(60)\n"
+    helpers = {
+        name: subprocess.Popen([sys.executable, "-c", code])
+        for name, code in (("camera-busy", spin), ("camera-idle", idle))
+    }
+    try:
+        lab = make_lab()
+        rendezvous = endpoint()
+        node = open_bus(lab, "emulator", listen=[rendezvous])
+        node.report_children(lambda: {n: pid_cpu_s(p.pid) for n, p in helpers.items()})
+        reader = open_bus(lab, "hub", listen=["tcp/127.0.0.1:0"], connect=[rendezvous])
+        assert reader.wait_queryable(reader.keys.stats("emulator"), 5.0)
+        time.sleep(0.3)  # both interpreters past their start-up
+        first = sample_of(reader.all_stats())
+        time.sleep(1.0)
+        last = sample_of(reader.all_stats())
+    finally:
+        for process in helpers.values():
+            process.kill()
+            process.wait()
+    cores = cores_between(first, last)
+    assert cores["camera-idle"] < 0.05
+    assert cores["camera-busy"] > cores["camera-idle"] + 0.1  # a share of a core, even on a busy PC
+    assert cores["camera-busy"] <= 1.05  # one thread: never more than one core

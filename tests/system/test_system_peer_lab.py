@@ -8,6 +8,7 @@ file order and each leaves the lab running for the next.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -88,6 +89,17 @@ def test_the_run_reports_its_loop_figures(lab: EmulatedLab) -> None:
     line = loop_line(loop)
     assert line.startswith(f"delay {loop['actuation_delay_ms']:.0f} ms ({loop['compensation']}); ")
     assert f"late {late['count']} of {late['written']} " in line and "held" in line
+
+
+def test_the_run_reports_the_cpu_of_every_node(lab: EmulatedLab) -> None:
+    """summary.json's ``loop.cpu_cores``: every budget part of the lab, and their total."""
+    cores = lab.measure_cpu()
+    assert cores is not None, "no CPU figures after a mission"
+    parts = {"cameras", "vision", "emulator", "driver", "controller", "supervisor"}
+    assert set(cores["nodes"]) == parts, cores
+    assert all(value > 0 for value in cores["nodes"].values()), cores  # each did some work
+    assert cores["total"] == pytest.approx(sum(cores["nodes"].values()), abs=0.005)
+    assert cores["total"] <= (os.cpu_count() or 1)  # CPU per wall second: never above the cores
 
 
 def test_a_paused_mission_is_reported_paused_and_resumes(lab: EmulatedLab, seen: Observer) -> None:
