@@ -107,7 +107,11 @@ class _Projector:
         known = self._projected.get(id(xyz))
         if known is not None and known[0] is xyz:
             return known[1]
-        uv = self.camera.canvas_project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
+        seen = self.camera.frame_pixels.get(id(xyz))  # projected for the frame's regions
+        canvas_px = seen[1] if seen is not None and seen[0] is xyz else None
+        if canvas_px is None:
+            canvas_px = self.camera.canvas_project(xyz)
+        uv = canvas_px * self.affine[0, 0] + self.affine[:2, 2]  # the affine is a scale, shift
         self._projected[id(xyz)] = (xyz, uv)
         return uv
 
@@ -126,6 +130,8 @@ class VirtualCamera(CameraGeometry):
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
         self._homographies: dict[float, np.ndarray] = {}
+        # this frame's items' points (id → points, canvas pixels), projected once for regions
+        self.frame_pixels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
@@ -537,8 +543,14 @@ class VirtualCamera(CameraGeometry):
         pad = self._pad
         width, height = self._canvas_size
         boxes: list[list] = []
+        self.frame_pixels = {}
         for exposure in groups:
-            uv = self.canvas_project(np.vstack([i.points() for s in exposure.instants for i in s]))
+            arrays = [i.points() for s in exposure.instants for i in s]
+            uv = self.canvas_project(np.vstack(arrays))
+            start = 0
+            for points in arrays:
+                self.frame_pixels[id(points)] = (points, uv[start : start + len(points)])
+                start += len(points)
             (lx, ly), (hx, hy) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
             rx, ry = (math.ceil(abs(d) / 2) for d in exposure.smear)  # each drawing's smear
             cx0, cy0 = math.floor(lx) - 1, math.floor(ly) - 1

@@ -128,7 +128,6 @@ class Prism:
         self._points[n:, :2] = footprint
         self._points[:n, 2] = z0
         self._points[n:, 2] = z1
-        self._bottom, self._top = self._points[:n], self._points[n:]
         self._hull_on: tuple[object, np.ndarray] | None = None  # (to_canvas, hull): draw, cover
 
     def points(self) -> np.ndarray:
@@ -139,22 +138,22 @@ class Prism:
         return (self.footprint.tobytes(), self.z0, self.z1, self.top, self.side)
 
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
-        top = to_canvas(self._top)
+        seen = to_canvas(self._points)  # the bottom's then the top's (one projection)
         if self.side is not None and self.z1 > self.z0:
-            fill(canvas, self._hull(top, to_canvas), self.side)
-        fill(canvas, top, self.top)
+            fill(canvas, self._hull(seen, to_canvas), self.side)
+        fill(canvas, seen[len(self.footprint) :], self.top)
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
-        top = to_canvas(self._top)
-        fill(mask, self._hull(top, to_canvas) if self.z1 > self.z0 else top, value)
+        seen = to_canvas(self._points)
+        top = seen[len(self.footprint) :]
+        fill(mask, self._hull(seen, to_canvas) if self.z1 > self.z0 else top, value)
 
-    def _hull(self, top: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
+    def _hull(self, seen: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
         """The image of the prism's sides and top: the hull of its bottom's and top's images
-        (kept for the canvas it was last drawn on: a region draws, then covers)."""
+        ``seen`` (kept for the canvas it was last drawn on: a region draws, then covers)."""
         if self._hull_on is not None and self._hull_on[0] is to_canvas:
             return self._hull_on[1]
-        bottom = to_canvas(self._bottom)
-        hull = cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
+        hull = cv2.convexHull(seen.astype(np.float32))[:, 0]
         self._hull_on = (to_canvas, hull)
         return hull
 
