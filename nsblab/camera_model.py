@@ -57,17 +57,16 @@ REFERENCE_FIRST_ID = 20  # reference markers take ids from here up, skipping the
 
 def marker_corners(x: float, y: float, z: float, phi: float, size_m: float) -> np.ndarray:
     """Floor coordinates (4, 3) of a marker's corners in OpenCV order (see module docstring)."""
-    up = np.array([math.cos(phi), math.sin(phi)])
-    right = np.array([math.sin(phi), -math.cos(phi)])
+    c, s = math.cos(phi), math.sin(phi)  # up (c, s), right (s, −c); in floats: 6× cheaper
     half = size_m / 2
-    centre = np.array([x, y])
-    corners = [
-        centre + half * (up - right),
-        centre + half * (up + right),
-        centre + half * (right - up),
-        centre - half * (up + right),
-    ]
-    return np.array([[c[0], c[1], z] for c in corners])
+    return np.array(
+        [
+            [x + half * (c - s), y + half * (s + c), z],  # centre + half (up − right)
+            [x + half * (c + s), y + half * (s - c), z],  # centre + half (up + right)
+            [x + half * (s - c), y + half * (-c - s), z],  # centre + half (right − up)
+            [x - half * (c + s), y - half * (s - c), z],  # centre − half (up + right)
+        ]
+    )
 
 
 def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
