@@ -81,7 +81,8 @@ def main() -> None:
     lab = load_config("paper")
     configured = lab.cameras[0]
     camera = configured.model_copy(update={"sensor": configured.sensor or SensorModel()})
-    print(f"== camera frame cost, {camera.width}×{camera.height}, process CPU, median (max) ==")
+    size = f"{camera.width}×{camera.height}"
+    print(f"== camera frame cost, {size}, process CPU, median (best, max) ==")
     for motion in ("still", "driving"):
         cam = VirtualCamera(camera, lab, seed=1)
         costs = stage_costs(cam, lab, motion == "driving", args.frames)
@@ -90,7 +91,8 @@ def main() -> None:
         )
         total = float(np.median(costs["total"]))
         print(
-            f"  {motion:<8} render+sensor+JPEG {total:5.2f} ms (max {np.max(costs['total']):5.1f})"
+            f"  {motion:<8} render+sensor+JPEG {total:5.2f} ms"
+            f" (best {np.min(costs['total']):5.2f}, max {np.max(costs['total']):5.1f})"
             f"   [{stages}]   goal ≤ {GOAL_HERE_MS:.0f} ms here: ratio {total / GOAL_HERE_MS:.2f}"
             f"   (author's machine ≈ {total * 1.6:4.1f} of {GOAL_AUTHOR_MS:.0f} ms)"
         )
