@@ -179,16 +179,14 @@ class Card:
     def texture_to_floor(self) -> np.ndarray:
         """3×3 map from texture pixel coordinates (col, row, 1) to floor (x, y, 1) on the card."""
         rows, cols = self.texture.shape[:2]
-        up = np.array([math.cos(self.phi), math.sin(self.phi)])
-        right = np.array([math.sin(self.phi), -math.cos(self.phi)])
+        c, s = math.cos(self.phi), math.sin(self.phi)  # up (c, s), right (s, −c): in floats
         step_a, step_b = self.side_m / cols, self.side_m / rows
         a0 = 0.5 * step_a - self.side_m / 2  # texel centres: (j + ½) / N of the side
         b0 = self.side_m / 2 - 0.5 * step_b
-        origin = np.array([self.x, self.y]) + a0 * right + b0 * up
         return np.array(
             [
-                [right[0] * step_a, -up[0] * step_b, origin[0]],
-                [right[1] * step_a, -up[1] * step_b, origin[1]],
+                [s * step_a, -c * step_b, self.x + a0 * s + b0 * c],
+                [-c * step_a, -s * step_b, self.y + a0 * -c + b0 * s],
                 [0.0, 0.0, 1.0],
             ]
         )
