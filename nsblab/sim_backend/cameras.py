@@ -399,7 +399,7 @@ class VirtualCamera(CameraGeometry):
         canvas = None if self._maps is None else self._static_canvas.copy()
         fixed = self._obstacles
         redrawn, parts, drawn = [], [], {}
-        for (x0, y0, x1, y1), inner, core, members in self._clusters(groups):
+        for (x0, y0, x1, y1), inner, core, members, cores in self._clusters(groups):
             if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
             key = ((x0, y0, x1, y1), core, tuple(m.key() for m in members))
@@ -407,7 +407,7 @@ class VirtualCamera(CameraGeometry):
                 region = self._drawn[key][0]
             else:
                 near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
-                region = self._draw_region(members, near, (x0, y0, x1, y1), core)
+                region = self._draw_region(members, near, (x0, y0, x1, y1), core, cores)
             drawn[key] = (region, members)  # the members hold what the key names by id
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
@@ -447,32 +447,51 @@ class VirtualCamera(CameraGeometry):
         fixed: list[Prism],
         box: tuple[int, int, int, int],
         core: tuple[int, int, int, int],
+        cores: list[tuple[int, int, int, int]] | None = None,
     ) -> np.ndarray:
         """Objects and the ``fixed`` items near them drawn over the raw static scene of a
         region ``box``, supersampled over its ``core`` (the box that holds the objects: the
         rest of the region is the static scene), each moving object smeared; then the optics.
 
+        With no fixed items and the members' own ``cores`` apart, each member is supersampled
+        over its own core only (what lies between them is the static scene: the same pixels).
         The region is drawn at the most instants of any member, and the drawings averaged.
         """
         x0, y0, x1, y1 = box
-        background = supersampled(self._raw[core[1] : core[3], core[0] : core[2]])
-        to_canvas = _Projector(self, core[0], core[1], SUPERSAMPLE)
+        parts = [(members, core)]
+        if cores is not None and not fixed and all(map(nonempty, cores)) and _apart(cores):
+            parts = [([m], c) for m, c in zip(members, cores, strict=True)]
+        backgrounds = [
+            (
+                supersampled(self._raw[c[1] : c[3], c[0] : c[2]]),
+                _Projector(self, c[0], c[1], SUPERSAMPLE),
+            )
+            for _, c in parts
+        ]
         count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
-            drawn = [m.instants[k * len(m.instants) // count] for m in members]
-            items = sorted([i for d in drawn for i in d] + fixed, key=lambda i: i.height)
-            canvas = background.copy() if count > 1 else background
-            for item in items:
-                item.draw(canvas, to_canvas)
-            linear = self._canvas_light(canvas)
             region = self._raw_light[y0:y1, x0:x1].copy()
-            inner = _within(core, box)
-            region[inner] = self._area(linear, core)
-            for member, own in zip(members, drawn, strict=True):
-                kernel = line_kernel(member.smear)
-                if kernel is not None:
-                    region += self._smear(linear, region, items, own, kernel, to_canvas, box, core)
+            drawings = []
+            for (group, part), (background, to_canvas) in zip(parts, backgrounds, strict=True):
+                drawn = [m.instants[k * len(m.instants) // count] for m in group]
+                items = sorted([i for d in drawn for i in d] + fixed, key=lambda i: i.height)
+                canvas = background.copy() if count > 1 else background
+                for item in items:
+                    item.draw(canvas, to_canvas)
+                linear = self._canvas_light(canvas)
+                region[_within(part, box)] = self._area(linear, part)
+                drawings.append((group, part, to_canvas, drawn, items, linear))
+            smears = []  # each from the drawn region, before any is added
+            for group, part, to_canvas, drawn, items, linear in drawings:
+                for member, own in zip(group, drawn, strict=True):
+                    kernel = line_kernel(member.smear)
+                    if kernel is not None:
+                        smears.append(
+                            self._smear(linear, region, items, own, kernel, to_canvas, box, part)
+                        )
+            for smear in smears:
+                region += smear
             total = region if total is None else cv2.add(total, region, dtype=cv2.CV_32F)
         if count > 1:
             total = total * np.float32(1.0 / count)
@@ -507,25 +526,41 @@ class VirtualCamera(CameraGeometry):
         the canvas times the mask.
         """
         x0, y0, x1, y1 = box
-        mask = np.zeros(linear.shape[:2], np.uint8)
-        mine = {id(i) for i in own}
-        for item in items:
-            item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
         inner = _within(core, box)
         alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
-        alpha[inner] = self._coverage(mask, core)
+        alone = len(own) == len(items)
+        if alone:
+            alpha[inner] = self._coverage_1x(items, core)
+        else:
+            mask = np.zeros(linear.shape[:2], np.uint8)
+            mine = {id(i) for i in own}
+            for item in items:
+                item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
+            alpha[inner] = self._coverage(mask, core)
         spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
         alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
         behind = self._raw_light[y0:y1, x0:x1]
-        if len(own) == len(items):
-            light = region - (1.0 - alpha) * behind
+        if alone:  # its light is what its core shows less the scene it hides
+            light = np.zeros_like(region)
+            light[inner] = region[inner] - (1.0 - alpha[inner]) * behind[inner]
         else:
             light = np.zeros_like(region)
             seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
             light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
         smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         return smeared - light - (spread - alpha) * behind
+
+    def _coverage_1x(self, items: list, core: tuple[int, int, int, int]) -> np.ndarray:
+        """The coverage (float32 0…1, HxW) of the box ``core`` by ``items``, antialiased at 1×:
+        for an object alone in its region α enters its smear only through K∗(α·S) − (K∗α)·S,
+        which vanishes where the scene behind, S, is flat over the smear (the floor's mottle
+        is smooth), so an edge's coverage need not be supersampled (16× the pixels)."""
+        mask = np.zeros((core[3] - core[1], core[2] - core[0]), np.uint8)
+        to_pixels = _Projector(self, core[0], core[1], 1)
+        for item in items:
+            item.cover(mask, to_pixels, 255)
+        return mask.astype(np.float32) * np.float32(1.0 / 255.0)
 
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
@@ -534,7 +569,7 @@ class VirtualCamera(CameraGeometry):
 
     def _clusters(self, groups: Iterable[Exposure]):
         """Merge groups whose padded image boxes overlap; yield (padded box, inner box, core
-        box, members).
+        box, members, each member's core).
 
         Boxes are (x0, y0, x1, y1), clipped to the image, and hold each object's smear; the
         inner box (the padded box less the blur margin) is what gets written, so every written
@@ -581,7 +616,7 @@ class VirtualCamera(CameraGeometry):
             lo_x, lo_y, hi_x, hi_y = zip(*cores, strict=True)
             core = (min(lo_x), min(lo_y), max(hi_x), max(hi_y))
             inner = self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad)
-            yield box, inner, _within_box(core, box), members
+            yield box, inner, _within_box(core, box), members, [_within_box(c, box) for c in cores]
 
     def _clip(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
         width, height = self._canvas_size
@@ -673,6 +708,14 @@ def _within(
 ) -> tuple[slice, slice]:
     """The slices of ``box``'s array that hold the box ``inner`` (inside it)."""
     return np.s_[inner[1] - box[1] : inner[3] - box[1], inner[0] - box[0] : inner[2] - box[0]]
+
+
+def _apart(boxes: list[tuple[int, int, int, int]]) -> bool:
+    """No two of the boxes overlap."""
+    return not any(
+        p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]
+        for p, q in itertools.combinations(boxes, 2)
+    )
 
 
 def _within_box(

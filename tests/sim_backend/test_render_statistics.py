@@ -53,7 +53,7 @@ def full_frame(cam: VirtualCamera, world: World, t: float) -> np.ndarray:
     whole frame, the optics over the whole frame, the mosaic read out whole, encoded whole."""
     groups = cam._world_groups(world)
     members, cores = [], []
-    for _, _, core, cluster in cam._clusters(groups):
+    for _, _, core, cluster, _ in cam._clusters(groups):
         members += cluster
         cores.append(core)
     core = (*np.min(cores, axis=0)[:2].tolist(), *np.max(cores, axis=0)[2:].tolist())
