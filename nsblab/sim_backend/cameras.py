@@ -468,6 +468,7 @@ class VirtualCamera(CameraGeometry):
             )
             for _, c in parts
         ]
+        shared = len(parts) > 1
         count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
@@ -488,7 +489,9 @@ class VirtualCamera(CameraGeometry):
                     kernel = line_kernel(member.smear)
                     if kernel is not None:
                         smears.append(
-                            self._smear(linear, region, items, own, kernel, to_canvas, box, part)
+                            self._smear(
+                                linear, region, items, own, kernel, to_canvas, box, part, shared
+                            )
                         )
             for smear in smears:
                 region += smear
@@ -515,52 +518,39 @@ class VirtualCamera(CameraGeometry):
         to_canvas: _Projector,
         box: tuple[int, int, int, int],
         core: tuple[int, int, int, int],
+        shared: bool = False,
     ) -> np.ndarray:
         """What smearing one object of a drawn region adds to it: K∗P − P − (K∗α − α)·S.
 
         ``linear`` is the supersampled 16-bit linear canvas of the region's ``core`` and
         ``region`` the region's light, ``items`` all it shows (in drawing order), ``own`` the
         object's. Its silhouette mask (what of it is seen: later, higher items hide it) gives
-        its coverage α. Its light P is region − (1 − α)·S when it is all the region shows (S
-        is then what the canvas holds beside it, pixel by pixel), else the area average of
-        the canvas times the mask.
+        its coverage α. Its light P is region − (1 − α)·S when it is all its ``core`` shows (S
+        is then what the canvas holds beside it, pixel by pixel; ``shared``: other objects are
+        drawn beside the core), else the area average of the canvas times the mask.
         """
         x0, y0, x1, y1 = box
+        mask = np.zeros(linear.shape[:2], np.uint8)
+        mine = {id(i) for i in own}
+        for item in items:
+            item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
         inner = _within(core, box)
         alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
-        alone = len(own) == len(items)
-        if alone:
-            alpha[inner] = self._coverage_1x(items, core)
-        else:
-            mask = np.zeros(linear.shape[:2], np.uint8)
-            mine = {id(i) for i in own}
-            for item in items:
-                item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
-            alpha[inner] = self._coverage(mask, core)
+        alpha[inner] = self._coverage(mask, core)
         spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
         alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
         behind = self._raw_light[y0:y1, x0:x1]
-        if alone:  # its light is what its core shows less the scene it hides
-            light = np.zeros_like(region)
-            light[inner] = region[inner] - (1.0 - alpha[inner]) * behind[inner]
+        if len(own) == len(items):
+            light = region - (1.0 - alpha) * behind
+            if shared:  # the rest of the region shows other objects
+                light = _only(light, inner)
         else:
             light = np.zeros_like(region)
             seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
             light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
         smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         return smeared - light - (spread - alpha) * behind
-
-    def _coverage_1x(self, items: list, core: tuple[int, int, int, int]) -> np.ndarray:
-        """The coverage (float32 0…1, HxW) of the box ``core`` by ``items``, antialiased at 1×:
-        for an object alone in its region α enters its smear only through K∗(α·S) − (K∗α)·S,
-        which vanishes where the scene behind, S, is flat over the smear (the floor's mottle
-        is smooth), so an edge's coverage need not be supersampled (16× the pixels)."""
-        mask = np.zeros((core[3] - core[1], core[2] - core[0]), np.uint8)
-        to_pixels = _Projector(self, core[0], core[1], 1)
-        for item in items:
-            item.cover(mask, to_pixels, 255)
-        return mask.astype(np.float32) * np.float32(1.0 / 255.0)
 
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
@@ -716,6 +706,13 @@ def _apart(boxes: list[tuple[int, int, int, int]]) -> bool:
         p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]
         for p, q in itertools.combinations(boxes, 2)
     )
+
+
+def _only(image: np.ndarray, inner: tuple[slice, slice]) -> np.ndarray:
+    """``image`` zero outside the slices ``inner``."""
+    out = np.zeros_like(image)
+    out[inner] = image[inner]
+    return out
 
 
 def _within_box(
