@@ -37,8 +37,8 @@ def cameras(lab):
 
 
 @pytest.fixture(scope="module")
-def calibrations(lab):
-    return calibrate_virtual(lab, seed=7)
+def calibrations(paper_calibrations):
+    return paper_calibrations
 
 
 def _fully_in_view(camera: VirtualCamera, corners: np.ndarray, margin_px: float) -> bool:

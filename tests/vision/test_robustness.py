@@ -10,7 +10,6 @@ from nsblab.camera_model import marker_corners
 from nsblab.config import load_config
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.world import World
-from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.sources import FileSource, Frame
@@ -27,8 +26,8 @@ def cameras(lab):
 
 
 @pytest.fixture(scope="module")
-def calibrations(lab):
-    return calibrate_virtual(lab, seed=1)
+def calibrations(paper_calibrations):
+    return paper_calibrations
 
 
 @pytest.fixture(scope="module")

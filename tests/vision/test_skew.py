@@ -16,7 +16,6 @@ import pytest
 from nsblab.config import load_config
 from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World
-from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.node import StatusWindow
 from nsblab.vision.pairing import FramePairer
@@ -46,8 +45,8 @@ def lab():
 
 
 @pytest.fixture(scope="module")
-def calibrations(lab):
-    return calibrate_virtual(lab, seed=11)
+def calibrations(paper_calibrations):
+    return paper_calibrations
 
 
 def drive(lab, speed_m_s: float = 0.15) -> tuple[list[list[Frame]], list[np.ndarray]]:
