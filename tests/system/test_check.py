@@ -279,7 +279,10 @@ def robot_on(link: str):
     return lab.robots[0].model_copy(update={"link": link})
 
 
-def test_silent_link_is_red_naming_the_url(silent_pty: str) -> None:
+def test_silent_link_is_red_naming_the_url(
+    silent_pty: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(check, "LINK_TIMEOUT_S", 0.1)  # nothing will come: no need to wait long
     result = check.link_line(robot_on(silent_pty))
     assert result.status == "FAIL"
     assert silent_pty in result.detail and "no valid 'b' reply to B in 3 tries" in result.detail
@@ -317,7 +320,8 @@ def test_missing_camera_device_says_which_and_why(tmp_path: Path) -> None:
 def test_calibration_over_its_limits_names_each_problem(tmp_path: Path) -> None:
     lab = load_config("paper")
     camera = lab.cameras[0]
-    calibration = calibrate_virtual(lab)[camera.id]
+    # only the camera under test is fitted (a fit costs about a second of CPU)
+    calibration = calibrate_virtual(lab.model_copy(update={"cameras": [camera]}))[camera.id]
     assert check.calibration_problems(camera, calibration) == []
     calibration.rms_px, calibration.outliers = 1.8, [27]
     calibration.markers_used = calibration.markers_used[:5]
