@@ -96,7 +96,17 @@ def serial_link() -> Iterator[Callable[..., serial.SerialBase]]:
 
     yield open_url
     for port in opened:
-        port.close()
+        _close_now(port)
+
+
+def _close_now(port: serial.SerialBase) -> None:
+    """Close a port; a socket:// one without pyserial's 0.3 s pause "for quick reconnects"
+    (its close() sleeps while the port is open; a test's teardown never reconnects)."""
+    sock = getattr(port, "_socket", None)
+    if port.is_open and sock is not None:
+        sock.close()
+        port._socket, port.is_open = None, False
+    port.close()
 
 
 @pytest.fixture
