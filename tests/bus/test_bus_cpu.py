@@ -108,6 +108,7 @@ def test_every_node_answers_its_cpu_and_its_childrens(
         assert 0 < report.wall_s <= process_wall_s() + 0.02
 
 
+@pytest.mark.slow  # two real processes (one spinning a core) and 1.3 s of wall clock
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_busy_helper_reports_more_cores_than_an_idle_one(
     make_lab: Callable[..., Lab], open_bus: Callable[..., Bus], endpoint, wait_for
