@@ -308,8 +308,8 @@ def test_missing_camera_device_says_which_and_why(tmp_path: Path) -> None:
     lab = load_config("paper")
     camera = lab.cameras[0].model_copy(update={"source": "/dev/video99", "calibration": None})
     lines = check.check_cameras(
-        lab.model_copy(update={"cameras": [camera]}), tmp_path, None, 0.5, markers=True
-    )
+        lab.model_copy(update={"cameras": [camera]}), tmp_path, None, 0.1, markers=True
+    )  # a short watch: a missing device delivers nothing however long it is watched
     by_item = {x.item: x for x in lines}
     assert by_item["camera left"].status == "FAIL"
     assert "/dev/video99: no such device" in by_item["camera left"].detail
