@@ -76,9 +76,11 @@ def test_none_really_saturates_where_sequential_keeps_the_limits(compare_run):
             assert summary["max_wheel_speed_m_s"] <= CLAMP + 1e-9, label
 
 
-def test_compare_states_the_physical_limit_the_world_clamps_to(compare_run):
-    out, runs = compare_run
-    table = (out / "compare.md").read_text(encoding="utf-8")
+def test_compare_states_the_physical_limit_the_world_clamps_to(tmp_path):
+    # the statement comes from the lab, not the motion: a short comparison says it as well
+    assert main(["sim", "--compare", "--duration", "0.5", "--out", str(tmp_path)]) == 0
+    runs = {"none": json.loads((tmp_path / "none" / "summary.json").read_text("utf-8"))}
+    table = (tmp_path / "compare.md").read_text(encoding="utf-8")
     assert (
         "The world clamps wheels to the robot's physical limit ±1.016 m/s (127 units);"
         " controller limit ±0.15 m/s, v_max 0.15 m/s." in table
