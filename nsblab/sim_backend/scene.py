@@ -18,7 +18,8 @@ The scene
   (φ = 90°); a card above the floor stands on a grey block.
 
 Drawable items have ``points()`` (floor points that bound them, for the renderer's regions),
-a ``height`` (items are drawn from low to high), ``draw(canvas, to_canvas)`` and
+``key()`` (what their drawing depends on: a renderer reuses the drawing of an unchanged one), a
+``height`` (items are drawn from low to high), ``draw(canvas, to_canvas)`` and
 ``cover(mask, to_canvas, value)`` (its silhouette in a one-channel mask); ``to_canvas`` is the
 renderer's floor → canvas-pixel projection (``ToCanvas``). A scene object as one exposure sees
 it is an ``Exposure``: its items at a few instants and its image travel.
@@ -92,16 +93,17 @@ def card_texture(dictionary: str, marker_id: int, quiet_cells: int) -> np.ndarra
 
 
 def circle(x: float, y: float, radius: float, n: int = CIRCLE_VERTICES) -> np.ndarray:
+    return _unit_circle(n) * radius + np.array([x, y])
+
+
+@lru_cache(maxsize=8)
+def _unit_circle(n: int) -> np.ndarray:
     angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    return np.stack([x + radius * np.cos(angles), y + radius * np.sin(angles)], axis=1)
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
 
 def rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
-
-
-def at_height(xy: np.ndarray, z: float) -> np.ndarray:
-    return np.column_stack([xy, np.full(len(xy), z)])
 
 
 # --- drawable items -------------------------------------------------------------------------
@@ -120,24 +122,40 @@ class Prism:
     ) -> None:
         self.footprint, self.z0, self.z1, self.top, self.side = footprint, z0, z1, top, side
         self.height = z1
+        n = len(footprint)  # bottom then top, filled in place (built per robot per frame)
+        self._points = np.empty((2 * n, 3))
+        self._points[:n, :2] = footprint
+        self._points[n:, :2] = footprint
+        self._points[:n, 2] = z0
+        self._points[n:, 2] = z1
+        self._hull_on: tuple[object, np.ndarray] | None = None  # (to_canvas, hull): draw, cover
 
     def points(self) -> np.ndarray:
-        return np.vstack([at_height(self.footprint, self.z0), at_height(self.footprint, self.z1)])
+        return self._points
+
+    def key(self) -> tuple:
+        """What the prism's drawing depends on (equal keys: the same drawing)."""
+        return (self.footprint.tobytes(), self.z0, self.z1, self.top, self.side)
 
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
-        top = to_canvas(at_height(self.footprint, self.z1))
+        seen = to_canvas(self._points)  # the bottom's then the top's (one projection)
         if self.side is not None and self.z1 > self.z0:
-            fill(canvas, self._hull(top, to_canvas), self.side)
-        fill(canvas, top, self.top)
+            fill(canvas, self._hull(seen, to_canvas), self.side)
+        fill(canvas, seen[len(self.footprint) :], self.top)
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
-        top = to_canvas(at_height(self.footprint, self.z1))
-        fill(mask, self._hull(top, to_canvas) if self.z1 > self.z0 else top, value)
+        seen = to_canvas(self._points)
+        top = seen[len(self.footprint) :]
+        fill(mask, self._hull(seen, to_canvas) if self.z1 > self.z0 else top, value)
 
-    def _hull(self, top: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
-        """The image of the prism's sides and top: the hull of its bottom's and top's images."""
-        bottom = to_canvas(at_height(self.footprint, self.z0))
-        return cv2.convexHull(np.vstack([bottom, top]).astype(np.float32))[:, 0]
+    def _hull(self, seen: np.ndarray, to_canvas: ToCanvas) -> np.ndarray:
+        """The image of the prism's sides and top: the hull of its bottom's and top's images
+        ``seen`` (kept for the canvas it was last drawn on: a region draws, then covers)."""
+        if self._hull_on is not None and self._hull_on[0] is to_canvas:
+            return self._hull_on[1]
+        hull = cv2.convexHull(seen.astype(np.float32))[:, 0]
+        self._hull_on = (to_canvas, hull)
+        return hull
 
 
 class Card:
@@ -148,23 +166,27 @@ class Card:
     ) -> None:
         self.texture, self.x, self.y, self.z, self.phi, self.side_m = texture, x, y, z, phi, side_m
         self.height = z
+        self._corners = marker_corners(x, y, z, phi, side_m)
 
     def points(self) -> np.ndarray:
-        return marker_corners(self.x, self.y, self.z, self.phi, self.side_m)
+        return self._corners
+
+    def key(self) -> tuple:
+        """What the card's drawing depends on; the texture by identity (whoever keeps keys
+        keeps the card, so that no other texture takes its id)."""
+        return (id(self.texture), self.x, self.y, self.z, self.phi, self.side_m)
 
     def texture_to_floor(self) -> np.ndarray:
         """3×3 map from texture pixel coordinates (col, row, 1) to floor (x, y, 1) on the card."""
         rows, cols = self.texture.shape[:2]
-        up = np.array([math.cos(self.phi), math.sin(self.phi)])
-        right = np.array([math.sin(self.phi), -math.cos(self.phi)])
+        c, s = math.cos(self.phi), math.sin(self.phi)  # up (c, s), right (s, −c): in floats
         step_a, step_b = self.side_m / cols, self.side_m / rows
         a0 = 0.5 * step_a - self.side_m / 2  # texel centres: (j + ½) / N of the side
         b0 = self.side_m / 2 - 0.5 * step_b
-        origin = np.array([self.x, self.y]) + a0 * right + b0 * up
         return np.array(
             [
-                [right[0] * step_a, -up[0] * step_b, origin[0]],
-                [right[1] * step_a, -up[1] * step_b, origin[1]],
+                [s * step_a, -c * step_b, self.x + a0 * s + b0 * c],
+                [-c * step_a, -s * step_b, self.y + a0 * -c + b0 * s],
                 [0.0, 0.0, 1.0],
             ]
         )
@@ -179,16 +201,16 @@ class Card:
             return
         shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
         warp = shift @ to_canvas.homography(self.z) @ self.texture_to_floor()
-        patch = canvas[y0:y1, x0:x1].copy()
-        cv2.warpPerspective(
-            self.texture,
-            warp,
-            (x1 - x0, y1 - y0),
-            dst=patch,
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_TRANSPARENT,
+        # Warped with its edge texels repeated and copied inside its outline (the canvas
+        # pixels whose centres it covers): a transparent border costs 3× as much.
+        face = cv2.warpPerspective(
+            self.texture, warp, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, **_edge(self.texture)
         )
-        canvas[y0:y1, x0:x1] = patch
+        if face.ndim < canvas.ndim:  # a grey texture, warped at a third of the cost
+            face = cv2.cvtColor(face, cv2.COLOR_GRAY2BGR)
+        inside = np.zeros(face.shape[:2], np.uint8)
+        fill(inside, corners - [x0, y0], 255, antialiased=False)
+        cv2.copyTo(face, inside, canvas[y0:y1, x0:x1])
 
     def cover(self, mask: np.ndarray, to_canvas: ToCanvas, value: int) -> None:
         fill(mask, to_canvas(self.points()), value)
@@ -203,9 +225,35 @@ class Exposure:
     instants: list[list]
     smear: tuple[float, float] = (0.0, 0.0)
 
+    def key(self) -> tuple:
+        """What the exposure's drawing depends on (see the items' ``key``)."""
+        return (self.smear, tuple(tuple(i.key() for i in items) for items in self.instants))
+
     def restaged(self, item: Callable[[object], object]) -> Exposure:
         """The same exposure with each item replaced by ``item(item)``."""
         return Exposure([[item(i) for i in items] for items in self.instants], self.smear)
+
+
+_EDGES: dict[int, tuple[np.ndarray, dict]] = {}  # id → (texture, its border): a few textures
+
+
+def _edge(texture: np.ndarray) -> dict:
+    """The warp's border for a texture: its edge texels repeated. A uniform edge (a marker's
+    border or quiet zone) repeated is a constant, which OpenCV warps with ~1.5× cheaper."""
+    known = _EDGES.get(id(texture))
+    if known is not None and known[0] is texture:
+        return known[1]
+    if len(_EDGES) > 256:  # blank cards are new textures each frame
+        _EDGES.clear()
+    _EDGES[id(texture)] = (texture, _border(texture))
+    return _EDGES[id(texture)][1]
+
+
+def _border(texture: np.ndarray) -> dict:
+    ring = np.concatenate([texture[0], texture[-1], texture[:, 0], texture[:, -1]])
+    if (ring == ring[0]).all():
+        return {"borderMode": cv2.BORDER_CONSTANT, "borderValue": ring[0].tolist()}
+    return {"borderMode": cv2.BORDER_REPLICATE}
 
 
 def nonempty(box: tuple[int, int, int, int]) -> bool:
@@ -213,11 +261,17 @@ def nonempty(box: tuple[int, int, int, int]) -> bool:
     return x1 > x0 and y1 > y0
 
 
-def fill(canvas: np.ndarray, points: np.ndarray, colour: tuple[int, int, int] | int) -> None:
+def fill(
+    canvas: np.ndarray,
+    points: np.ndarray,
+    colour: tuple[int, int, int] | int,
+    antialiased: bool = True,
+) -> None:
     """Fill a convex polygon given in canvas pixels, with 1/16-pixel vertex precision."""
     shift = 4
     pts = np.round(points * (1 << shift)).astype(np.int32)
-    cv2.fillConvexPoly(canvas, pts, colour, lineType=cv2.LINE_AA, shift=shift)
+    line = cv2.LINE_AA if antialiased else cv2.LINE_8
+    cv2.fillConvexPoly(canvas, pts, colour, lineType=line, shift=shift)
 
 
 # --- the floor ------------------------------------------------------------------------------
