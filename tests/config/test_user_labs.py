@@ -136,10 +136,11 @@ def test_a_missing_task_file_is_one_line_naming_it(folders, monkeypatch, capsys)
 # --- 3: a task of the wrong shape -------------------------------------------------------------
 
 
-def test_a_wrong_jacobian_is_one_line_in_sim(folders) -> None:
+def test_a_wrong_jacobian_is_one_line_in_sim(folders, monkeypatch, capsys) -> None:
     lab, elsewhere = folders
     wrong_jacobian(lab)
-    done = nsblab_cli("sim", "--config", "../lab/tether.yaml", "--no-figures", cwd=elsewhere)
+    done = nsblab_main(capsys, monkeypatch, "sim", "--config", "../lab/tether.yaml",
+                       "--no-figures", cwd=elsewhere)  # fmt: skip
     line = one_error_line(done)
     assert line.startswith(f"nsblab sim: error: {WRONG_JACOBIAN}, expected (1, 12)"), line
 
