@@ -311,6 +311,17 @@ class Vision(Strict):
     target_velocity_frames: Annotated[int, Field(ge=2)] = 5  # least-squares window (frame sets)
     detector: ArucoTuning = ArucoTuning()
     robot_velocity_frames: Annotated[int, Field(ge=2)] = 3  # pose-track window (frame sets)
+    full_search_period_s: Annotated[
+        float,
+        Field(
+            ge=0,
+            le=60,
+            description="How often (s of capture time, 0…60) every camera's whole frame is "
+            "searched while all robots and the target are tracked in windows around their "
+            "predicted places; a lost robot, a failed window or an unseen robot searches at "
+            "once. 0: the whole frame every set (no tracking).",
+        ),
+    ] = 1.0
 
 
 # --- controller -----------------------------------------------------------------------------

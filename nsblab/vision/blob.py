@@ -33,6 +33,7 @@ import numpy as np
 
 from nsblab.camera_model import camera_matrix
 from nsblab.config.schema import Intrinsics, Vision
+from nsblab.vision.frames import ArrayFrame, Box, FrameImage
 
 MAX_SUBSAMPLE = 4
 
@@ -76,13 +77,13 @@ class BlobDetector:
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
         return cv2.inRange(hsv, self.lower, self.upper)
 
-    def detect(self, image: np.ndarray) -> Blob | None:
-        if image.ndim != 3:
+    def detect(self, image: np.ndarray | FrameImage) -> Blob | None:
+        """The largest target-coloured blob within the area bounds in a whole image (frame)."""
+        frame = image if isinstance(image, FrameImage) else ArrayFrame(image)
+        k = frame.reduction(self.step)
+        small = frame.reduced(k, colour=True)  # every k-th pixel, or a k× smaller decode
+        if small is None:
             return None  # a grey image has no colour to find
-        k = self.step
-        height, width = image.shape[:2]
-        # Every k-th pixel (nearest-neighbour resize: much faster than a strided copy).
-        small = cv2.resize(image, (width // k, height // k), interpolation=cv2.INTER_NEAREST)
         # Outer contours are much cheaper than labelling the whole mask; each candidate's
         # bounding box (in full-resolution px) bounds its area from above.
         contours, _ = cv2.findContours(self.mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -96,20 +97,32 @@ class BlobDetector:
         for i in order:
             if best is not None and area[i] < best.area_px:
                 break  # cannot beat the best measured already
-            blob = self._measure(image, boxes[i])
+            x, y, w, h = boxes[i]
+            pad = 2 * k  # the candidate's box (subsampled px), padded, at full resolution
+            box = (x * k - pad, y * k - pad, (x + w) * k + pad, (y + h) * k + pad)
+            blob = self._measure(frame, box)
             if blob is not None and (best is None or blob.area_px > best.area_px):
                 best = blob
         return best
 
-    def _measure(self, image: np.ndarray, box: tuple[int, int, int, int]) -> Blob | None:
-        """The full-resolution blob inside a candidate's box (subsampled px), padded."""
-        height, width = image.shape[:2]
-        k = self.step
-        x, y, w, h = box
-        pad = 2 * k
-        x0, y0 = max(x * k - pad, 0), max(y * k - pad, 0)
-        x1, y1 = min((x + w) * k + pad, width), min((y + h) * k + pad, height)
-        return self._largest(self.mask(image[y0:y1, x0:x1]), (x0, y0), (width, height))
+    def detect_in(self, frame: FrameImage, box: Box) -> Blob | None:
+        """The largest blob inside a full-resolution window (px), None if there is none or the
+        window cuts a target-coloured region (it was placed wrong: search the whole frame)."""
+        x0, y0, x1, y1 = frame.clip(box)
+        window = frame.colour((x0, y0, x1, y1))
+        if window is None or window.size == 0:
+            return None
+        mask = self.mask(window)
+        inner = (x0 > 0, y0 > 0, x1 < frame.width, y1 < frame.height)
+        edges = (mask[:, 0], mask[0], mask[:, -1], mask[-1])
+        if any(cut and edge.any() for cut, edge in zip(inner, edges, strict=True)):
+            return None
+        return self._largest(mask, (x0, y0), frame.size)
+
+    def _measure(self, frame: FrameImage, box: Box) -> Blob | None:
+        """The full-resolution blob inside a window (px)."""
+        x0, y0, x1, y1 = frame.clip(box)
+        return self._largest(self.mask(frame.colour((x0, y0, x1, y1))), (x0, y0), frame.size)
 
     def _largest(
         self, mask: np.ndarray, offset: tuple[int, int], size: tuple[int, int]

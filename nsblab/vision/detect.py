@@ -49,7 +49,7 @@ on a shared 2-core machine), per 1280×960 pair 9.5–10.5 ms against 8.3–8.5 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -59,6 +59,7 @@ from nsblab.camera_model import aruco_dictionary, camera_matrix
 from nsblab.config.schema import ArucoTuning, Intrinsics, Vision
 from nsblab.vision.decode import decode_quad
 from nsblab.vision.edges import linear_lut, refine_images
+from nsblab.vision.frames import ArrayFrame, Box, FrameImage
 
 REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -135,19 +136,41 @@ class MarkerDetector:
         self._lut = linear_lut(vision.edge_gamma) if vision.corner_refinement == "edges" else None
         self.intrinsics = intrinsics
 
-    def detect(self, image: np.ndarray) -> list[MarkerDetection]:
+    def detect(self, image: np.ndarray | FrameImage) -> list[MarkerDetection]:
         """Markers in a BGR or grey image; corners undistorted when intrinsics are set."""
         return detect_all([self], [self.find(image)])[0]
 
-    def find(self, image: np.ndarray) -> QuadsFound:
-        """ArUco's markers in a BGR or grey image, before the corner refinement."""
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    def find(self, image: np.ndarray | FrameImage) -> QuadsFound:
+        """ArUco's markers in a whole BGR or grey image (or frame), before the corner
+        refinement; ``QuadsFound.gray`` holds every window they were measured in."""
+        frame = image if isinstance(image, FrameImage) else ArrayFrame(image)
         if self.coarse_scale < 1:
-            found = self._detect_coarse_to_fine(gray)
+            found = self._detect_coarse_to_fine(frame)
         else:
-            found = self._detect_full(gray)
+            found = self._detect_full(frame.grey())
+        return self._quads(frame, found)
+
+    def find_in_windows(
+        self, frame: FrameImage, windows: Mapping[int, Box]
+    ) -> tuple[QuadsFound, list[int]]:
+        """Each marker id searched in its own full-resolution window (px) only, with the
+        windows' detector of the coarse-to-fine search; the ids not found there."""
+        out: dict[int, list[np.ndarray]] = {}
+        missed = []
+        for marker_id, box in windows.items():
+            found: dict[int, list[np.ndarray]] = {}
+            self._detect_window(frame, box, found)
+            if found.get(marker_id):
+                for corners in found[marker_id]:
+                    _add_new(out, marker_id, corners)
+            else:
+                missed.append(marker_id)
+        return self._quads(frame, [(i, c) for i, cs in out.items() for c in cs]), missed
+
+    @staticmethod
+    def _quads(frame: FrameImage, found: list[tuple[int, np.ndarray]]) -> QuadsFound:
         quads = np.stack([c for _, c in found]) if found else np.zeros((0, 4, 2))
-        return QuadsFound(gray, [i for i, _ in found], quads)
+        return QuadsFound(frame.canvas, [i for i, _ in found], quads)
 
     def finish(self, found: QuadsFound, corners: np.ndarray) -> list[MarkerDetection]:
         """The found markers with their refined corners (n, 4, 2): edge bias, undistortion."""
@@ -184,29 +207,36 @@ class MarkerDetector:
         self._read_again(gray, sized, out)
         return [(i, c) for i, cs in out.items() for c in cs]
 
-    def _detect_coarse_to_fine(self, gray: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    def _detect_coarse_to_fine(self, frame: FrameImage) -> list[tuple[int, np.ndarray]]:
         """Quads found at coarse scale — decoded or not: a marker too small to decode there is
         still a quad — each detected again in its full-resolution window (and read again there
         when it does not decode)."""
         s = self.coarse_scale
-        small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        small = frame.reduced(round(1 / s))
+        s = small.shape[1] / frame.width  # the scale the frame was reduced by
         corners, rejected = self._detect(self._coarse, small)
         out: dict[int, list[np.ndarray]] = {}
-        height, width = gray.shape
         for quad in [c for _, c in corners] + rejected:
             q = (quad + 0.5) / s - 0.5  # pixel centres: x_full + 0.5 = (x_small + 0.5) / s
             side = _side(q)
             lo = np.floor(q.min(axis=0) - self.FINE_MARGIN * side).astype(int)
             hi = np.ceil(q.max(axis=0) + self.FINE_MARGIN * side).astype(int)
-            x0, y0 = max(lo[0], 0), max(lo[1], 0)
-            x1, y1 = min(hi[0], width), min(hi[1], height)
-            decoded, undecoded = self._detect(self._window, gray[y0:y1, x0:x1])
-            origin = np.array([x0, y0])
-            for marker_id, c in decoded:
-                _add_new(out, marker_id, c + origin)
-            if not decoded:
-                self._read_again(gray, [u + origin for u in undecoded], out)
+            self._detect_window(frame, (lo[0], lo[1], hi[0], hi[1]), out)
         return [(i, c) for i, cs in out.items() for c in cs]
+
+    def _detect_window(self, frame: FrameImage, box: Box, out: dict[int, list[np.ndarray]]) -> None:
+        """The markers in one full-resolution window (px, clipped to the frame) added to
+        ``out``; its undecoded quads read again when none decodes."""
+        x0, y0, x1, y1 = frame.clip(box)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return
+        gray = frame.grey((x0, y0, x1, y1))
+        decoded, undecoded = self._detect(self._window, gray)
+        origin = np.array([x0, y0])
+        for marker_id, c in decoded:
+            _add_new(out, marker_id, c + origin)
+        if not decoded:
+            self._read_again(frame.canvas, [u + origin for u in undecoded], out)
 
     def _read_again(
         self, gray: np.ndarray, quads: list[np.ndarray], out: dict[int, list[np.ndarray]]

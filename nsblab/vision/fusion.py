@@ -200,6 +200,7 @@ class PoseTrack:
         self.max_gap_s = max_gap_s
         self.max_speed_m_s = max_speed_m_s  # faster than this between samples: a jump, not motion
         self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.frames)
+        self._velocity: tuple[float, float, float] | None = None
 
     def update(self, stamp: float, x: float, y: float, theta: float = 0.0) -> None:
         """Add a sample (θ unwrapped against the previous one); one without a stamp is ignored."""
@@ -218,6 +219,16 @@ class PoseTrack:
             else:
                 theta = theta0 + wrap(theta - theta0)
         self._samples.append((stamp, x, y, theta))
+        self._velocity = None
+
+    def clear(self) -> None:
+        """Forget the samples: the next one starts a new track."""
+        self._samples.clear()
+        self._velocity = None
+
+    def last(self) -> tuple[float, float, float, float] | None:
+        """The latest sample (stamp s, x m, y m, θ rad), None before the first."""
+        return self._samples[-1] if self._samples else None
 
     @property
     def known(self) -> bool:
@@ -225,15 +236,21 @@ class PoseTrack:
         return len(self._samples) >= 2
 
     def velocity(self) -> tuple[float, float, float]:
-        """(vx, vy, ω); zeros until two samples of one track."""
+        """(vx, vy, ω); zeros until two samples of one track (computed once per sample)."""
+        if self._velocity is None:
+            self._velocity = self._slopes()
+        return self._velocity
+
+    def _slopes(self) -> tuple[float, float, float]:
         if len(self._samples) < 2:
             return 0.0, 0.0, 0.0
         s = np.array(self._samples)
-        t = s[:, 0] - s[:, 0].mean()
+        s -= s.mean(axis=0)
+        t = s[:, 0]
         denom = float(t @ t)
         if denom <= 0:
             return 0.0, 0.0, 0.0
-        vx, vy, omega = (float(t @ (s[:, k] - s[:, k].mean()) / denom) for k in (1, 2, 3))
+        vx, vy, omega = (float(v) for v in (t @ s[:, 1:]) / denom)
         return vx, vy, omega
 
 

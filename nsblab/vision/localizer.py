@@ -43,6 +43,7 @@ from nsblab.vision.detect import (
     detect_all,
     edge_bias,
 )
+from nsblab.vision.frames import ArrayFrame, FrameError, FrameImage
 from nsblab.vision.fusion import (
     MarkerView,
     PoseTrack,
@@ -53,6 +54,7 @@ from nsblab.vision.fusion import (
     fuse_views,
     marker_view,
 )
+from nsblab.vision.tracking import Window, predict, robot_window, target_window
 
 BLANK_STD = 2.0  # grey-level spread under which a frame counts as blank (black, covered lens)
 COARSE_MIN_SIDE_PX = 24.0  # markers must stay this big in the coarse detection pass
@@ -101,6 +103,8 @@ class Localization:
     timings_ms: dict[str, float]
     skew_s: float = 0.0
     offsets_s: dict[str, float] = field(default_factory=dict)
+    whole_frames: list[str] = field(default_factory=list)  # cameras searched whole for markers
+    cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, all cameras
 
     def robot(self, robot_id: int) -> LocatedRobot | None:
         return next((r for r in self.robots if r.id == robot_id), None)
@@ -116,6 +120,8 @@ class Localization:
             "timings_ms": self.timings_ms,
             "skew_s": self.skew_s,
             "offsets_s": self.offsets_s,
+            "whole_frames": self.whole_frames,
+            "cpu_ms": self.cpu_ms,
         }
 
 
@@ -128,7 +134,14 @@ class _CameraResult:
     markers: list[MarkerDetection] = field(default_factory=list)
     blob: Blob | None = None
     warnings: list[str] = field(default_factory=list)
-    image: np.ndarray | None = None  # set when the frame is usable
+    frame: FrameImage | None = None  # set while the frame is usable
+    raw: object | None = None  # the frame as handed in
+    found: QuadsFound | None = None
+    windows: dict[int, Window] = field(default_factory=dict)  # marker id → where to look
+    target_window: Window | None = None
+    whole_markers: bool = True  # search the whole frame for markers
+    whole_target: bool = True  # … and for the target
+    cpu_s: dict[str, float] = field(default_factory=dict)  # decode, detection, blob
 
 
 class Localizer:
@@ -176,6 +189,7 @@ class Localizer:
             r.id: PoseTrack(frames=lab.vision.robot_velocity_frames, max_gap_s=self.max_gap_s)
             for r in lab.robots
         }
+        self._last_whole: dict[str, float] = {}  # camera → stamp of its last whole-frame search
         self._pool = (
             ThreadPoolExecutor(max_workers=len(self.camera_ids), thread_name_prefix="localizer")
             if threads and len(self.camera_ids) > 1
@@ -208,31 +222,40 @@ class Localizer:
     # --- one frame set ----------------------------------------------------------------------
 
     def locate(self, frames: Sequence[object]) -> Localization:
-        """Poses from one frame set: objects with ``camera_id``, ``stamp`` and ``image``."""
+        """Poses from one frame set: objects with ``camera_id``, ``stamp`` and ``image`` (a
+        decoded image or a ``FrameImage``)."""
         started = time.perf_counter()
+        fusion_cpu = time.thread_time()
         warnings: list[str] = []
         by_camera = self._sort_frames(frames, warnings)
-        results = {c: self._check_frame(c, by_camera.get(c)) for c in self.camera_ids}
-        usable = [r for r in results.values() if r.image is not None]
-        for result in usable:
-            result.stamp = float(by_camera[result.camera_id].stamp)  # type: ignore[attr-defined]
-        stamp = self._stamp([by_camera[r.camera_id] for r in usable] or list(by_camera.values()))
-        offsets = {r.camera_id: r.stamp - stamp for r in usable}
+        results = {c: _CameraResult(c, raw=by_camera.get(c)) for c in self.camera_ids}
+        for result in results.values():
+            self._plan(result)
+        fusion_cpu = time.thread_time() - fusion_cpu
 
         t0 = time.perf_counter()
-        found = self._map(self._find, usable)  # ArUco: the cameras concurrently
+        self._map(self._find, list(results.values()))  # ArUco: the cameras concurrently
+        usable = [r for r in results.values() if r.frame is not None]
         detectors = [self.detectors[r.camera_id] for r in usable]
-        for result, markers in zip(usable, detect_all(detectors, found), strict=True):
+        refine_cpu = time.thread_time()
+        for result, markers in zip(
+            usable, detect_all(detectors, [r.found for r in usable]), strict=True
+        ):
             result.markers = markers
+        refine_cpu = time.thread_time() - refine_cpu
         t1 = time.perf_counter()
         for result, blob in zip(usable, self._map(self._blob, usable), strict=True):
             result.blob = blob
         t2 = time.perf_counter()
+        cpu = time.thread_time()
+        stamp = self._stamp([by_camera[r.camera_id] for r in usable] or list(by_camera.values()))
+        offsets = {r.camera_id: r.stamp - stamp for r in usable}
         for result in results.values():
             warnings.extend(result.warnings)
         robots = self._fuse_robots(usable, stamp, warnings)
         target = self._fuse_target(usable, stamp, warnings)
         missing, unseen = self._presence(robots, warnings)
+        fusion_cpu += time.thread_time() - cpu
         t3 = time.perf_counter()
         timings = {
             "detection": 1000 * (t1 - t0),
@@ -240,10 +263,65 @@ class Localizer:
             "fusion": 1000 * (t3 - t2),
             "total": 1000 * (t3 - started),
         }
+        cpu_ms = {
+            stage: 1000 * sum(r.cpu_s.get(stage, 0.0) for r in results.values())
+            for stage in ("decode", "detection", "blob")
+        }
+        cpu_ms["detection"] += 1000 * refine_cpu
+        cpu_ms["fusion"] = 1000 * fusion_cpu
         skew = max(offsets.values(), default=0.0) - min(offsets.values(), default=0.0)
+        whole = [r.camera_id for r in usable if r.whole_markers]
         return Localization(
-            stamp, robots, target, missing, unseen, warnings, timings, skew, offsets
+            stamp, robots, target, missing, unseen, warnings, timings, skew, offsets, whole, cpu_ms
         )
+
+    # --- where to look ----------------------------------------------------------------------
+
+    def _plan(self, result: _CameraResult) -> None:
+        """Windows around the tracked robots and target in this camera, or a whole-frame search
+        (tracking's rules: module docstring)."""
+        stamp = float(getattr(result.raw, "stamp", float("nan")))
+        result.stamp = stamp
+        period = self.lab.vision.full_search_period_s
+        last = self._last_whole.get(result.camera_id)
+        due = (
+            period == 0
+            or not np.isfinite(stamp)
+            or last is None
+            or not last <= stamp < last + period
+        )
+        calibration = self.calibrations[result.camera_id]
+        lost = due
+        for robot in self.lab.robots:
+            pose = self._recent(self.robot_tracks[robot.id], stamp)
+            if pose is None:
+                lost = True
+                break
+            window = robot_window(calibration, robot, pose[1], pose[0])
+            if window is not None:
+                result.windows[robot.marker_id] = window
+        result.whole_markers = lost
+        centre = self._recent(self.track, stamp)
+        if centre is not None and not due:
+            height = self.lab.target.height_m
+            (x, y, _), dt = centre[1], centre[0]
+            result.target_window = target_window(
+                calibration, (x, y), self.lab.target.radius_m, height, dt
+            )
+        result.whole_target = due or centre is None
+
+    def _recent(
+        self, track: PoseTrack, stamp: float
+    ) -> tuple[float, tuple[float, float, float]] | None:
+        """(Δ since the last sample s, the pose predicted at ``stamp``) of a track seen within
+        ``max_gap_s``, else None."""
+        last = track.last()
+        if last is None or not np.isfinite(stamp):
+            return None
+        dt = stamp - last[0]
+        if abs(dt) > self.max_gap_s:
+            return None
+        return dt, predict(last[1:], track.velocity(), dt)
 
     @staticmethod
     def _stamp(frames: list[object]) -> float:
@@ -263,46 +341,63 @@ class Localizer:
                 by_camera[cam] = frame
         return by_camera
 
-    def _check_frame(self, camera_id: str, frame: object | None) -> _CameraResult:
-        """Whether a camera's frame can be used (``result.image``); the reason if not."""
-        result = _CameraResult(camera_id)
+    def _check_frame(self, result: _CameraResult) -> FrameImage | None:
+        """The camera's frame image if it can be used; the reason in ``result.warnings`` if not."""
+        camera_id, frame = result.camera_id, result.raw
         if frame is None:
             result.warnings.append(f"camera {camera_id}: no frame")
-            return result
+            return None
         image = getattr(frame, "image", None)
         if image is None:
             reason = getattr(frame, "error", None) or "frame dropped"
             result.warnings.append(f"camera {camera_id}: no image ({reason})")
-            return result
-        image = np.asarray(image)
+            return None
+        if not isinstance(image, FrameImage):
+            image = self._check_array(camera_id, np.asarray(image), result.warnings)
+            if image is None:
+                return None
+        try:
+            image.open()
+        except FrameError as exc:
+            result.warnings.append(f"camera {camera_id}: unreadable frame ({exc}); frame ignored")
+            return None
+        expected = self.calibrations[camera_id].image_size
+        if image.size != expected:
+            result.warnings.append(
+                f"camera {camera_id}: image is {image.width}×{image.height} but the camera "
+                f"was calibrated at {expected[0]}×{expected[1]}; frame ignored"
+            )
+            return None
+        if self._blank(result, image):
+            return None
+        return image
+
+    @staticmethod
+    def _check_array(camera_id: str, image: np.ndarray, warnings: list[str]) -> FrameImage | None:
+        """A decoded image as a frame image, or None (and why) if it is not an 8-bit image."""
         if image.ndim == 3 and image.shape[2] in (1, 4):
             image = image[:, :, 0] if image.shape[2] == 1 else np.ascontiguousarray(image[:, :, :3])
         if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-            result.warnings.append(
+            warnings.append(
                 f"camera {camera_id}: not an image (array of shape {image.shape}); frame ignored"
             )
-            return result
+            return None
         if image.dtype != np.uint8:
-            result.warnings.append(
-                f"camera {camera_id}: image is {image.dtype}, not 8-bit; ignored"
-            )
-            return result
-        expected = self.calibrations[camera_id].image_size
-        if (image.shape[1], image.shape[0]) != expected:
-            result.warnings.append(
-                f"camera {camera_id}: image is {image.shape[1]}×{image.shape[0]} but the camera "
-                f"was calibrated at {expected[0]}×{expected[1]}; frame ignored"
-            )
-            return result
-        sample = image[::16, ::16]
-        if float(sample.std()) < BLANK_STD:
-            result.warnings.append(
-                f"camera {camera_id}: blank frame (uniform grey level {float(sample.mean()):.0f}): "
-                "lens covered, lights off or camera fault"
-            )
-            return result
-        result.image = image
-        return result
+            warnings.append(f"camera {camera_id}: image is {image.dtype}, not 8-bit; ignored")
+            return None
+        return ArrayFrame(image)
+
+    @staticmethod
+    def _blank(result: _CameraResult, image: FrameImage) -> bool:
+        """Whether the frame is blank, if that is known without decoding more of it (warned)."""
+        sample = image.sample()
+        if sample is None or float(sample.std()) >= BLANK_STD:
+            return False
+        result.warnings.append(
+            f"camera {result.camera_id}: blank frame (uniform grey level "
+            f"{float(sample.mean()):.0f}): lens covered, lights off or camera fault"
+        )
+        return True
 
     def _map(self, fn, results: list[_CameraResult]) -> list:
         """fn(result) for every usable camera, concurrently when there are several."""
@@ -310,20 +405,63 @@ class Localizer:
             return [fn(r) for r in results]
         return list(self._pool.map(fn, results))
 
-    def _find(self, result: _CameraResult) -> QuadsFound:
-        detector = self.detectors[result.camera_id]
+    def _find(self, result: _CameraResult) -> None:
+        """Check the camera's frame and find its markers: in the windows planned, or in the
+        whole frame (planned, or after a decisive window found nothing)."""
+        cpu = time.thread_time()
         try:
-            return detector.find(result.image)
-        except cv2.error as exc:  # an image OpenCV cannot digest must not stop the node
-            result.warnings.append(f"camera {result.camera_id}: marker detection failed: {exc.err}")
-            return QuadsFound(np.zeros((1, 1), np.uint8), [], np.zeros((0, 4, 2)))
+            frame = result.frame = self._check_frame(result)
+            if frame is not None:
+                decoded = frame.decode_cpu_s()
+                result.found = self._markers(result, frame)
+                result.cpu_s["decode"] = frame.decode_cpu_s() - decoded
+        except (FrameError, cv2.error) as exc:  # bytes or an image OpenCV cannot digest
+            what = exc.err if isinstance(exc, cv2.error) else str(exc)
+            result.warnings.append(f"camera {result.camera_id}: marker detection failed: {what}")
+            result.frame = None
+        result.cpu_s["detection"] = time.thread_time() - cpu - result.cpu_s.get("decode", 0.0)
+
+    def _markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
+        detector = self.detectors[result.camera_id]
+        if not result.whole_markers:
+            windows = {i: w.box for i, w in result.windows.items()}
+            found, missed = detector.find_in_windows(frame, windows)
+            if not any(result.windows[i].decisive for i in missed):
+                return found
+            result.whole_markers = True
+        if result.whole_target and detector.coarse_scale < 1:
+            frame.prefetch_reduced(round(1 / detector.coarse_scale))
+        found = detector.find(frame)
+        if self._blank(result, frame):
+            result.frame = None
+            return None
+        if np.isfinite(result.stamp):
+            self._last_whole[result.camera_id] = result.stamp
+        return found
 
     def _blob(self, result: _CameraResult) -> Blob | None:
+        cpu = time.thread_time()
+        frame = result.frame
+        decoded = frame.decode_cpu_s()
         try:
-            return self.blobs[result.camera_id].detect(result.image)
-        except cv2.error as exc:
-            result.warnings.append(f"camera {result.camera_id}: target detection failed: {exc.err}")
+            return self._target_blob(result, frame)
+        except (FrameError, cv2.error) as exc:
+            what = exc.err if isinstance(exc, cv2.error) else str(exc)
+            result.warnings.append(f"camera {result.camera_id}: target detection failed: {what}")
             return None
+        finally:
+            spent = frame.decode_cpu_s() - decoded
+            result.cpu_s["decode"] = result.cpu_s.get("decode", 0.0) + spent
+            result.cpu_s["blob"] = time.thread_time() - cpu - spent
+
+    def _target_blob(self, result: _CameraResult, frame: FrameImage) -> Blob | None:
+        detector = self.blobs[result.camera_id]
+        window = result.target_window
+        if not result.whole_target:
+            blob = None if window is None else detector.detect_in(frame, window.box)
+            if blob is not None or window is None or not window.decisive:
+                return blob
+        return detector.detect(frame)
 
     # --- fusion -----------------------------------------------------------------------------
 
@@ -357,6 +495,8 @@ class Localizer:
                     views.setdefault(robot.id, []).append(view)
         poses = []
         for robot in self.lab.robots:
+            if robot.marker_id in banned:
+                self.robot_tracks[robot.id].clear()  # not tracked: the next set searches whole
             if robot.marker_id in banned or robot.id not in views:
                 continue
             slack = self._unknown_motion_m(robot, results, stamp)
@@ -368,6 +508,7 @@ class Localizer:
                     f"{robot.marker_id} {fused.disagreement_m * 1000:.0f} mm apart: two markers "
                     "with one id; robot not located"
                 )
+                self.robot_tracks[robot.id].clear()
                 continue
             if fused.disagreement_m > warn_m:
                 warnings.append(
