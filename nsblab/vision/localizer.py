@@ -141,6 +141,8 @@ class _CameraResult:
     target_window: Window | None = None
     whole_markers: bool = True  # search the whole frame for markers
     whole_target: bool = True  # … and for the target
+    markers_missed: bool = False  # a marker was not in the window where it had to be
+    target_missed: bool = False  # … nor the target
     cpu_s: dict[str, float] = field(default_factory=dict)  # decode, detection, blob
 
 
@@ -236,6 +238,9 @@ class Localizer:
         t0 = time.perf_counter()
         self._map(self._find, list(results.values()))  # ArUco: the cameras concurrently
         usable = [r for r in results.values() if r.frame is not None]
+        if self._someone_lost(usable):  # search the rest of the frames at once
+            self._map(self._find_whole, [r for r in usable if not r.whole_markers])
+            usable = [r for r in results.values() if r.frame is not None]
         detectors = [self.detectors[r.camera_id] for r in usable]
         refine_cpu = time.thread_time()
         for result, markers in zip(
@@ -246,6 +251,13 @@ class Localizer:
         t1 = time.perf_counter()
         for result, blob in zip(usable, self._map(self._blob, usable), strict=True):
             result.blob = blob
+        if all(r.blob is None for r in usable) or any(r.target_missed for r in usable):
+            # the target lost, or not where predicted: the rest searched whole
+            again = [r for r in usable if not r.whole_target]
+            for r in again:
+                r.whole_target = True
+            for result, blob in zip(again, self._map(self._blob, again), strict=True):
+                result.blob = blob
         t2 = time.perf_counter()
         cpu = time.thread_time()
         stamp = self._stamp([by_camera[r.camera_id] for r in usable] or list(by_camera.values()))
@@ -421,14 +433,43 @@ class Localizer:
             result.frame = None
         result.cpu_s["detection"] = time.thread_time() - cpu - result.cpu_s.get("decode", 0.0)
 
+    def _someone_lost(self, results: list[_CameraResult]) -> bool:
+        """Whether a robot was found in no camera while some camera searched only windows."""
+        if all(r.whole_markers for r in results):
+            return False
+        if any(r.markers_missed for r in results):  # not where predicted: anywhere else?
+            return True
+        found = {i for r in results if r.found is not None for i in r.found.ids}
+        return any(robot.marker_id not in found for robot in self.lab.robots)
+
+    def _find_whole(self, result: _CameraResult) -> None:
+        """The camera's whole frame searched for markers (after its windows)."""
+        cpu = time.thread_time()
+        frame = result.frame
+        decoded = frame.decode_cpu_s()
+        try:
+            result.found = self._whole_markers(result, frame)
+        except (FrameError, cv2.error) as exc:
+            what = exc.err if isinstance(exc, cv2.error) else str(exc)
+            result.warnings.append(f"camera {result.camera_id}: marker detection failed: {what}")
+            result.frame = None
+        spent = frame.decode_cpu_s() - decoded
+        result.cpu_s["decode"] = result.cpu_s.get("decode", 0.0) + spent
+        result.cpu_s["detection"] += time.thread_time() - cpu - spent
+
     def _markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
-        detector = self.detectors[result.camera_id]
         if not result.whole_markers:
             windows = {i: w.box for i, w in result.windows.items()}
-            found, missed = detector.find_in_windows(frame, windows)
+            found, missed = self.detectors[result.camera_id].find_in_windows(frame, windows)
             if not any(result.windows[i].decisive for i in missed):
                 return found
-            result.whole_markers = True
+            result.markers_missed = True
+        return self._whole_markers(result, frame)
+
+    def _whole_markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
+        """Markers in the whole frame; None (warned) if it turns out blank."""
+        detector = self.detectors[result.camera_id]
+        result.whole_markers = True
         if result.whole_target and detector.coarse_scale < 1:
             frame.prefetch_reduced(round(1 / detector.coarse_scale))
         found = detector.find(frame)
@@ -461,6 +502,7 @@ class Localizer:
             blob = None if window is None else detector.detect_in(frame, window.box)
             if blob is not None or window is None or not window.decisive:
                 return blob
+            result.target_missed = True
         return detector.detect(frame)
 
     # --- fusion -----------------------------------------------------------------------------

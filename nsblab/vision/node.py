@@ -2,7 +2,8 @@
 
 Real cameras are read by their sources; a ``sim://`` camera's frames arrive over Zenoh on
 ``sim/camera/{cam}`` from the emulator node and are pushed into its source, so the localizer
-runs the same code on both. A virtual camera without a calibration file is calibrated at start
+runs the same code on both. The Zenoh callback keeps a frame's bytes (``frames.frame_from_bytes``:
+a JPEG is not decoded there); the localizer decodes the windows it reads, in its threads. A virtual camera without a calibration file is calibrated at start
 by the ``fit_virtual`` the node is given (an emulated lab's: ``system.virtual.calibrate_virtual``,
 a fit to the camera's rendered reference-marker image, never the renderer's truth).
 """
@@ -35,6 +36,7 @@ from nsblab.config.schema import Lab
 from nsblab.errors import UserError
 from nsblab.logs import event
 from nsblab.vision.calibration import CameraCalibration
+from nsblab.vision.frames import FrameError, frame_from_bytes
 from nsblab.vision.localizer import Localization, Localizer
 from nsblab.vision.pairing import FrameSetReader
 from nsblab.vision.sources import SimSource, open_source
@@ -90,7 +92,8 @@ def warning_kind(warning: str) -> str:
 
 
 def frame_image(frame: CameraFrame) -> np.ndarray | None:
-    """The BGR image of a received frame; None if it cannot be decoded."""
+    """The whole BGR image of a received frame, decoded now; None if it cannot be decoded (the
+    node itself hands the localizer ``frames.frame_from_bytes``, decoded as far as needed)."""
     if frame.encoding == "raw":
         height, width = raw_shape(frame.data)
         pixels = np.frombuffer(frame.data, np.uint8, offset=RAW_HEADER.size)
@@ -132,8 +135,13 @@ class VisionNode:
 
     def _pusher(self, source: SimSource):
         def push(frame: CameraFrame, key: str) -> None:
-            image = frame_image(frame)
-            source.push(frame.stamp, image, None if image is not None else "undecodable image")
+            # Kept as bytes: the localizer decodes, in its own threads, only what it reads.
+            try:
+                image = frame_from_bytes(frame.encoding, frame.data)
+            except FrameError as exc:
+                source.push(frame.stamp, None, f"unreadable {frame.encoding} frame ({exc})")
+                return
+            source.push(frame.stamp, image)
 
         return push
 

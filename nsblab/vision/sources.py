@@ -38,17 +38,19 @@ import numpy as np
 
 from nsblab.config.schema import Camera
 from nsblab.errors import UserError
+from nsblab.vision.frames import FrameImage
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera image with its capture stamp (s); ``image`` is HxWx3 uint8 BGR or None."""
+    """One camera image with its capture stamp (s); ``image`` is HxWx3 uint8 BGR, a
+    ``frames.FrameImage`` decoded as far as it is read, or None."""
 
     camera_id: str
     stamp: float
-    image: np.ndarray | None
+    image: np.ndarray | FrameImage | None
     error: str | None = None  # why there is no image (dropped, unreadable file, camera silent)
     origin: str | None = None  # where it came from (a file path), for messages
 
@@ -280,8 +282,11 @@ class SimSource(CameraSource):
     def ended(self) -> bool:
         return self._closed
 
-    def push(self, stamp: float, image: np.ndarray | None, error: str | None = None) -> None:
-        """Hand over one rendered frame (HxWx3 uint8 BGR, or None for a dropped frame)."""
+    def push(
+        self, stamp: float, image: np.ndarray | FrameImage | None, error: str | None = None
+    ) -> None:
+        """Hand over one frame: HxWx3 uint8 BGR, a ``FrameImage`` (bytes not decoded yet), or
+        None for a dropped frame (``error`` says why)."""
         frame = Frame(self.camera_id, float(stamp), image, error=error)
         with self._ready:
             if len(self._queue) == self._queue.maxlen:
