@@ -47,12 +47,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.re
 from nsblab.camera_model import QUIET_ZONE_CELLS, card_side, marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics, Lab, SensorModel
+from nsblab.jpeg_tiles import restart_interval
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World, random_start_poses
 from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.frames import JpegFrame
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.pairing import FramePairer
 from nsblab.vision.reference import ReferenceMarker
@@ -98,7 +100,10 @@ def scenes(lab, count: int) -> list[tuple[World, list[Frame]]]:
 
 
 def run(lab, calibrations, data, repeat: int, threads: bool) -> tuple[dict, float, float]:
-    """Per-stage wall times (ms), CPU ms per pair, and the fraction of robots found."""
+    """Per-stage wall times (ms), CPU ms per pair, and the fraction of robots found: the whole
+    frames searched every set (the scenes are unrelated: nothing to track)."""
+    lab = lab.model_copy(deep=True)
+    lab.vision.full_search_period_s = 0.0
     times = {s: [] for s in STAGES}
     cpu = []
     found = total = 0
@@ -145,6 +150,72 @@ def report(name: str, times: dict, cpu_ms: float, found: float, goal: float) -> 
     print(
         f"  {name:<26} {cells}   cpu {cpu_ms:5.2f}   found {100 * found:5.1f}%   "
         f"({verdict} the {goal:.0f} ms goal)"
+    )
+
+
+# --- tracking: a driving team, frames as the cameras send them ---------------------------------
+
+
+def tiled_jpeg(camera: VirtualCamera, world: World, t: float) -> bytes:
+    """The camera's frame as the bus carries it: JPEG with restart markers (``jpeg_tiles``)."""
+    image = camera.render(world, t, compress=False)
+    quality = camera.camera.sensor.jpeg_quality if camera.camera.sensor is not None else 90
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality]
+    params += [cv2.IMWRITE_JPEG_RST_INTERVAL, restart_interval(image.shape[1])]
+    ok, data = cv2.imencode(".jpg", image, params)
+    assert ok
+    return data.tobytes()
+
+
+def driving(lab: Lab, sets: int, seed: int = 7) -> tuple[list[World], list[list[bytes]]]:
+    """``sets`` frame sets, one period apart, of the team driving arcs at 3–12 cm/s."""
+    world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.15))
+    world.target.position = np.array([lab.arena.width_m / 2, lab.arena.height_m / 2])
+    rng = np.random.default_rng(seed)
+    for i in range(len(lab.robots)):
+        v, turn = rng.uniform(0.03, 0.12), rng.uniform(-0.02, 0.02)
+        world.set_wheel_speeds(i, v - turn, v + turn)
+    cameras = [VirtualCamera(c, lab, seed=70 + k) for k, c in enumerate(lab.cameras)]
+    truths, data = [], []
+    for n in range(sets):
+        t = n * lab.period_s
+        world.advance_to(t)
+        truths.append(world.poses.copy())
+        data.append([tiled_jpeg(c, world, t) for c in cameras])
+    return truths, data
+
+
+def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
+    """CPU per pair (process time, decode included) while tracking and on the full searches."""
+    lab = lab_at(width, height)
+    calibrations = calibrate_virtual(lab)
+    truths, data = driving(lab, sets)
+    tracked, whole, errors = [], [], []
+    found = total = 0
+    for _ in range(repeat):
+        with Localizer(lab, calibrations) as localizer:
+            for n, (poses, pair) in enumerate(zip(truths, data, strict=True)):
+                stamp = n * lab.period_s
+                frames = [
+                    Frame(c.id, stamp, JpegFrame(b)) for c, b in zip(lab.cameras, pair, strict=True)
+                ]
+                c0 = time.process_time()
+                located = localizer.locate(frames)
+                cpu = 1000 * (time.process_time() - c0)
+                (whole if located.whole_frames else tracked).append(cpu)
+                total += len(lab.robots)
+                for i, robot in enumerate(lab.robots):
+                    pose = located.robot(robot.id)
+                    if pose is not None:
+                        found += 1
+                        errors.append(1000 * math.hypot(pose.x - poses[i, 0], pose.y - poses[i, 1]))
+    mean = (sum(tracked) + sum(whole)) / (len(tracked) + len(whole))
+    return (
+        f"  {width}×{height} tracking, {sets} sets × {repeat}, JPEG decode included: cpu per pair "
+        f"tracked {np.median(tracked):5.2f} / p99 {np.percentile(tracked, 99):5.2f} ms "
+        f"({len(tracked)} sets), full search {np.median(whole):5.2f} / p99 "
+        f"{np.percentile(whole, 99):5.2f} ms ({len(whole)} sets), mean {mean:5.2f} ms; found "
+        f"{100 * found / total:5.1f} %, position p99 {np.percentile(errors, 99):.2f} mm"
     )
 
 
@@ -345,6 +416,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=8)
     parser.add_argument("--blur-scenes", type=int, default=6, help="scenes per blur level")
     parser.add_argument(
+        "--tracking-sets", type=int, default=60, help="frame sets of the driving team tracked"
+    )
+    parser.add_argument("--tracking-only", action="store_true", help="only the tracking lines")
+    parser.add_argument(
         "--robustness-only", action="store_true", help="skip the timing lines (blur, lens, skew)"
     )
     parser.add_argument(
@@ -356,6 +431,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.calibration_only is not None:
         calibration_lines(args.calibration_only or ["edges"])
+        return
+    if args.tracking_only:
+        for width, height in GOALS_MS:
+            print(tracking_line(width, height, args.tracking_sets, args.repeat), flush=True)
         return
     if args.robustness_only:
         robustness(args.blur_scenes)
@@ -380,6 +459,9 @@ def main() -> None:
                 label = f"cv2 threads {cv_threads}, {'2 workers' if threads else 'sequential'}"
                 report(label, *run(lab, calibrations, data, args.repeat, threads), goal)
         cv2.setNumThreads(default_threads)
+    print("tracking (vision.full_search_period_s 1 s; cv2 threads default, 2 workers):")
+    for width, height in GOALS_MS:
+        print(tracking_line(width, height, args.tracking_sets, args.repeat), flush=True)
     robustness(args.blur_scenes)
 
 

@@ -2,10 +2,11 @@
 
 Real cameras are read by their sources; a ``sim://`` camera's frames arrive over Zenoh on
 ``sim/camera/{cam}`` from the emulator node and are pushed into its source, so the localizer
-runs the same code on both. The Zenoh callback keeps a frame's bytes (``frames.frame_from_bytes``:
-a JPEG is not decoded there); the localizer decodes the windows it reads, in its threads. A virtual camera without a calibration file is calibrated at start
-by the ``fit_virtual`` the node is given (an emulated lab's: ``system.virtual.calibrate_virtual``,
-a fit to the camera's rendered reference-marker image, never the renderer's truth).
+runs the same code on both. The Zenoh callback keeps a frame's bytes
+(``frames.frame_from_bytes``: a JPEG is not decoded there); the localizer decodes the windows it
+reads, in its threads. A virtual camera without a calibration file is calibrated at start by the
+``fit_virtual`` the node is given (an emulated lab's: ``system.virtual.calibrate_virtual``, a
+fit to the camera's rendered reference-marker image, never the renderer's truth).
 """
 
 from __future__ import annotations
