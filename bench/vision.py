@@ -167,8 +167,9 @@ def tiled_jpeg(camera: VirtualCamera, world: World, t: float) -> bytes:
     return data.tobytes()
 
 
-def driving(lab: Lab, sets: int, seed: int = 7) -> tuple[list[World], list[list[bytes]]]:
-    """``sets`` frame sets, one period apart, of the team driving arcs at 3–12 cm/s."""
+def driving(lab: Lab, sets: int, seed: int = 7) -> tuple[list[np.ndarray], list[set], list[list]]:
+    """``sets`` frame sets, one period apart, of the team driving arcs at 3–12 cm/s: the true
+    poses, the robots (indices) whose whole card is in a view, and each set's JPEGs."""
     world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.15))
     world.target.position = np.array([lab.arena.width_m / 2, lab.arena.height_m / 2])
     rng = np.random.default_rng(seed)
@@ -176,20 +177,25 @@ def driving(lab: Lab, sets: int, seed: int = 7) -> tuple[list[World], list[list[
         v, turn = rng.uniform(0.03, 0.12), rng.uniform(-0.02, 0.02)
         world.set_wheel_speeds(i, v - turn, v + turn)
     cameras = [VirtualCamera(c, lab, seed=70 + k) for k, c in enumerate(lab.cameras)]
-    truths, data = [], []
+    ids = [r.marker_id for r in lab.robots]
+    truths, visible, data = [], [], []
     for n in range(sets):
         t = n * lab.period_s
         world.advance_to(t)
         truths.append(world.poses.copy())
+        seen = set().union(*(whole_cards(c, lab, world) for c in cameras))
+        visible.append({i for i, m in enumerate(ids) if m in seen})
         data.append([tiled_jpeg(c, world, t) for c in cameras])
-    return truths, data
+    return truths, visible, data
 
 
 def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
-    """CPU per pair (process time, decode included) while tracking and on the full searches."""
+    """CPU per pair (process time, decode included) while tracking and on the full searches;
+    found: robots located within 3 mm of where they are, of those whose card is whole in a
+    view (the others drive off the floor)."""
     lab = lab_at(width, height)
     calibrations = calibrate_virtual(lab)
-    truths, data = driving(lab, sets)
+    truths, visible, data = driving(lab, sets)
     tracked, whole, errors = [], [], []
     found = total = 0
     for _ in range(repeat):
@@ -203,19 +209,24 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
                 located = localizer.locate(frames)
                 cpu = 1000 * (time.process_time() - c0)
                 (whole if located.whole_frames else tracked).append(cpu)
-                total += len(lab.robots)
-                for i, robot in enumerate(lab.robots):
-                    pose = located.robot(robot.id)
+                for i in visible[n]:
+                    pose = located.robot(lab.robots[i].id)
+                    total += 1
                     if pose is not None:
-                        found += 1
                         errors.append(1000 * math.hypot(pose.x - poses[i, 0], pose.y - poses[i, 1]))
+                        found += errors[-1] < 3
+    c0 = time.process_time()
+    for pair in data:
+        cv2.imdecode(np.frombuffer(pair[0], np.uint8), cv2.IMREAD_COLOR)
+    decode = 1000 * (time.process_time() - c0) / len(data)
     mean = (sum(tracked) + sum(whole)) / (len(tracked) + len(whole))
     return (
         f"  {width}×{height} tracking, {sets} sets × {repeat}, JPEG decode included: cpu per pair "
         f"tracked {np.median(tracked):5.2f} / p99 {np.percentile(tracked, 99):5.2f} ms "
         f"({len(tracked)} sets), full search {np.median(whole):5.2f} / p99 "
         f"{np.percentile(whole, 99):5.2f} ms ({len(whole)} sets), mean {mean:5.2f} ms; found "
-        f"{100 * found / total:5.1f} %, position p99 {np.percentile(errors, 99):.2f} mm"
+        f"{100 * found / max(total, 1):5.1f} % of {total} in view, position p99 "
+        f"{np.percentile(errors, 99):.2f} mm  (one whole colour decode of a frame: {decode:.2f} ms)"
     )
 
 
