@@ -19,17 +19,21 @@ and the telemetry's stamps live, and live speeds are the emulator's truth or the
 
 A mission is a mapping of mission fields (``target_start``, ``waypoints``, ``phases``, …), a
 YAML file of one (or of a ``mission:`` section), or None for the lab file's own; it replaces the
-lab file's mission whole.
+lab file's mission whole. A relative task file (``type: my_task.py:Class``) is relative to the
+file that names it (the lab file, the mission file; the lab file for a mapping) and made
+absolute when that file is read, so the copy of the lab file a live run writes into its run
+folder names the same files.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,9 +42,9 @@ import yaml
 
 from nsblab.bus.messages import MissionCommand, MissionState
 from nsblab.config.loader import (
-    ConfigError,
+    absolute_phase_task_paths,
     deep_merge,
-    inline_mission_file,
+    read_lab_file,
     read_mission_file,
     resolve_config_path,
     validate_config,
@@ -76,23 +80,31 @@ class Experiment:
 
     def __init__(self, lab: str | Path = "paper", overrides: dict[str, Any] | None = None) -> None:
         self.source = resolve_config_path(lab)
-        data = yaml.safe_load(self.source.read_text(encoding="utf-8"))
-        if not isinstance(data, dict):
-            raise ConfigError(f"{self.source.name}: the top level must be a mapping of sections")
-        data = inline_mission_file(data, self.source.parent, self.source.name)
+        # Task files made absolute here, so the copy a live run writes finds the same ones.
+        data = read_lab_file(self.source)
         self.data = deep_merge(data, overrides or {})
         self.lab = self._validate(self.data)
 
-    def _validate(self, data: dict[str, Any]) -> Lab:
-        return validate_config(data, source=self.source.name, base_dir=self.source.parent)
+    def _validate(self, data: dict[str, Any], sources: dict[str, str] | None = None) -> Lab:
+        return validate_config(
+            data, source=self.source.name, base_dir=self.source.parent, sources=sources
+        )
 
     def with_mission(self, mission: str | Path | dict[str, Any] | None) -> tuple[Lab, dict]:
-        """The lab with ``mission`` in place of its own, and the lab file's data for it."""
+        """The lab with ``mission`` in place of its own, and the lab file's data for it.
+
+        A mission file's relative task files are relative to it; a mapping's, to the lab
+        file."""
         if mission is None:
             return self.lab, self.data
-        spec = _mission_spec(mission)
+        if isinstance(mission, dict):
+            spec = absolute_phase_task_paths(dict(mission), self.source.parent)
+            sources = None
+        else:
+            spec = read_mission_file(Path(mission))
+            sources = {"mission": Path(mission).name}
         data = {**self.data, "mission": spec}
-        return self._validate(data), data
+        return self._validate(data, sources), data
 
     def run(
         self,
@@ -110,7 +122,9 @@ class Experiment:
     ) -> RunResult:
         """Run ``mission`` ``where`` for ``duration_s`` (default mission.duration_s), or until
         ``stop_when_done`` s after its last phase was entered; write summary.json and trace.npz
-        (and the figures if asked) to ``out`` if given."""
+        (and the figures if asked) to ``out`` if given. Without ``out`` a live run keeps its
+        lab file, links and node logs in a temporary folder, removed after the run even when it
+        fails."""
         if where not in PLACES:
             raise UserError(f"unknown place {where!r}; valid: {', '.join(PLACES)}")
         if stop_when_done is not None and not stop_when_done >= 0:
@@ -125,8 +139,8 @@ class Experiment:
         else:
             if seed is not None or any(choices.values()):
                 raise UserError(f"seed, method, space, projection: offline choices, not {where}")
-            run_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="nsblab-"))
-            trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
+            with _run_folder(out) as run_dir:
+                trace, events = _live(where, lab, data, run_dir, duration, stop_when_done)
         summary = summarize(trace, describe(lab, where, choices, duration))
         summary["phases"] = phase_record(trace, lab)
         result = RunResult(where, trace, summary, events, Path(out) if out is not None else None)
@@ -135,8 +149,14 @@ class Experiment:
         return result
 
 
-def _mission_spec(mission: str | Path | dict[str, Any]) -> dict[str, Any]:
-    return dict(mission) if isinstance(mission, dict) else read_mission_file(Path(mission))
+@contextlib.contextmanager
+def _run_folder(out: Path | None) -> Iterator[Path]:
+    """``out``, or a temporary folder removed after the run, whether it succeeded or not."""
+    if out is not None:
+        yield Path(out)
+        return
+    with tempfile.TemporaryDirectory(prefix="nsblab-run-", ignore_cleanup_errors=True) as tmp:
+        yield Path(tmp)
 
 
 def describe(lab: Lab, where: str, choices: dict[str, str | None], duration: float) -> dict:
