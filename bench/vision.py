@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 python bench/vision.py [--scenes 30] [--repeat 8] [--blur-scenes 6]
     OMP_NUM_THREADS=1 python bench/vision.py --calibration-only [contour edges]
+    OMP_NUM_THREADS=1 python bench/vision.py --tracking-only [--tracking-sets 60] [--repeat 3]
 
 For each resolution the paper lab's two virtual cameras render random team poses; the cameras
 are calibrated from rendered reference images, as in the tests. Each pair of frames then goes
@@ -14,6 +15,12 @@ Timings on a shared machine are pessimistic; the CPU time per pair (process time
 and the CPU time of each stage on one frame (thread time) are printed too, as they are less
 sensitive to other load: on two idle cores a pair takes about one frame's detection and blob
 plus the fusion.
+
+The random scenes are unrelated, so those lines search whole frames (``full_search_period_s``
+0). Then the tracker: the paper team driving arcs at 3–12 cm/s for ``--tracking-sets`` sets,
+frames encoded as the cameras send them (JPEG with restart markers), CPU per pair (process time,
+both threads, JPEG decode included) on the sets tracked in windows and on the full searches, the
+found rate of the robots in view and their position p99 (``--tracking-only``: just these lines).
 
 Then, on the virtual cameras' realistic frames (sensor model: RGGB, shot and read noise, γ 2.2,
 JPEG 90), with 20 robots: the found rate (robots whose whole card is in a camera's view, found
