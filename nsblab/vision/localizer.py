@@ -54,7 +54,7 @@ from nsblab.vision.fusion import (
     fuse_views,
     marker_view,
 )
-from nsblab.vision.tracking import Window, predict, robot_window, target_window
+from nsblab.vision.tracking import Window, predict, robot_windows, target_window
 
 BLANK_STD = 2.0  # grey-level spread under which a frame counts as blank (black, covered lens)
 COARSE_MIN_SIDE_PX = 24.0  # markers must stay this big in the coarse detection pass
@@ -303,15 +303,15 @@ class Localizer:
             or not last <= stamp < last + period
         )
         calibration = self.calibrations[result.camera_id]
-        lost = due
-        for robot in self.lab.robots:
-            pose = self._recent(self.robot_tracks[robot.id], stamp)
-            if pose is None:
-                lost = True
-                break
-            window = robot_window(calibration, robot, pose[1], pose[0])
-            if window is not None:
-                result.windows[robot.marker_id] = window
+        recent = [self._recent(self.robot_tracks[robot.id], stamp) for robot in self.lab.robots]
+        lost = due or any(r is None for r in recent)
+        if not lost and recent:
+            dts = np.array([r[0] for r in recent])
+            poses = np.array([r[1] for r in recent])
+            windows = robot_windows(calibration, self.lab.robots, poses, dts)
+            for robot, window in zip(self.lab.robots, windows, strict=True):
+                if window is not None:
+                    result.windows[robot.marker_id] = window
         result.whole_markers = lost
         centre = self._recent(self.track, stamp)
         if centre is not None and not due:

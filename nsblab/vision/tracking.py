@@ -23,12 +23,13 @@ view) the window is searched and a miss means nothing.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from nsblab.camera_model import camera_matrix, marker_corners
+from nsblab.camera_model import camera_matrix
 from nsblab.config.schema import Robot
 from nsblab.vision.calibration import CameraCalibration
 from nsblab.vision.frames import Box
@@ -57,25 +58,37 @@ def predict(
     return x + vx * dt, y + vy * dt, theta + omega * dt
 
 
-def robot_window(
+# Corner k = centre + half (a_k up + b_k right), in OpenCV order (``camera_model.marker_corners``).
+_UP = np.array([1.0, 1.0, -1.0, -1.0])
+_RIGHT = np.array([-1.0, 1.0, 1.0, -1.0])
+
+
+def robot_windows(
     calibration: CameraCalibration,
-    robot: Robot,
-    pose: tuple[float, float, float],
-    dt: float,
-) -> Window | None:
-    """Where to search the robot's marker in this camera (module docstring); None when the
-    prediction is out of its view."""
-    x, y, theta = pose
-    side_m = robot.marker_size_m
-    corners = marker_corners(x, y, robot.marker_height_m, theta + robot.yaw_offset_rad, side_m)
-    px = to_pixels(calibration, corners)
-    if px is None:
-        return None
-    side_px = float(np.linalg.norm(px[0] - px[2])) / math.sqrt(2)
-    top = max(-robot.wheel_speed_min_m_s, robot.wheel_speed_max_m_s)
-    uncertainty = (top * abs(dt) + PREDICTION_SLACK_M) * side_px / side_m
+    robots: Sequence[Robot],
+    poses: np.ndarray,
+    dts: np.ndarray,
+) -> list[Window | None]:
+    """Where to search each robot's marker in this camera (module docstring), all robots in one
+    projection (the planning is small arrays: per-robot numpy calls were most of its cost);
+    None for a robot whose prediction is out of its view. ``poses`` (n, 3) predicted (x, y, θ),
+    ``dts`` (n,) s since each was seen."""
+    if not len(robots):
+        return []
+    side_m = np.array([r.marker_size_m for r in robots])
+    height = np.array([r.marker_height_m for r in robots])
+    phi = poses[:, 2] + np.array([r.yaw_offset_rad for r in robots])
+    cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    half_m = side_m[:, None] / 2
+    x = poses[:, :1] + half_m * (_UP * cos + _RIGHT * sin)
+    y = poses[:, 1:2] + half_m * (_UP * sin - _RIGHT * cos)
+    xyz = np.stack([x, y, np.broadcast_to(height[:, None], x.shape)], axis=-1)  # (n, 4, 3)
+    px, ok = project_groups(calibration, xyz)
+    side_px = np.hypot(*(px[:, 0] - px[:, 2]).T) / math.sqrt(2)
+    top = np.array([max(-r.wheel_speed_min_m_s, r.wheel_speed_max_m_s) for r in robots])
+    uncertainty = (top * np.abs(dts) + PREDICTION_SLACK_M) * side_px / side_m
     half = (math.sqrt(0.5) + FINE_MARGIN) * side_px + uncertainty
-    return _window(calibration, px, half, uncertainty + EDGE_PX)
+    return _windows(calibration, px, ok, half, uncertainty + EDGE_PX)
 
 
 def target_window(
@@ -106,36 +119,68 @@ def target_window(
 def _window(
     calibration: CameraCalibration, px: np.ndarray, half: float, inside_px: float
 ) -> Window | None:
-    """The square of half-side ``half`` about the points' centre, clipped to the image; None if
-    it misses the image. Decisive when all points lie ``inside_px`` within the image."""
+    """One group of points' window (``_windows``)."""
+    ok = np.ones(1, bool)
+    return _windows(calibration, px[None], ok, np.array([half]), np.array([inside_px]))[0]
+
+
+def _windows(
+    calibration: CameraCalibration,
+    px: np.ndarray,
+    ok: np.ndarray,
+    half: np.ndarray,
+    inside_px: np.ndarray,
+) -> list[Window | None]:
+    """For each group of points (n, k, 2) with ``ok``: the square of half-side ``half`` about
+    its centre, clipped to the image; None if it misses the image (or not ``ok``). Decisive when
+    all its points lie ``inside_px`` within the image."""
     width, height = calibration.image_size
-    cx, cy = px.mean(axis=0)
-    x0, y0 = math.floor(cx - half), math.floor(cy - half)
-    x1, y1 = math.ceil(cx + half) + 1, math.ceil(cy + half) + 1
-    if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
-        return None
-    lo, hi = px.min(axis=0), px.max(axis=0)
-    decisive = bool(
-        lo[0] >= inside_px
-        and lo[1] >= inside_px
-        and hi[0] <= width - 1 - inside_px
-        and hi[1] <= height - 1 - inside_px
+    centre = px.mean(axis=1)
+    lo_box = np.floor(centre - half[:, None]).astype(int)
+    hi_box = np.ceil(centre + half[:, None]).astype(int) + 1
+    lo, hi = px.min(axis=1), px.max(axis=1)
+    size = np.array([width, height])
+    decisive = np.all(lo >= inside_px[:, None], axis=1) & np.all(
+        hi <= size - 1 - inside_px[:, None], axis=1
     )
-    box = (max(x0, 0), max(y0, 0), min(x1, width), min(y1, height))
-    return Window(box, decisive)
+    seen = ok & np.all(hi_box > 0, axis=1) & np.all(lo_box < size, axis=1)
+    lo_box, hi_box = np.maximum(lo_box, 0).tolist(), np.minimum(hi_box, size).tolist()
+    return [
+        Window((a[0], a[1], b[0], b[1]), bool(d)) if s else None
+        for a, b, d, s in zip(lo_box, hi_box, decisive.tolist(), seen.tolist(), strict=True)
+    ]
+
+
+def project_groups(
+    calibration: CameraCalibration, xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Groups of floor points (n, k, 3) → the camera's pixels (n, k, 2), through its lens, in
+    one call; and whether each group lies wholly in front of the camera, finite (n,)."""
+    n, k, _ = xyz.shape
+    h = xyz.reshape(-1, 3) @ calibration.projection[:, :3].T + calibration.projection[:, 3]
+    w = h[:, 2].reshape(n, k)
+    ok = np.all(w > 0, axis=1) | np.all(w < 0, axis=1)  # P is known up to its sign
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ideal = h[:, :2] / h[:, 2:]
+    finite = np.isfinite(ideal)
+    px = _through_lens(calibration, np.where(finite, ideal, 0.0)).reshape(n, k, 2)
+    ok &= finite.reshape(n, -1).all(axis=1) & np.isfinite(px).reshape(n, -1).all(axis=1)
+    return px, ok
+
+
+def _through_lens(calibration: CameraCalibration, ideal: np.ndarray) -> np.ndarray:
+    """Pinhole pixels (m, 2) → the lens's, when the intrinsics distort."""
+    intrinsics = calibration.intrinsics
+    if intrinsics is None or not np.any(intrinsics.dist):
+        return ideal
+    k, dist = camera_matrix(intrinsics)
+    rays = np.column_stack([(ideal - k[:2, 2]) / np.diag(k)[:2], np.ones(len(ideal))])
+    out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k, dist)
+    return out.reshape(-1, 2)
 
 
 def to_pixels(calibration: CameraCalibration, xyz: np.ndarray) -> np.ndarray | None:
     """Floor points (n, 3) → the camera's pixels (n, 2), through its lens; None if any is
     behind the camera or the projection is not finite."""
-    h = np.column_stack([xyz, np.ones(len(xyz))]) @ calibration.projection.T
-    if not (np.all(h[:, 2] > 0) or np.all(h[:, 2] < 0)):  # P is known up to its sign
-        return None
-    ideal = h[:, :2] / h[:, 2:]
-    intrinsics = calibration.intrinsics
-    if intrinsics is not None and np.any(intrinsics.dist):
-        k, dist = camera_matrix(intrinsics)
-        rays = np.column_stack([(ideal - k[:2, 2]) / np.diag(k)[:2], np.ones(len(ideal))])
-        ideal, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k, dist)
-        ideal = ideal.reshape(-1, 2)
-    return ideal if np.all(np.isfinite(ideal)) else None
+    px, ok = project_groups(calibration, xyz[None])
+    return px[0] if ok[0] else None
