@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -360,7 +361,7 @@ class JpegFrame(FrameImage):
         return image
 
 
-def index_tiles(data: bytes) -> tuple[TiledJpeg, np.ndarray]:
+def index_tiles(data: bytes) -> tuple[TiledJpeg, list[int]]:
     """A JPEG's header as ``TiledJpeg`` (without its segments) and where each segment starts
     (byte offsets, then the end of the last one + 2): what ``TiledJpeg.parse`` finds, without
     copying the segments out, which is most of its cost (0.3 ms for 1200 tiles)."""
@@ -373,33 +374,31 @@ def index_tiles(data: bytes) -> tuple[TiledJpeg, np.ndarray]:
     cuts = ff[(after >= 0xD0) & (after <= 0xD7)]
     interval = _restart_interval(data[:scan]) if len(cuts) else 0
     header = TiledJpeg(data[:scan], (), head.width, head.height, head.mcu, interval)
-    return header, np.concatenate([[scan], cuts + 2, [end + 2]])
+    return header, [scan, *(cuts + 2).tolist(), end + 2]
 
 
-def window_jpeg(data: bytes, cuts: np.ndarray, header: bytes, per_row: int, blocks: Box) -> bytes:
-    """The JPEG of a rectangle of tiles: ``jpeg_tiles.assemble`` of their segments, made from
-    one slice per tile row (its tiles' segments lie there in order, with their restart markers
-    between) with the markers renumbered RST0, RST1, … in the window's order.
+def window_jpeg(
+    data: bytes, cuts: Sequence[int], header: bytes, per_row: int, blocks: Box
+) -> bytes:
+    """The JPEG of a rectangle of tiles: ``jpeg_tiles.assemble`` of their segments, the restart
+    markers renumbered RST0, RST1, … in the window's order.
 
     ``cuts``: where each segment starts (``index_tiles``); ``blocks``: tile columns x0…x1 − 1 of
-    tile rows y0…y1 − 1."""
+    tile rows y0…y1 − 1. A loop over a window's few dozen segments: numpy's per-call overhead
+    made a vectorised assembly five times slower."""
     x0, y0, x1, y1 = blocks
-    columns = x1 - x0
-    first = np.arange(y0, y1) * per_row + x0  # each row's first segment
-    starts, stops = cuts[first], cuts[first + columns] - 2
-    pieces = [header]
-    for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
-        pieces += [data[a:b], b"\xff\xd0"]  # the marker after the row's last segment
-    pieces[-1] = EOI
-    out = np.frombuffer(b"".join(pieces), np.uint8).copy()
-    # Every restart marker in the window: after each segment but the last.
-    lengths = stops - starts + 2
-    row_starts = len(header) + np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    inner = cuts[first[:, None] + np.arange(1, columns)] - 2 - starts[:, None]  # (rows, c−1)
-    positions = np.column_stack([row_starts[:, None] + inner, row_starts + lengths - 2])
-    positions = positions.ravel()[:-1]
-    out[positions + 1] = 0xD0 + np.arange(len(positions)) % 8
-    return out.tobytes()
+    out = bytearray(header)
+    k = 0
+    for row in range(y0 * per_row, y1 * per_row, per_row):
+        for segment in range(row + x0, row + x1):
+            out += data[cuts[segment] : cuts[segment + 1] - 2]
+            out += _RST[k & 7]
+            k += 1
+    out[-2:] = EOI  # the last segment's marker
+    return bytes(out)
+
+
+_RST = [bytes((0xFF, 0xD0 + k)) for k in range(8)]
 
 
 def _scan_start(data: bytes) -> int:
