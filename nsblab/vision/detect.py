@@ -150,22 +150,16 @@ class MarkerDetector:
             found = self._detect_full(frame.grey())
         return self._quads(frame, found)
 
-    def find_in_windows(
-        self, frame: FrameImage, windows: Mapping[int, Box]
-    ) -> tuple[QuadsFound, list[int]]:
+    def find_in_windows(self, frame: FrameImage, windows: Mapping[int, Box]) -> QuadsFound:
         """Each marker id searched in its own full-resolution window (px) only, with the
-        windows' detector of the coarse-to-fine search; the ids not found there."""
+        windows' detector of the coarse-to-fine search."""
         out: dict[int, list[np.ndarray]] = {}
-        missed = []
         for marker_id, box in windows.items():
             found: dict[int, list[np.ndarray]] = {}
             self._detect_window(frame, box, found)
-            if found.get(marker_id):
-                for corners in found[marker_id]:
-                    _add_new(out, marker_id, corners)
-            else:
-                missed.append(marker_id)
-        return self._quads(frame, [(i, c) for i, cs in out.items() for c in cs]), missed
+            for corners in found.get(marker_id, ()):
+                _add_new(out, marker_id, corners)
+        return self._quads(frame, [(i, c) for i, cs in out.items() for c in cs])
 
     @staticmethod
     def _quads(frame: FrameImage, found: list[tuple[int, np.ndarray]]) -> QuadsFound:

@@ -141,7 +141,6 @@ class _CameraResult:
     target_window: Window | None = None
     whole_markers: bool = True  # search the whole frame for markers
     whole_target: bool = True  # … and for the target
-    markers_missed: bool = False  # a marker was not in the window where it had to be
     target_missed: bool = False  # … nor the target
     cpu_s: dict[str, float] = field(default_factory=dict)  # decode, detection, blob
 
@@ -419,7 +418,7 @@ class Localizer:
 
     def _find(self, result: _CameraResult) -> None:
         """Check the camera's frame and find its markers: in the windows planned, or in the
-        whole frame (planned, or after a decisive window found nothing)."""
+        whole frame."""
         cpu = time.thread_time()
         try:
             frame = result.frame = self._check_frame(result)
@@ -434,11 +433,14 @@ class Localizer:
         result.cpu_s["detection"] = time.thread_time() - cpu - result.cpu_s.get("decode", 0.0)
 
     def _someone_lost(self, results: list[_CameraResult]) -> bool:
-        """Whether a robot was found in no camera while some camera searched only windows."""
+        """Whether a robot was found in no camera while some camera searched only windows.
+
+        A robot missed where one camera predicted it but found where another did is where it
+        was predicted: that camera could not read its marker (blur at 640×480, a view's angle,
+        a hand over it), and searching its whole frame finds nothing more (it made most sets
+        full searches at 640×480)."""
         if all(r.whole_markers for r in results):
             return False
-        if any(r.markers_missed for r in results):  # not where predicted: anywhere else?
-            return True
         found = {i for r in results if r.found is not None for i in r.found.ids}
         return any(robot.marker_id not in found for robot in self.lab.robots)
 
@@ -460,10 +462,7 @@ class Localizer:
     def _markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
         if not result.whole_markers:
             windows = {i: w.box for i, w in result.windows.items()}
-            found, missed = self.detectors[result.camera_id].find_in_windows(frame, windows)
-            if not any(result.windows[i].decisive for i in missed):
-                return found
-            result.markers_missed = True
+            return self.detectors[result.camera_id].find_in_windows(frame, windows)
         return self._whole_markers(result, frame)
 
     def _whole_markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:

@@ -14,10 +14,11 @@ the robot's top wheel speed (a velocity off by as much as the robot can change i
 e = ``PREDICTION_SLACK_M``. The target's disc (radius r at its height) likewise, with
 ``TARGET_SPEED_M_S``.
 
-A window is *decisive* when the predicted marker lies inside the image by u + 3 px: then not
-finding it there means the prediction failed (or the robot is covered), and the camera's
-whole frame is searched. Otherwise (the marker at the image's edge, leaving or entering the
-view) the window is searched and a miss means nothing.
+A window is *decisive* when the predicted disc (or marker) lies inside the image by u + 3 px:
+then not finding the target there means the prediction failed, and the camera's whole frame is
+searched. Otherwise (at the image's edge, leaving or entering the view) a miss means nothing.
+(A robot's marker is searched for whole when no camera finds it in its window: one camera
+alone may fail to read a marker that is where predicted.)
 """
 
 from __future__ import annotations
