@@ -100,29 +100,18 @@ def target_window(
     dt: float,
 ) -> Window | None:
     """Where to search the target's disc in this camera; None when out of its view."""
-    angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
-    rim = np.column_stack(
-        [
-            centre[0] + radius_m * np.cos(angles),
-            centre[1] + radius_m * np.sin(angles),
-            np.full(8, height_m),
-        ]
-    )
-    px = to_pixels(calibration, rim)
-    if px is None:
+    rim = _RIM * radius_m + (centre[0], centre[1], height_m)
+    px, ok = project_groups(calibration, rim[None])
+    if not ok[0]:
         return None
-    radius_px = float(np.ptp(px, axis=0).max()) / 2
+    radius_px = float(np.ptp(px[0], axis=0).max()) / 2
     uncertainty = (TARGET_SPEED_M_S * abs(dt) + PREDICTION_SLACK_M) * radius_px / radius_m
     half = (1 + TARGET_MARGIN) * radius_px + uncertainty
-    return _window(calibration, px, half, uncertainty + EDGE_PX)
+    return _windows(calibration, px, ok, np.array([half]), np.array([uncertainty + EDGE_PX]))[0]
 
 
-def _window(
-    calibration: CameraCalibration, px: np.ndarray, half: float, inside_px: float
-) -> Window | None:
-    """One group of points' window (``_windows``)."""
-    ok = np.ones(1, bool)
-    return _windows(calibration, px[None], ok, np.array([half]), np.array([inside_px]))[0]
+_ANGLES = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+_RIM = np.column_stack([np.cos(_ANGLES), np.sin(_ANGLES), np.zeros(8)])  # a unit disc's rim
 
 
 def _windows(
@@ -178,10 +167,3 @@ def _through_lens(calibration: CameraCalibration, ideal: np.ndarray) -> np.ndarr
     rays = np.column_stack([(ideal - k[:2, 2]) / np.diag(k)[:2], np.ones(len(ideal))])
     out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k, dist)
     return out.reshape(-1, 2)
-
-
-def to_pixels(calibration: CameraCalibration, xyz: np.ndarray) -> np.ndarray | None:
-    """Floor points (n, 3) → the camera's pixels (n, 2), through its lens; None if any is
-    behind the camera or the projection is not finite."""
-    px, ok = project_groups(calibration, xyz[None])
-    return px[0] if ok[0] else None
