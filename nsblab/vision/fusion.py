@@ -58,29 +58,6 @@ def wrap(angle: float) -> float:
 
 
 @dataclass(frozen=True)
-class SquareFit:
-    """A square fitted to four floor corners: centre (m), direction φ (rad), rms residual (m)."""
-
-    centre: np.ndarray
-    direction: float
-    rms: float
-
-
-def fit_square(corners: np.ndarray, size: float) -> SquareFit:
-    """Least-squares square of side ``size`` through corners (4, 2) in ArUco order."""
-    centre = corners.sum(axis=0) / 4
-    p = corners - centre
-    q = size * _UNIT_SQUARE
-    cross = float(q[:, 0] @ p[:, 1] - q[:, 1] @ p[:, 0])
-    dot = float(q[:, 0] @ p[:, 0] + q[:, 1] @ p[:, 1])
-    phi = math.atan2(cross, dot)
-    c, s = math.cos(phi), math.sin(phi)
-    residual = p - q @ np.array([[c, s], [-s, c]])
-    rms = math.sqrt(float(np.einsum("ij,ij->", residual, residual)) / 4)
-    return SquareFit(centre, phi, rms)
-
-
-@dataclass(frozen=True)
 class MarkerView:
     """One robot as one camera sees it: axle centre (m), heading (rad), weight and quality."""
 
@@ -93,29 +70,63 @@ class MarkerView:
     quality: float  # 0..1 from the square-fit residual
 
 
-def marker_view(
-    robot: Robot, camera_id: str, detection: MarkerDetection, calibration: CameraCalibration
-) -> MarkerView:
-    """The robot's pose from its marker's corners in one camera (module docstring)."""
-    floor = calibration.to_plane(detection.corners, robot.marker_height_m)
-    fit = fit_square(floor, robot.marker_size_m)
-    quality = min(max(1.0 - fit.rms / (0.1 * robot.marker_size_m), 0.0), 1.0)
-    return MarkerView(
-        robot_id=robot.id,
-        camera_id=camera_id,
-        x=float(fit.centre[0]),
-        y=float(fit.centre[1]),
-        theta=wrap(fit.direction - robot.yaw_offset_rad),
-        weight=polygon_area(detection.corners),
-        quality=quality,
-    )
+def marker_views(
+    robots: Sequence[Robot],
+    camera_id: str,
+    detections: Sequence[MarkerDetection],
+    calibration: CameraCalibration,
+) -> list[MarkerView]:
+    """Each robot's pose from its marker's corners in one camera (module docstring): all of a
+    camera's markers at once (per-marker numpy calls were most of the fusion's cost)."""
+    if not detections:
+        return []
+    corners = np.stack([d.corners for d in detections]).astype(float)  # (n, 4, 2) px
+    floor = np.empty_like(corners)
+    heights = np.array([r.marker_height_m for r in robots])
+    for z in np.unique(heights):  # one plane per marker height
+        on = heights == z
+        floor[on] = calibration.to_plane(corners[on].reshape(-1, 2), float(z)).reshape(-1, 4, 2)
+    size = np.array([r.marker_size_m for r in robots])
+    centre, direction, rms = fit_squares(floor, size)
+    quality = np.clip(1.0 - rms / (0.1 * size), 0.0, 1.0)
+    x, y = corners[..., 0], corners[..., 1]
+    area = 0.5 * np.abs((x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1))
+    return [
+        MarkerView(
+            robot_id=robot.id,
+            camera_id=camera_id,
+            x=cx,
+            y=cy,
+            theta=wrap(phi - robot.yaw_offset_rad),
+            weight=w,
+            quality=q,
+        )
+        for robot, (cx, cy), phi, w, q in zip(
+            robots,
+            centre.tolist(),
+            direction.tolist(),
+            area.tolist(),
+            quality.tolist(),
+            strict=True,
+        )
+    ]
 
 
-def polygon_area(points: np.ndarray) -> float:
-    """Area of a simple polygon (shoelace), in the points' units squared."""
-    x, y = points[:, 0], points[:, 1]
-    xn, yn = np.append(x[1:], x[0]), np.append(y[1:], y[0])
-    return 0.5 * abs(float(x @ yn - xn @ y))
+def fit_squares(corners: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares squares of sides ``size`` (n,) through corners (n, 4, 2) in ArUco order (the
+    module docstring's Procrustes fit): centres (n, 2), directions φ (n,), rms residuals (n,)."""
+    centre = corners.sum(axis=1) / 4
+    p = corners - centre[:, None]
+    q = size[:, None, None] * _UNIT_SQUARE
+    cross = (q[..., 0] * p[..., 1] - q[..., 1] * p[..., 0]).sum(axis=1)
+    dot = (q[..., 0] * p[..., 0] + q[..., 1] * p[..., 1]).sum(axis=1)
+    phi = np.arctan2(cross, dot)
+    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    # q @ [[c, s], [−s, c]], per quad
+    rx = p[..., 0] - (q[..., 0] * c - q[..., 1] * s)
+    ry = p[..., 1] - (q[..., 0] * s + q[..., 1] * c)
+    rms = np.sqrt((rx * rx + ry * ry).sum(axis=1) / 4)
+    return centre, phi, rms
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,7 @@ from nsblab.vision.fusion import (
     advance_view,
     fuse_target,
     fuse_views,
-    marker_view,
+    marker_views,
 )
 from nsblab.vision.tracking import Window, predict, robot_windows, target_window
 
@@ -526,14 +526,19 @@ class Localizer:
                         f"{ids.count(marker_id)} times (two robots wear it?); robot "
                         f"{self.robots_by_marker[marker_id].id} not located"
                     )
+            single = [
+                d
+                for d in result.markers
+                if d.marker_id in self.robots_by_marker and ids.count(d.marker_id) == 1
+            ]
+            robots = [self.robots_by_marker[d.marker_id] for d in single]
             cal = self.calibrations[result.camera_id]
-            for d in result.markers:
-                robot = self.robots_by_marker.get(d.marker_id)
-                if robot is not None and ids.count(d.marker_id) == 1:
-                    view = marker_view(robot, result.camera_id, d, cal)
-                    track = self.robot_tracks[robot.id]
-                    view = advance_view(view, track.velocity(), stamp - result.stamp)
-                    views.setdefault(robot.id, []).append(view)
+            for robot, view in zip(
+                robots, marker_views(robots, result.camera_id, single, cal), strict=True
+            ):
+                track = self.robot_tracks[robot.id]
+                view = advance_view(view, track.velocity(), stamp - result.stamp)
+                views.setdefault(robot.id, []).append(view)
         poses = []
         for robot in self.lab.robots:
             if robot.marker_id in banned:
