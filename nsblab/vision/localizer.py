@@ -305,8 +305,7 @@ class Localizer:
         recent = [self._recent(self.robot_tracks[robot.id], stamp) for robot in self.lab.robots]
         lost = due or any(r is None for r in recent)
         if not lost and recent:
-            dts = np.array([r[0] for r in recent])
-            poses = np.array([r[1] for r in recent])
+            dts, poses = [r[0] for r in recent], [r[1] for r in recent]
             windows = robot_windows(calibration, self.lab.robots, poses, dts)
             for robot, window in zip(self.lab.robots, windows, strict=True):
                 if window is not None:

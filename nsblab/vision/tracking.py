@@ -60,36 +60,37 @@ def predict(
 
 
 # Corner k = centre + half (a_k up + b_k right), in OpenCV order (``camera_model.marker_corners``).
-_UP = np.array([1.0, 1.0, -1.0, -1.0])
-_RIGHT = np.array([-1.0, 1.0, 1.0, -1.0])
+_CORNERS = ((1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0))
 
 
 def robot_windows(
     calibration: CameraCalibration,
     robots: Sequence[Robot],
-    poses: np.ndarray,
-    dts: np.ndarray,
+    poses: Sequence[tuple[float, float, float]],
+    dts: Sequence[float],
 ) -> list[Window | None]:
-    """Where to search each robot's marker in this camera (module docstring), all robots in one
-    projection (the planning is small arrays: per-robot numpy calls were most of its cost);
-    None for a robot whose prediction is out of its view. ``poses`` (n, 3) predicted (x, y, θ),
-    ``dts`` (n,) s since each was seen."""
-    if not len(robots):
+    """Where to search each robot's marker in this camera (module docstring), all robots' corners
+    in one projection; None for a robot whose prediction is out of its view. ``poses``: the
+    predicted (x, y, θ), ``dts``: s since each was seen. Plain floats but for the projection:
+    for six robots a numpy call costs more than the arithmetic it does."""
+    if not robots:
         return []
-    side_m = np.array([r.marker_size_m for r in robots])
-    height = np.array([r.marker_height_m for r in robots])
-    phi = poses[:, 2] + np.array([r.yaw_offset_rad for r in robots])
-    cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    half_m = side_m[:, None] / 2
-    x = poses[:, :1] + half_m * (_UP * cos + _RIGHT * sin)
-    y = poses[:, 1:2] + half_m * (_UP * sin - _RIGHT * cos)
-    xyz = np.stack([x, y, np.broadcast_to(height[:, None], x.shape)], axis=-1)  # (n, 4, 3)
-    px, ok = project_groups(calibration, xyz)
-    side_px = np.hypot(*(px[:, 0] - px[:, 2]).T) / math.sqrt(2)
-    top = np.array([max(-r.wheel_speed_min_m_s, r.wheel_speed_max_m_s) for r in robots])
-    uncertainty = (top * np.abs(dts) + PREDICTION_SLACK_M) * side_px / side_m
-    half = (math.sqrt(0.5) + FINE_MARGIN) * side_px + uncertainty
-    return _windows(calibration, px, ok, half, uncertainty + EDGE_PX)
+    xyz = []
+    for robot, (x, y, theta) in zip(robots, poses, strict=True):
+        phi = theta + robot.yaw_offset_rad
+        c, s, h = math.cos(phi), math.sin(phi), robot.marker_size_m / 2
+        for a, b in _CORNERS:  # up (c, s), right (s, −c)
+            xyz.append((x + h * (a * c + b * s), y + h * (a * s - b * c), robot.marker_height_m))
+    px, ok = project_groups(calibration, np.array(xyz).reshape(len(robots), 4, 3))
+    halves, insides = [], []
+    for robot, corners, dt in zip(robots, px.tolist(), dts, strict=True):
+        (x0, y0), _, (x2, y2), _ = corners
+        side_px = math.hypot(x0 - x2, y0 - y2) / math.sqrt(2)
+        top = max(-robot.wheel_speed_min_m_s, robot.wheel_speed_max_m_s)
+        uncertainty = (top * abs(dt) + PREDICTION_SLACK_M) * side_px / robot.marker_size_m
+        halves.append((math.sqrt(0.5) + FINE_MARGIN) * side_px + uncertainty)
+        insides.append(uncertainty + EDGE_PX)
+    return _windows(calibration, px.tolist(), ok.tolist(), halves, insides)
 
 
 def target_window(
@@ -107,7 +108,7 @@ def target_window(
     radius_px = float(np.ptp(px[0], axis=0).max()) / 2
     uncertainty = (TARGET_SPEED_M_S * abs(dt) + PREDICTION_SLACK_M) * radius_px / radius_m
     half = (1 + TARGET_MARGIN) * radius_px + uncertainty
-    return _windows(calibration, px, ok, np.array([half]), np.array([uncertainty + EDGE_PX]))[0]
+    return _windows(calibration, px.tolist(), ok.tolist(), [half], [uncertainty + EDGE_PX])[0]
 
 
 _ANGLES = np.linspace(0, 2 * np.pi, 8, endpoint=False)
@@ -116,29 +117,33 @@ _RIM = np.column_stack([np.cos(_ANGLES), np.sin(_ANGLES), np.zeros(8)])  # a uni
 
 def _windows(
     calibration: CameraCalibration,
-    px: np.ndarray,
-    ok: np.ndarray,
-    half: np.ndarray,
-    inside_px: np.ndarray,
+    px: list[list[list[float]]],
+    ok: list[bool],
+    half: list[float],
+    inside_px: list[float],
 ) -> list[Window | None]:
-    """For each group of points (n, k, 2) with ``ok``: the square of half-side ``half`` about
-    its centre, clipped to the image; None if it misses the image (or not ``ok``). Decisive when
+    """For each group of points (px) with ``ok``: the square of half-side ``half`` about its
+    centre, clipped to the image; None if it misses the image (or not ``ok``). Decisive when
     all its points lie ``inside_px`` within the image."""
     width, height = calibration.image_size
-    centre = px.mean(axis=1)
-    lo_box = np.floor(centre - half[:, None]).astype(int)
-    hi_box = np.ceil(centre + half[:, None]).astype(int) + 1
-    lo, hi = px.min(axis=1), px.max(axis=1)
-    size = np.array([width, height])
-    decisive = np.all(lo >= inside_px[:, None], axis=1) & np.all(
-        hi <= size - 1 - inside_px[:, None], axis=1
-    )
-    seen = ok & np.all(hi_box > 0, axis=1) & np.all(lo_box < size, axis=1)
-    lo_box, hi_box = np.maximum(lo_box, 0).tolist(), np.minimum(hi_box, size).tolist()
-    return [
-        Window((a[0], a[1], b[0], b[1]), bool(d)) if s else None
-        for a, b, d, s in zip(lo_box, hi_box, decisive.tolist(), seen.tolist(), strict=True)
-    ]
+    out: list[Window | None] = []
+    for points, good, h, inside in zip(px, ok, half, inside_px, strict=True):
+        xs, ys = [p[0] for p in points], [p[1] for p in points]
+        cx, cy = sum(xs) / len(xs), sum(ys) / len(ys)
+        x0, y0 = math.floor(cx - h), math.floor(cy - h)
+        x1, y1 = math.ceil(cx + h) + 1, math.ceil(cy + h) + 1
+        if not good or x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
+            out.append(None)
+            continue
+        decisive = (
+            min(xs) >= inside
+            and min(ys) >= inside
+            and max(xs) <= width - 1 - inside
+            and max(ys) <= height - 1 - inside
+        )
+        box = (max(x0, 0), max(y0, 0), min(x1, width), min(y1, height))
+        out.append(Window(box, decisive))
+    return out
 
 
 def project_groups(
