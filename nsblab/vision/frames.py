@@ -103,15 +103,17 @@ class FrameImage(ABC):
             return canvas[0:0, 0:0]
         bw, bh = self._block
         bx0, by0, bx1, by1 = x0 // bw, y0 // bh, -(-x1 // bw), -(-y1 // bh)
-        need = ~self._filled[by0:by1, bx0:bx1]
-        if need.any():
-            rows, cols = np.nonzero(need)
-            tile = (
-                bx0 + int(cols.min()),
-                by0 + int(rows.min()),
-                bx0 + int(cols.max()) + 1,
-                by0 + int(rows.max()) + 1,
-            )
+        filled = self._filled[by0:by1, bx0:bx1]
+        if not filled.all():
+            tile = (bx0, by0, bx1, by1)
+            if filled.any():  # overlaps a window decoded already: only the rest's bounds
+                rows, cols = np.nonzero(~filled)
+                tile = (
+                    bx0 + int(cols.min()),
+                    by0 + int(rows.min()),
+                    bx0 + int(cols.max()) + 1,
+                    by0 + int(rows.max()) + 1,
+                )
             started = time.thread_time()
             self._fill_grey(tile)
             self.decode_s += time.thread_time() - started
