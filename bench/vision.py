@@ -20,7 +20,8 @@ The random scenes are unrelated, so those lines search whole frames (``full_sear
 0). Then the tracker: the paper team driving arcs at 3–12 cm/s for ``--tracking-sets`` sets,
 frames encoded as the cameras send them (JPEG with restart markers), CPU per pair (process time,
 both threads, JPEG decode included) on the sets tracked in windows and on the full searches, the
-found rate of the robots in view and their position p99 (``--tracking-only``: just these lines).
+found rate of the robots in view and their position p99, and the tracked pair in whole colour
+decodes of a frame timed beside each set (the load varies; ``--tracking-only``: just these lines).
 
 Then, on the virtual cameras' realistic frames (sensor model: RGGB, shot and read noise, γ 2.2,
 JPEG 90), with 20 robots: the found rate (robots whose whole card is in a camera's view, found
@@ -203,7 +204,7 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
     lab = lab_at(width, height)
     calibrations = calibrate_virtual(lab)
     truths, visible, data = driving(lab, sets)
-    tracked, whole, errors = [], [], []
+    tracked, whole, errors, decodes = [], [], [], []
     found = total = 0
     for _ in range(repeat):
         with Localizer(lab, calibrations) as localizer:
@@ -216,16 +217,14 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
                 located = localizer.locate(frames)
                 cpu = 1000 * (time.process_time() - c0)
                 (whole if located.whole_frames else tracked).append(cpu)
+                decodes.append(whole_decode_ms(pair[0]))  # beside each set: the same load
                 for i in visible[n]:
                     pose = located.robot(lab.robots[i].id)
                     total += 1
                     if pose is not None:
                         errors.append(1000 * math.hypot(pose.x - poses[i, 0], pose.y - poses[i, 1]))
                         found += errors[-1] < 3
-    c0 = time.process_time()
-    for pair in data:
-        cv2.imdecode(np.frombuffer(pair[0], np.uint8), cv2.IMREAD_COLOR)
-    decode = 1000 * (time.process_time() - c0) / len(data)
+    decode = float(np.median(decodes))
     mean = (sum(tracked) + sum(whole)) / (len(tracked) + len(whole))
     return (
         f"  {width}×{height} tracking, {sets} sets × {repeat}, JPEG decode included: cpu per pair "
@@ -233,8 +232,16 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
         f"({len(tracked)} sets), full search {np.median(whole):5.2f} / p99 "
         f"{np.percentile(whole, 99):5.2f} ms ({len(whole)} sets), mean {mean:5.2f} ms; found "
         f"{100 * found / max(total, 1):5.1f} % of {total} in view, position p99 "
-        f"{np.percentile(errors, 99):.2f} mm  (one whole colour decode of a frame: {decode:.2f} ms)"
+        f"{np.percentile(errors, 99):.2f} mm  (one whole colour decode of a frame, median beside "
+        f"each set: {decode:.2f} ms; tracked pair = {np.median(tracked) / decode:.2f} decodes)"
     )
+
+
+def whole_decode_ms(data: bytes) -> float:
+    """CPU time of one whole colour decode of a frame (ms): the yardstick of the machine's load."""
+    c0 = time.process_time()
+    cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return 1000 * (time.process_time() - c0)
 
 
 # --- robustness on realistic frames ---------------------------------------------------------
