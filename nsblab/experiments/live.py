@@ -14,7 +14,9 @@ start less the localizer's end), the control step (``cycle_s``), controller → 
 (``received − sent``), held until the instant (``stamp − received``) and the write's round
 trip (``acked_s``). ``jitter_ms`` is each on-time write's distance from its scheduled instant
 ``|stamp − apply_at|``; late writes (the command reached the driver after its instant) are
-counted in ``late_commands`` instead, from the drivers' own counters.
+counted in ``late_commands`` instead, from the drivers' own counters. ``cpu_cores`` is what
+each process of the lab cost from the mission's start to its end, in cores (CPU s per wall s,
+``nsblab.bus.cpu``), as the lab measured it (None when it did not).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from nsblab.bus.messages import LastCommand, PoseSet, RobotState, SimTruth, Tele
 from nsblab.bus.session import Bus
 from nsblab.config.schema import Lab
 from nsblab.experiments.figures import write_figures
-from nsblab.experiments.metrics import summarize
+from nsblab.experiments.metrics import run_config, run_summary, trace_events
 from nsblab.experiments.trace import Source, TraceBuilder, save_trace
 
 
@@ -73,6 +75,7 @@ class LiveRecorder:
         self.mission = "waiting"
         self.task_names: list[str] = []
         self.last_errors: list[float] = []
+        self.cpu_cores: dict[str, Any] | None = None  # set by the lab (nsblab.bus.cpu)
         bus.subscribe(bus.keys.truth, SimTruth, self._on_truth)
         bus.subscribe(bus.keys.poses, PoseSet, self._on_poses)
         bus.subscribe(bus.keys.state_all, RobotState, self._on_state)
@@ -167,6 +170,7 @@ class LiveRecorder:
                 "latency_ms": quantiles(self.latencies_s, 1e3),
                 "commands_retried": sum(s.retries for s in states),
                 "commands_failed": sum(s.failures for s in states),
+                "cpu_cores": self.cpu_cores,
             }
 
     def _jitter_s(self) -> list[float]:
@@ -208,12 +212,28 @@ class LiveRecorder:
         with self._lock:
             return self.builder.trace()
 
-    def write_run(self, run_dir: Path) -> dict[str, Any]:
-        """summary.json, trace.npz and the figures of the run; returns the summary."""
-        summary: dict[str, Any] = {"loop": self.loop_figures()}
-        if self.rows:
+    def write_run(
+        self, run_dir: Path, events: list[tuple[float | None, str]] | None = None
+    ) -> dict[str, Any]:
+        """summary.json, trace.npz and the figures of the run; returns the summary.
+
+        The summary has ``metrics.run_summary``'s keys, as offline; its ``mission_events`` are
+        ``events`` if given, else those the trace shows (phases, entrapment, arrival). The speed
+        maxima also count the truths heard between control cycles."""
+        where = "emulated" if self.builder.source == "truth" else "lab"
+        config = run_config(self.lab, where)
+        loop = self.loop_figures()
+        if not self.rows:
+            summary = run_summary(None, self.lab, config, events=events or [], loop=loop)
+        else:
             trace = self.trace()
-            summary = {**summarize(trace, {"mode": "live", "lab": self.lab.lab}), **summary}
+            summary = run_summary(
+                trace,
+                self.lab,
+                config,
+                events=trace_events(trace) if events is None else events,
+                loop=loop,
+            )
             summary["max_robot_speed_m_s"] = max(
                 summary["max_robot_speed_m_s"], self.truth_speeds_max
             )
