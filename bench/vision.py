@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 python bench/vision.py [--scenes 30] [--repeat 8] [--blur-scenes 6]
     OMP_NUM_THREADS=1 python bench/vision.py --calibration-only [contour edges]
+    OMP_NUM_THREADS=1 python bench/vision.py --tracking-only [--tracking-sets 60] [--repeat 3]
 
 For each resolution the paper lab's two virtual cameras render random team poses; the cameras
 are calibrated from rendered reference images, as in the tests. Each pair of frames then goes
@@ -14,6 +15,13 @@ Timings on a shared machine are pessimistic; the CPU time per pair (process time
 and the CPU time of each stage on one frame (thread time) are printed too, as they are less
 sensitive to other load: on two idle cores a pair takes about one frame's detection and blob
 plus the fusion.
+
+The random scenes are unrelated, so those lines search whole frames (``full_search_period_s``
+0). Then the tracker: the paper team driving arcs at 3–12 cm/s for ``--tracking-sets`` sets,
+frames encoded as the cameras send them (JPEG with restart markers), CPU per pair (process time,
+both threads, JPEG decode included) on the sets tracked in windows and on the full searches, the
+found rate of the robots in view and their position p99, and the tracked pair in whole colour
+decodes of a frame timed beside each set (the load varies; ``--tracking-only``: just these lines).
 
 Then, on the virtual cameras' realistic frames (sensor model: RGGB, shot and read noise, γ 2.2,
 JPEG 90), with 20 robots: the found rate (robots whose whole card is in a camera's view, found
@@ -47,12 +55,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support.re
 from nsblab.camera_model import QUIET_ZONE_CELLS, card_side, marker_corners
 from nsblab.config import load_config
 from nsblab.config.schema import Intrinsics, Lab, SensorModel
+from nsblab.jpeg_tiles import restart_interval
 from nsblab.sim_backend.cameras import VirtualCamera
 from nsblab.sim_backend.layout import reference_layout
 from nsblab.sim_backend.rig import VirtualCameraRig
 from nsblab.sim_backend.world import World, random_start_poses
 from nsblab.system.virtual import calibrate_virtual
 from nsblab.vision.fitting import calibrate_image
+from nsblab.vision.frames import JpegFrame
 from nsblab.vision.localizer import Localizer
 from nsblab.vision.pairing import FramePairer
 from nsblab.vision.reference import ReferenceMarker
@@ -98,7 +108,10 @@ def scenes(lab, count: int) -> list[tuple[World, list[Frame]]]:
 
 
 def run(lab, calibrations, data, repeat: int, threads: bool) -> tuple[dict, float, float]:
-    """Per-stage wall times (ms), CPU ms per pair, and the fraction of robots found."""
+    """Per-stage wall times (ms), CPU ms per pair, and the fraction of robots found: the whole
+    frames searched every set (the scenes are unrelated: nothing to track)."""
+    lab = lab.model_copy(deep=True)
+    lab.vision.full_search_period_s = 0.0
     times = {s: [] for s in STAGES}
     cpu = []
     found = total = 0
@@ -146,6 +159,89 @@ def report(name: str, times: dict, cpu_ms: float, found: float, goal: float) -> 
         f"  {name:<26} {cells}   cpu {cpu_ms:5.2f}   found {100 * found:5.1f}%   "
         f"({verdict} the {goal:.0f} ms goal)"
     )
+
+
+# --- tracking: a driving team, frames as the cameras send them ---------------------------------
+
+
+def tiled_jpeg(camera: VirtualCamera, world: World, t: float) -> bytes:
+    """The camera's frame as the bus carries it: JPEG with restart markers (``jpeg_tiles``)."""
+    image = camera.render(world, t, compress=False)
+    quality = camera.camera.sensor.jpeg_quality if camera.camera.sensor is not None else 90
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality]
+    params += [cv2.IMWRITE_JPEG_RST_INTERVAL, restart_interval(image.shape[1])]
+    ok, data = cv2.imencode(".jpg", image, params)
+    assert ok
+    return data.tobytes()
+
+
+def driving(lab: Lab, sets: int, seed: int = 7) -> tuple[list[np.ndarray], list[set], list[list]]:
+    """``sets`` frame sets, one period apart, of the team driving arcs at 3–12 cm/s: the true
+    poses, the robots (indices) whose whole card is in a view, and each set's JPEGs."""
+    world = World(lab, random_start_poses(lab, seed=seed, margin_m=0.15))
+    world.target.position = np.array([lab.arena.width_m / 2, lab.arena.height_m / 2])
+    rng = np.random.default_rng(seed)
+    for i in range(len(lab.robots)):
+        v, turn = rng.uniform(0.03, 0.12), rng.uniform(-0.02, 0.02)
+        world.set_wheel_speeds(i, v - turn, v + turn)
+    cameras = [VirtualCamera(c, lab, seed=70 + k) for k, c in enumerate(lab.cameras)]
+    ids = [r.marker_id for r in lab.robots]
+    truths, visible, data = [], [], []
+    for n in range(sets):
+        t = n * lab.period_s
+        world.advance_to(t)
+        truths.append(world.poses.copy())
+        seen = set().union(*(whole_cards(c, lab, world) for c in cameras))
+        visible.append({i for i, m in enumerate(ids) if m in seen})
+        data.append([tiled_jpeg(c, world, t) for c in cameras])
+    return truths, visible, data
+
+
+def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
+    """CPU per pair (process time, decode included) while tracking and on the full searches;
+    found: robots located within 3 mm of where they are, of those whose card is whole in a
+    view (the others drive off the floor)."""
+    lab = lab_at(width, height)
+    calibrations = calibrate_virtual(lab)
+    truths, visible, data = driving(lab, sets)
+    tracked, whole, errors, decodes = [], [], [], []
+    found = total = 0
+    for _ in range(repeat):
+        with Localizer(lab, calibrations) as localizer:
+            for n, (poses, pair) in enumerate(zip(truths, data, strict=True)):
+                stamp = n * lab.period_s
+                frames = [
+                    Frame(c.id, stamp, JpegFrame(b)) for c, b in zip(lab.cameras, pair, strict=True)
+                ]
+                c0 = time.process_time()
+                located = localizer.locate(frames)
+                cpu = 1000 * (time.process_time() - c0)
+                (whole if located.whole_frames else tracked).append(cpu)
+                decodes.append(whole_decode_ms(pair[0]))  # beside each set: the same load
+                for i in visible[n]:
+                    pose = located.robot(lab.robots[i].id)
+                    total += 1
+                    if pose is not None:
+                        errors.append(1000 * math.hypot(pose.x - poses[i, 0], pose.y - poses[i, 1]))
+                        found += errors[-1] < 3
+    decode = float(np.median(decodes))
+    mean = (sum(tracked) + sum(whole)) / (len(tracked) + len(whole))
+    return (
+        f"  {width}×{height} tracking, {sets} sets × {repeat}, JPEG decode included: cpu per pair "
+        f"tracked {np.median(tracked):5.2f} / p99 {np.percentile(tracked, 99):5.2f} ms "
+        f"({len(tracked)} sets), full search {np.median(whole):5.2f} / p99 "
+        f"{np.percentile(whole, 99):5.2f} ms ({len(whole)} sets), mean {mean:5.2f} ms; found "
+        f"{100 * found / max(total, 1):5.1f} % of {total} in view, position p99 "
+        f"{np.percentile(errors, 99):.2f} mm  (one whole colour decode of a frame, median beside "
+        f"each set: {decode:.2f} ms; tracked pair = {np.median(tracked) / decode:.2f} decodes)"
+    )
+
+
+def whole_decode_ms(data: bytes) -> float:
+    """CPU time of one whole colour decode of a frame (ms): the yardstick of the machine's load."""
+    c0 = time.process_time()
+    cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return 1000 * (time.process_time() - c0)
 
 
 # --- robustness on realistic frames ---------------------------------------------------------
@@ -345,6 +441,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=8)
     parser.add_argument("--blur-scenes", type=int, default=6, help="scenes per blur level")
     parser.add_argument(
+        "--tracking-sets", type=int, default=60, help="frame sets of the driving team tracked"
+    )
+    parser.add_argument("--tracking-only", action="store_true", help="only the tracking lines")
+    parser.add_argument(
         "--robustness-only", action="store_true", help="skip the timing lines (blur, lens, skew)"
     )
     parser.add_argument(
@@ -356,6 +456,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.calibration_only is not None:
         calibration_lines(args.calibration_only or ["edges"])
+        return
+    if args.tracking_only:
+        for width, height in GOALS_MS:
+            print(tracking_line(width, height, args.tracking_sets, args.repeat), flush=True)
         return
     if args.robustness_only:
         robustness(args.blur_scenes)
@@ -380,6 +484,9 @@ def main() -> None:
                 label = f"cv2 threads {cv_threads}, {'2 workers' if threads else 'sequential'}"
                 report(label, *run(lab, calibrations, data, args.repeat, threads), goal)
         cv2.setNumThreads(default_threads)
+    print("tracking (vision.full_search_period_s 1 s; cv2 threads default, 2 workers):")
+    for width, height in GOALS_MS:
+        print(tracking_line(width, height, args.tracking_sets, args.repeat), flush=True)
     robustness(args.blur_scenes)
 
 
