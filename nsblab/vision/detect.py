@@ -125,6 +125,10 @@ class MarkerDetector:
         coarse = detector_parameters(vision.detector, cv2.aruco.CORNER_REFINE_NONE)
         self._coarse = cv2.aruco.ArucoDetector(self.dictionary, coarse)  # only to find them
         self._window = cv2.aruco.ArucoDetector(self.dictionary, _window_parameters(fine))
+        quick = _quick_parameters(fine)
+        self._quick = None  # a marker under two quick windows: its quads move (640×480 p99)
+        if marker_sides_px and marker_sides_px[0] >= 2 * quick.adaptiveThreshWinSizeMin:
+            self._quick = cv2.aruco.ArucoDetector(self.dictionary, quick)
         self._loose_margin = min(LOOSE_CELL_MARGIN, vision.detector.cell_margin)
         self.marker_sides_px = marker_sides_px
         default = DEFAULT_EDGE_BIAS_PX.get(vision.corner_refinement)
@@ -156,7 +160,7 @@ class MarkerDetector:
         out: dict[int, list[np.ndarray]] = {}
         for marker_id, box in windows.items():
             found: dict[int, list[np.ndarray]] = {}
-            self._detect_window(frame, box, found)
+            self._detect_window(frame, box, found, marker_id)
             for corners in found.get(marker_id, ()):
                 _add_new(out, marker_id, corners)
         return self._quads(frame, [(i, c) for i, cs in out.items() for c in cs])
@@ -218,14 +222,24 @@ class MarkerDetector:
             self._detect_window(frame, (lo[0], lo[1], hi[0], hi[1]), out)
         return [(i, c) for i, cs in out.items() for c in cs]
 
-    def _detect_window(self, frame: FrameImage, box: Box, out: dict[int, list[np.ndarray]]) -> None:
+    def _detect_window(
+        self,
+        frame: FrameImage,
+        box: Box,
+        out: dict[int, list[np.ndarray]],
+        wanted: int | None = None,
+    ) -> None:
         """The markers in one full-resolution window (px, clipped to the frame) added to
-        ``out``; its undecoded quads read again when none decodes."""
+        ``out``; its undecoded quads read again when none decodes. One threshold pass first
+        (``_quick_parameters``, for markers large enough), all of the tuning's when it does not
+        decode ``wanted`` (any marker when None): the same markers for half the cost."""
         x0, y0, x1, y1 = frame.clip(box)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return
         gray = frame.grey((x0, y0, x1, y1))
-        decoded, undecoded = self._detect(self._window, gray)
+        decoded, undecoded = self._detect(self._quick, gray) if self._quick else ([], [])
+        if not any(wanted in (None, i) for i, _ in decoded):
+            decoded, undecoded = self._detect(self._window, gray)
         origin = np.array([x0, y0])
         for marker_id, c in decoded:
             _add_new(out, marker_id, c + origin)
@@ -351,4 +365,18 @@ def _window_parameters(fine: cv2.aruco.DetectorParameters) -> cv2.aruco.Detector
         setattr(params, name, getattr(fine, name))
     params.minMarkerPerimeterRate = 0.2
     params.maxMarkerPerimeterRate = 4.0
+    return params
+
+
+def _quick_parameters(fine: cv2.aruco.DetectorParameters) -> cv2.aruco.DetectorParameters:
+    """A window's parameters with one adaptive threshold, the middle of the tuning's windows:
+    a marker that reads easily reads at it alone (466 of 466 windows of bench/vision.py's
+    tracking at 1280×960, 0.13 against 0.30 ms a window); the others get every window. Used
+    for markers of at least two such windows' side (at 640×480's 16 px the quads it finds
+    moved the position p99 from 1.03 to 1.06 mm)."""
+    params = _window_parameters(fine)
+    low, high = params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax
+    step = params.adaptiveThreshWinSizeStep
+    middle = low + step * ((high - low) // step // 2)  # one of the tuning's own windows
+    params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = middle
     return params
