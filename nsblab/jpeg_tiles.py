@@ -16,8 +16,11 @@ what both sides share of them:
 - the localizer *reads windows*: the tiles around a predicted robot, with a header that says
   their size, are a JPEG of their own, decoded at a fraction of the whole frame's cost.
 
-``restart_interval`` is the interval the cameras write; ``TiledJpeg.parse`` splits any baseline
-JPEG (one scan, Huffman-coded) into header and segments; ``assemble`` writes one back.
+``restart_interval`` is the interval the cameras write and ``encode`` writes such a JPEG;
+``TiledJpeg.parse`` splits any baseline JPEG (one scan, Huffman-coded) into header and segments;
+``assemble`` writes one back. ``tile_box`` grows a pixel box to the whole tiles holding it and
+``splice`` replaces the tiles of a frame by those of JPEGs of whole-tile boxes of it;
+``splice_images`` encodes such boxes' pixels (all in one encode) and splices them in.
 A JPEG without restart markers parses as one segment (``TiledJpeg.tiled`` False): it can only be
 decoded whole.
 """
@@ -26,7 +29,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
+import cv2
 import numpy as np
 
 SOI, EOI = b"\xff\xd8", b"\xff\xd9"
@@ -43,6 +48,104 @@ def restart_interval(width: int, mcu_width: int = 16) -> int:
     MCUs per row up to MAX_INTERVAL_MCUS, so that every segment is a tile within one row."""
     per_row = -(-width // mcu_width)
     return max(r for r in range(1, MAX_INTERVAL_MCUS + 1) if per_row % r == 0)
+
+
+def encode(image: np.ndarray, quality: int, interval: int | None = None) -> bytes:
+    """``image`` as baseline JPEG at ``quality`` with a restart interval of ``interval`` MCUs
+    (default: ``restart_interval`` of its width), as ``cv2.imencode`` writes it."""
+    rst = restart_interval(image.shape[1]) if interval is None else interval
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_RST_INTERVAL, rst]
+    ok, data = cv2.imencode(".jpg", image, params)
+    if not ok:
+        raise RuntimeError(f"JPEG encoding of a {image.shape} image failed")
+    return data.tobytes()
+
+
+def tile_box(
+    box: tuple[int, int, int, int], tile: tuple[int, int], size: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """The pixel box (x0, y0, x1, y1) grown to the whole tiles (``tile``: w, h px) that hold
+    it, clipped to the image ``size`` (w, h): a box whose JPEG gives those tiles' segments."""
+    x0, y0, x1, y1 = box
+    tw, th = tile
+    width, height = size
+    return (
+        max(x0 // tw * tw, 0),
+        max(y0 // th * th, 0),
+        min(-(-x1 // tw) * tw, width),
+        min(-(-y1 // th) * th, height),
+    )
+
+
+def splice(
+    frame: TiledJpeg,
+    patches: Sequence[tuple[int, int, bytes]],
+    pieces: list[bytes] | None = None,
+) -> bytes:
+    """``frame`` with the tiles under each patch replaced by the patch's: (x0, y0, JPEG of an
+    image of whole tiles of the frame from pixel x0, y0, written with the frame's quality and
+    restart interval; see ``tile_box``). Later patches win where they overlap. ``pieces``:
+    the frame's pieces (header, segment, marker, …, EOI) if some are replaced already."""
+    pieces = list(_pieces(frame)) if pieces is None else pieces
+    tw, th = frame.tile_size
+    for x0, y0, data in patches:
+        patch = TiledJpeg.parse(data)
+        if x0 % tw or y0 % th or patch.interval != frame.interval or not patch.tiled:
+            raise JpegFormatError(f"a patch at ({x0}, {y0}) is not made of whole tiles")
+        columns = patch.tiles_per_row
+        for k, segment in enumerate(patch.segments):
+            row, column = divmod(k, columns)
+            pieces[1 + 2 * frame.tile_index(x0 // tw + column, y0 // th + row)] = segment
+    return b"".join(pieces)
+
+
+def splice_images(
+    frame: TiledJpeg, boxes: Sequence[tuple[int, int, np.ndarray]], quality: int
+) -> bytes:
+    """``frame`` with the tiles under each box (x0, y0, image of whole tiles of the frame from
+    pixel x0, y0, as ``splice`` takes) encoded anew from the box's pixels. Boxes of whole tiles
+    are stacked into one image and encoded at once (one encode and one parse, not one each:
+    a segment depends only on its tile's pixels); a box cut by the frame's right or bottom
+    edge is encoded on its own (the encoder pads a partial tile, not the stack)."""
+    tw, th = frame.tile_size
+    whole = [b for b in boxes if b[2].shape[1] % tw == 0 and b[2].shape[0] % th == 0]
+    cut = [
+        (x0, y0, encode(image, quality, frame.interval))
+        for x0, y0, image in boxes
+        if not (image.shape[1] % tw == 0 and image.shape[0] % th == 0)
+    ]
+    pieces = list(_pieces(frame))
+    if whole:
+        width = max(image.shape[1] for _, _, image in whole)
+        first = whole[0][2]
+        rows = sum(image.shape[0] for _, _, image in whole)
+        stack = np.zeros((rows, width, *first.shape[2:]), first.dtype)
+        row = 0
+        for _, _, image in whole:
+            stack[row : row + image.shape[0], : image.shape[1]] = image
+            row += image.shape[0]
+        segments = TiledJpeg.parse(encode(stack, quality, frame.interval)).segments
+        per_row, row = width // tw, 0
+        for x0, y0, image in whole:
+            for r in range(image.shape[0] // th):
+                for c in range(image.shape[1] // tw):
+                    at = frame.tile_index(x0 // tw + c, y0 // th + r)
+                    pieces[1 + 2 * at] = segments[(row + r) * per_row + c]
+            row += image.shape[0] // th
+    return splice(frame, cut, pieces)
+
+
+@lru_cache(maxsize=64)
+def _pieces(frame: TiledJpeg) -> tuple[bytes, ...]:
+    """``assemble``'s pieces of a frame: header, segment 0, RST0, segment 1, …, EOI (segment
+    k at 1 + 2k), kept for the frames spliced again and again."""
+    pieces = [frame.header]
+    for k, segment in enumerate(frame.segments):
+        if k:
+            pieces.append(rst_marker(k - 1))
+        pieces.append(segment)
+    pieces.append(EOI)
+    return tuple(pieces)
 
 
 def rst_marker(k: int) -> bytes:
@@ -127,7 +230,11 @@ class TiledJpeg:
         starts = [scan, *(cuts + 2).tolist()]
         stops = [*cuts.tolist(), end]
         segments = tuple(data[a:b] for a, b in zip(starts, stops, strict=True))
-        return cls(data[:scan], segments, size[0], size[1], mcu, interval if len(cuts) else 0)
+        # One segment is a restart interval only if the image has no more MCUs than it (a
+        # single tile): else the DRI is there but no marker was written.
+        mcus = -(-size[0] // mcu[0]) * -(-size[1] // mcu[1])
+        restarts = len(cuts) or mcus <= interval
+        return cls(data[:scan], segments, size[0], size[1], mcu, interval if restarts else 0)
 
     def window_header(self, width: int, height: int) -> bytes:
         """This JPEG's header for an image of ``width`` × ``height`` px made of its tiles."""

@@ -44,6 +44,7 @@ t + row/H · rolling_shutter_s; the stamp stays the readout start.
 
 from __future__ import annotations
 
+import itertools
 import math
 import zlib
 from collections.abc import Iterable, Sequence
@@ -51,6 +52,7 @@ from collections.abc import Iterable, Sequence
 import cv2
 import numpy as np
 
+from nsblab import jpeg_tiles
 from nsblab.camera_model import QUIET_ZONE_CELLS, CameraGeometry, aruco_dictionary, card_side
 from nsblab.config.schema import Camera, Lab, Robot
 from nsblab.errors import UserError
@@ -75,7 +77,7 @@ from nsblab.sim_backend.scene import (
     reference_groups,
     walls,
 )
-from nsblab.sim_backend.sensor import SensorStage
+from nsblab.sim_backend.sensor import LINEAR_LEVELS, SensorStage
 from nsblab.sim_backend.world import World
 
 SUPERSAMPLE = 4
@@ -88,7 +90,10 @@ TEXEL_SPLIT = 4
 
 
 class _Projector:
-    """Floor → pixels of a region of the camera's canvas (see ``VirtualCamera``), supersampled."""
+    """Floor → pixels of a region of the camera's canvas (see ``VirtualCamera``), supersampled.
+
+    Each array of points is projected once (items draw and then cover with the same arrays).
+    """
 
     def __init__(self, camera: VirtualCamera, x0: int, y0: int, scale: int) -> None:
         offset = (scale - 1) / 2  # canvas pixel p covers image [x0 + p/s − ½, x0 + (p+1)/s − ½]
@@ -96,9 +101,19 @@ class _Projector:
             [[scale, 0.0, offset - scale * x0], [0.0, scale, offset - scale * y0], [0.0, 0.0, 1.0]]
         )
         self.camera = camera
+        self._projected: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id → (points, pixels)
 
     def __call__(self, xyz: np.ndarray) -> np.ndarray:
-        return self.camera.canvas_project(xyz) @ self.affine[:2, :2].T + self.affine[:2, 2]
+        known = self._projected.get(id(xyz))
+        if known is not None and known[0] is xyz:
+            return known[1]
+        seen = self.camera.frame_pixels.get(id(xyz))  # projected for the frame's regions
+        canvas_px = seen[1] if seen is not None and seen[0] is xyz else None
+        if canvas_px is None:
+            canvas_px = self.camera.canvas_project(xyz)
+        uv = canvas_px * self.affine[0, 0] + self.affine[:2, 2]  # the affine is a scale, shift
+        self._projected[id(xyz)] = (xyz, uv)
+        return uv
 
     def homography(self, z: float) -> np.ndarray:
         return self.affine @ self.camera.canvas_homography(z)
@@ -114,10 +129,15 @@ class VirtualCamera(CameraGeometry):
         self._check_marker_ids(lab)
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
+        self._homographies: dict[float, np.ndarray] = {}
+        # this frame's items' points (id → points, canvas pixels), projected once for regions
+        self.frame_pixels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
-        self._sharp_textures: dict[tuple[int, int], np.ndarray] = {}
+        self._textures: dict[tuple[int, int], np.ndarray] = {}
+        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
+        self._obstacles = obstacles(lab)
         self.sensor = (
             None
             if camera.sensor is None
@@ -142,7 +162,10 @@ class VirtualCamera(CameraGeometry):
         return self.project_ideal(xyz) - self._canvas_origin
 
     def canvas_homography(self, z: float) -> np.ndarray:
-        """Floor plane at height z → canvas pixels."""
+        """Floor plane at height z → canvas pixels (kept: a lab has a few heights)."""
+        known = self._homographies.get(z)
+        if known is not None:
+            return known
         shift = np.array(
             [
                 [1.0, 0.0, -self._canvas_origin[0]],
@@ -150,7 +173,8 @@ class VirtualCamera(CameraGeometry):
                 [0.0, 0.0, 1.0],
             ]
         )
-        return shift @ self.homography(z)
+        self._homographies[z] = shift @ self.homography(z)
+        return self._homographies[z]
 
     def _canvas_layout(self) -> tuple[np.ndarray, tuple[int, int], tuple | None]:
         """Canvas origin (undistorted pixel of canvas pixel 0), size, and remap maps (or None)."""
@@ -212,16 +236,30 @@ class VirtualCamera(CameraGeometry):
         ``t`` is the capture time (default ``world.t``); the sensor noise is a function of the
         camera seed and t, so the same world rendered at the same t gives the same image. With
         a sensor model the frame is what a receiver decodes from the camera's JPEG, unless
-        ``compress`` is False (the caller encodes it itself, at ``jpeg_quality``).
+        ``compress`` is False (the frame as read out, before the JPEG).
         ``staging`` adds what a test staged in the lab (reference cards, covered markers).
         """
-        groups = self._world_groups(world)
-        if staging is not None:
-            groups = staging.restage(groups, world.robots, self.dictionary, self._card_texture)
-        frame = self._compose(groups, world.t if t is None else t)
-        if compress and self.sensor is not None:
-            return self.sensor.round_trip(frame)
-        return frame
+        stamp = world.t if t is None else t
+        parts = self._redrawn(self._staged_groups(world, staging))
+        if self.sensor is None:
+            return self._plain_frame(parts, stamp)
+        quality = self.sensor.model.jpeg_quality
+        if compress and quality > 0:
+            return decode_jpeg(self.sensor.jpeg_over_static(parts, stamp, quality))
+        return self.sensor.develop_over_static(parts, stamp)
+
+    def render_jpeg(
+        self, world: World, quality: int, t: float | None = None, staging: Staging | None = None
+    ) -> bytes:
+        """The frame of ``render(..., compress=False)`` as the camera sends it: baseline JPEG at
+        ``quality`` with the restart interval of ``jpeg_tiles.restart_interval`` (byte for byte
+        ``jpeg_tiles.encode`` of that frame). With a sensor model it is spliced: only the tiles
+        the redrawn boxes touch are encoded (``SensorStage.jpeg_over_static``)."""
+        stamp = world.t if t is None else t
+        parts = self._redrawn(self._staged_groups(world, staging))
+        if self.sensor is None:
+            return jpeg_tiles.encode(self._plain_frame(parts, stamp), quality)
+        return self.sensor.jpeg_over_static(parts, stamp, quality)
 
     def render_reference(
         self,
@@ -232,8 +270,16 @@ class VirtualCamera(CameraGeometry):
         """The bare floor with reference markers (id, x, y, z of the face), up along floor +y."""
         size = self.lab.robots[0].marker_size_m if size_m is None else size_m
         cards = [RefPlacement(int(i), x, y, z, size) for i, x, y, z in markers]
-        frame = self._compose(reference_groups(cards, self.dictionary, self._card_texture), t)
-        return frame if self.sensor is None else self.sensor.round_trip(frame)
+        parts = self._redrawn(reference_groups(cards, self.dictionary, self._card_texture))
+        if self.sensor is None:
+            return self._plain_frame(parts, t)
+        return self.sensor.round_trip(self.sensor.develop_over_static(parts, t))
+
+    def _staged_groups(self, world: World, staging: Staging | None) -> list[Exposure]:
+        groups = self._world_groups(world)
+        if staging is not None:
+            groups = staging.restage(groups, world.robots, self.dictionary, self._card_texture)
+        return groups
 
     def _world_groups(self, world: World) -> list[Exposure]:
         """The moving scene as this exposure sees it: each robot, then the target."""
@@ -296,17 +342,20 @@ class VirtualCamera(CameraGeometry):
         ]
 
     def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
-        """The card's texture; with a sensor model split into TEXEL_SPLIT² sharp texels, so
-        the bilinear warp (which mixes display values) spreads no edge over a visible width."""
-        texture = card_texture(self.dictionary, marker_id, quiet_cells)
-        if self.sensor is None:
-            return texture
+        """The card's texture, grey (2-D: its channels are equal, and a grey warp costs a
+        third); with a sensor model split into TEXEL_SPLIT² sharp texels, so the bilinear warp
+        (which mixes display values) spreads no edge over a visible width."""
         key = (marker_id, quiet_cells)
-        if key not in self._sharp_textures:
-            self._sharp_textures[key] = cv2.resize(
-                texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
-            )
-        return self._sharp_textures[key]
+        if key not in self._textures:
+            texture = card_texture(self.dictionary, marker_id, quiet_cells)
+            if (texture == texture[..., :1]).all():
+                texture = np.ascontiguousarray(texture[..., 0])
+            if self.sensor is not None:
+                texture = cv2.resize(
+                    texture, None, fx=TEXEL_SPLIT, fy=TEXEL_SPLIT, interpolation=cv2.INTER_NEAREST
+                )
+            self._textures[key] = texture
+        return self._textures[key]
 
     def _target_items(self, x: float, y: float) -> list:
         disc = circle(x, y, self.lab.target.radius_m)
@@ -326,13 +375,15 @@ class VirtualCamera(CameraGeometry):
         model = self.camera.sensor
         if model is None:
             return [0.0], (0.0, 0.0)
-        centre = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0]
-        readout = model.rolling_shutter_s * float(np.clip(centre[1] / self.height, 0.0, 1.0))
+        readout = 0.0
+        if model.rolling_shutter_s:
+            row = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0, 1] / self.height
+            readout = model.rolling_shutter_s * min(max(float(row), 0.0), 1.0)
         exposure = model.exposure_s
         if exposure <= 0 or (speed == 0 and omega == 0):
             return [readout], (readout, readout)
         turn_px = abs(omega) * radius_m * self._px_per_m(xy, z) * exposure
-        m = int(np.clip(math.ceil(turn_px / TURN_STEP_PX), 1, MAX_INSTANTS))
+        m = min(max(math.ceil(turn_px / TURN_STEP_PX), 1), MAX_INSTANTS)
         taus = [readout - exposure * (1.0 - (k + 0.5) / m) for k in range(m)]
         return taus, (readout - exposure, readout)
 
@@ -342,17 +393,22 @@ class VirtualCamera(CameraGeometry):
         uv = self.project_ideal(ends)
         return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
 
-    def _compose(self, groups: Iterable[Exposure], t: float) -> np.ndarray:
-        """Static frame + each cluster of moving items redrawn in its region + sensor noise."""
-        frame = self._static.copy() if self.sensor is None else None
+    def _redrawn(self, groups: Iterable[Exposure]) -> list[tuple[int, int, np.ndarray]]:
+        """Each cluster of moving items redrawn in its region (x0, y0, image box): uint8 display
+        values, or with a sensor model the linear mosaic."""
         canvas = None if self._maps is None else self._static_canvas.copy()
-        fixed = obstacles(self.lab)
-        redrawn, parts = [], []
-        for (x0, y0, x1, y1), inner, members in self._clusters(groups):
-            if not nonempty(inner):
+        fixed = self._obstacles
+        redrawn, parts, drawn = [], [], {}
+        for (x0, y0, x1, y1), inner, core, members in self._clusters(groups):
+            if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
-            near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
-            region = self._draw_region(members, near, x0, y0, x1, y1)
+            key = ((x0, y0, x1, y1), core, tuple(m.key() for m in members))
+            if key in self._drawn:  # the same objects as in the last frame: still ones
+                region = self._drawn[key][0]
+            else:
+                near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
+                region = self._draw_region(members, near, (x0, y0, x1, y1), core)
+            drawn[key] = (region, members)  # the members hold what the key names by id
             ix0, iy0, ix1, iy1 = inner
             part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
             if canvas is None:
@@ -360,12 +416,17 @@ class VirtualCamera(CameraGeometry):
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
+        self._drawn = drawn
         if canvas is not None:  # through the lens, once the canvas is complete
             for box in filter(nonempty, map(self._image_box, redrawn)):
                 parts.append((box[0], box[1], self._to_image(canvas, box)))
-        if self.sensor is not None:
-            mosaics = [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
-            return self.sensor.develop_over_static(mosaics, t)
+        if self.sensor is None:
+            return parts
+        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
+
+    def _plain_frame(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
+        """The display-space renderer's frame: the static frame, the parts, the noise."""
+        frame = self._static.copy()
         for x0, y0, part in parts:
             frame[y0 : y0 + part.shape[0], x0 : x0 + part.shape[1]] = part
         self._add_noise(frame, t)
@@ -375,38 +436,55 @@ class VirtualCamera(CameraGeometry):
         """What the optics act on: display values, or linear light with a sensor model."""
         return bgr if self.sensor is None else self.sensor.to_linear(bgr)
 
+    def _canvas_light(self, canvas: np.ndarray) -> np.ndarray:
+        """A supersampled canvas as what gets area-averaged: display values, or 16-bit linear
+        light with a sensor model (``SensorStage.to_linear16``)."""
+        return canvas if self.sensor is None else self.sensor.to_linear16(canvas)
+
     def _draw_region(
-        self, members: list[Exposure], fixed: list[Prism], x0: int, y0: int, x1: int, y1: int
+        self,
+        members: list[Exposure],
+        fixed: list[Prism],
+        box: tuple[int, int, int, int],
+        core: tuple[int, int, int, int],
     ) -> np.ndarray:
         """Objects and the ``fixed`` items near them drawn over the raw static scene of a
-        region, supersampled, each moving object smeared; then the optics.
+        region ``box``, supersampled over its ``core`` (the box that holds the objects: the
+        rest of the region is the static scene), each moving object smeared; then the optics.
 
         The region is drawn at the most instants of any member, and the drawings averaged.
         """
-        s = SUPERSAMPLE
-        background = cv2.resize(
-            self._raw[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
-        )
-        to_canvas = _Projector(self, x0, y0, s)
+        x0, y0, x1, y1 = box
+        background = supersampled(self._raw[core[1] : core[3], core[0] : core[2]])
+        to_canvas = _Projector(self, core[0], core[1], SUPERSAMPLE)
         count = max(len(m.instants) for m in members)
         total = None
         for k in range(count):
             drawn = [m.instants[k * len(m.instants) // count] for m in members]
             items = sorted([i for d in drawn for i in d] + fixed, key=lambda i: i.height)
-            canvas = background.copy()
+            canvas = background.copy() if count > 1 else background
             for item in items:
                 item.draw(canvas, to_canvas)
-            linear = self._light(canvas)
-            region = cv2.resize(linear, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            linear = self._canvas_light(canvas)
+            region = self._raw_light[y0:y1, x0:x1].copy()
+            inner = _within(core, box)
+            region[inner] = self._area(linear, core)
             for member, own in zip(members, drawn, strict=True):
                 kernel = line_kernel(member.smear)
                 if kernel is not None:
-                    box = (x0, y0, x1, y1)
-                    region += self._smear(linear, region, items, own, kernel, to_canvas, box)
+                    region += self._smear(linear, region, items, own, kernel, to_canvas, box, core)
             total = region if total is None else cv2.add(total, region, dtype=cv2.CV_32F)
         if count > 1:
             total = total * np.float32(1.0 / count)
         return self._optics(total, x0, y0)
+
+    def _area(self, canvas: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+        """A supersampled canvas of the box ``core`` area-averaged to image pixels (float32
+        linear light from the 16-bit linear canvas with a sensor model; else uint8)."""
+        averaged = area_average(canvas)
+        if self.sensor is None:
+            return averaged
+        return averaged.astype(np.float32) * np.float32(1.0 / LINEAR_LEVELS)
 
     def _smear(
         self,
@@ -417,75 +495,93 @@ class VirtualCamera(CameraGeometry):
         kernel: np.ndarray,
         to_canvas: _Projector,
         box: tuple[int, int, int, int],
+        core: tuple[int, int, int, int],
     ) -> np.ndarray:
         """What smearing one object of a drawn region adds to it: K∗P − P − (K∗α − α)·S.
 
-        ``linear`` is the region's supersampled linear canvas and ``region`` its area average,
-        ``items`` all it shows (in drawing order), ``own`` the object's. Its silhouette mask
-        (what of it is seen: later, higher items hide it) gives its coverage α. Its light P is
-        region − (1 − α)·S when it is all the region shows (S is then what the canvas holds
-        beside it, pixel by pixel), else the area average of the canvas times the mask.
+        ``linear`` is the supersampled 16-bit linear canvas of the region's ``core`` and
+        ``region`` the region's light, ``items`` all it shows (in drawing order), ``own`` the
+        object's. Its silhouette mask (what of it is seen: later, higher items hide it) gives
+        its coverage α. Its light P is region − (1 − α)·S when it is all the region shows (S
+        is then what the canvas holds beside it, pixel by pixel), else the area average of
+        the canvas times the mask.
         """
         x0, y0, x1, y1 = box
         mask = np.zeros(linear.shape[:2], np.uint8)
         mine = {id(i) for i in own}
         for item in items:
             item.cover(mask, to_canvas, 255 if id(item) in mine else 0)
-        seen = mask.astype(np.float32) * np.float32(1.0 / 255.0)
-        size = (x1 - x0, y1 - y0)
-        alpha = cv2.resize(seen, size, interpolation=cv2.INTER_AREA)[..., None]
+        inner = _within(core, box)
+        alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
+        alpha[inner] = self._coverage(mask, core)
+        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
+        alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
         behind = self._raw_light[y0:y1, x0:x1]
         if len(own) == len(items):
             light = region - (1.0 - alpha) * behind
         else:
-            light = cv2.resize(linear * seen[..., None], size, interpolation=cv2.INTER_AREA)
+            light = np.zeros_like(region)
+            seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
+            light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
         smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)[..., None]
         return smeared - light - (spread - alpha) * behind
 
+    def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+        """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
+        (float32 0…1, HxW)."""
+        return area_average(mask).astype(np.float32) * np.float32(1.0 / 255.0)
+
     def _clusters(self, groups: Iterable[Exposure]):
-        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, members).
+        """Merge groups whose padded image boxes overlap; yield (padded box, inner box, core
+        box, members).
 
         Boxes are (x0, y0, x1, y1), clipped to the image, and hold each object's smear; the
         inner box (the padded box less the blur margin) is what gets written, so every written
-        pixel saw all it blurs over.
+        pixel saw all it blurs over; the core holds the objects' drawings (without smear).
         """
         pad = self._pad
+        width, height = self._canvas_size
         boxes: list[list] = []
+        self.frame_pixels = {}
         for exposure in groups:
-            uv = self.canvas_project(np.vstack([i.points() for s in exposure.instants for i in s]))
-            reach = np.ceil(np.abs(exposure.smear) / 2).astype(int)  # each drawing's smear
-            x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1 - pad - reach
-            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2 + pad + reach
-            width, height = self._canvas_size
+            arrays = [i.points() for s in exposure.instants for i in s]
+            uv = self.canvas_project(np.vstack(arrays))
+            start = 0
+            for points in arrays:
+                self.frame_pixels[id(points)] = (points, uv[start : start + len(points)])
+                start += len(points)
+            (lx, ly), (hx, hy) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+            rx, ry = (math.ceil(abs(d) / 2) for d in exposure.smear)  # each drawing's smear
+            cx0, cy0 = math.floor(lx) - 1, math.floor(ly) - 1
+            cx1, cy1 = math.ceil(hx) + 2, math.ceil(hy) + 2
+            x0, y0, x1, y1 = cx0 - pad - rx, cy0 - pad - ry, cx1 + pad + rx, cy1 + pad + ry
             if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
                 continue
-            boxes.append([x0, y0, x1, y1, [exposure]])
+            boxes.append([x0, y0, x1, y1, [exposure], [(cx0, cy0, cx1, cy1)]])
         merged = True
-        while merged:
+        while merged:  # plain ints: a few dozen comparisons a frame
             merged = False
-            for a in range(len(boxes)):
-                for b in range(a + 1, len(boxes)):
-                    p, q = boxes[a], boxes[b]
-                    if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
-                        boxes[a] = [
-                            min(p[0], q[0]),
-                            min(p[1], q[1]),
-                            max(p[2], q[2]),
-                            max(p[3], q[3]),
-                            p[4] + q[4],
-                        ]
-                        del boxes[b]
-                        merged = True
-                        break
-                if merged:
+            for a, b in itertools.combinations(range(len(boxes)), 2):
+                p, q = boxes[a], boxes[b]
+                if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
+                    boxes[a] = [
+                        min(p[0], q[0]),
+                        min(p[1], q[1]),
+                        max(p[2], q[2]),
+                        max(p[3], q[3]),
+                        p[4] + q[4],
+                        p[5] + q[5],
+                    ]
+                    del boxes[b]
+                    merged = True
                     break
-        for x0, y0, x1, y1, members in boxes:
-            yield (
-                self._clip(x0, y0, x1, y1),
-                self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad),
-                members,
-            )
+        for x0, y0, x1, y1, members, cores in boxes:
+            box = self._clip(x0, y0, x1, y1)
+            lo_x, lo_y, hi_x, hi_y = zip(*cores, strict=True)
+            core = (min(lo_x), min(lo_y), max(hi_x), max(hi_y))
+            inner = self._clip(x0 + pad, y0 + pad, x1 - pad, y1 - pad)
+            yield box, inner, _within_box(core, box), members
 
     def _clip(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
         width, height = self._canvas_size
@@ -521,7 +617,7 @@ class VirtualCamera(CameraGeometry):
         u = (np.arange(width) - cx) / (self.width / 2)
         v = (np.arange(height) - cy) / (self.height / 2)
         rho2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
-        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)[..., None]
+        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)
 
     def _optics(self, region: np.ndarray, x0: int, y0: int) -> np.ndarray:
         """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0).
@@ -530,6 +626,8 @@ class VirtualCamera(CameraGeometry):
         """
         h, w = region.shape[:2]
         gain = self._vignette[y0 : y0 + h, x0 : x0 + w]
+        if region.ndim == 3:  # NumPy broadcasting an HxWx1 over HxWx3 costs 3x
+            gain = cv2.merge([gain] * region.shape[2])
         if self.sensor is not None:
             out = region * gain
         else:
@@ -570,6 +668,49 @@ class VirtualCamera(CameraGeometry):
                 )
 
 
+def _within(
+    inner: tuple[int, int, int, int], box: tuple[int, int, int, int]
+) -> tuple[slice, slice]:
+    """The slices of ``box``'s array that hold the box ``inner`` (inside it)."""
+    return np.s_[inner[1] - box[1] : inner[3] - box[1], inner[0] - box[0] : inner[2] - box[0]]
+
+
+def _within_box(
+    inner: tuple[int, int, int, int], box: tuple[int, int, int, int]
+) -> tuple[int, int, int, int]:
+    """``inner`` clipped to ``box``."""
+    return (
+        max(inner[0], box[0]),
+        max(inner[1], box[1]),
+        min(inner[2], box[2]),
+        min(inner[3], box[3]),
+    )
+
+
+def supersampled(image: np.ndarray) -> np.ndarray:
+    """Each pixel repeated into a SUPERSAMPLE² block: OpenCV's nearest resize along x, rows
+    repeated by NumPy (2.5× cheaper than a nearest resize of both)."""
+    h, w = image.shape[:2]
+    wide = cv2.resize(image, (w * SUPERSAMPLE, h), interpolation=cv2.INTER_NEAREST)
+    return np.repeat(wide, SUPERSAMPLE, axis=0)
+
+
+def area_average(canvas: np.ndarray) -> np.ndarray:
+    """A supersampled canvas averaged over each SUPERSAMPLE² block: halved by bilinear
+    resizes (at exactly ½ a bilinear sample is the 2×2 mean), 2–4× cheaper than INTER_AREA."""
+    out = canvas
+    for _ in range(int(math.log2(SUPERSAMPLE))):
+        out = cv2.resize(
+            out, (out.shape[1] // 2, out.shape[0] // 2), interpolation=cv2.INTER_LINEAR
+        )
+    return out
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """A JPEG's BGR image, as a receiver decodes it."""
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
 def _along_arc(pose: np.ndarray, v: float, omega: float, tau: float) -> tuple[float, float, float]:
     """A unicycle's pose τ s from ``pose`` at speed v and turn rate ω (midpoint rule: exact for
     straight lines, within ω²τ² of the arc)."""
@@ -594,6 +735,6 @@ def line_kernel(travel: tuple[float, float]) -> np.ndarray | None:
     steps = ((np.arange(n) + 0.5) / n - 0.5)[:, None] * np.asarray(travel)[None, :]
     shifts = np.rint(steps).astype(int)
     r = int(np.abs(shifts).max())
-    kernel = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
-    np.add.at(kernel, (shifts[:, 1] + r, shifts[:, 0] + r), 1.0 / n)
-    return kernel
+    side = 2 * r + 1
+    hits = np.bincount((shifts[:, 1] + r) * side + shifts[:, 0] + r, minlength=side * side)
+    return (hits.astype(np.float32) * np.float32(1.0 / n)).reshape(side, side)
