@@ -18,7 +18,7 @@ from tests.support.examples import example
 
 pytestmark = pytest.mark.slow  # real processes, image sheets or wall-clock waits
 
-TIMINGS = {"controller_step_us", "config", "phases"}
+TIMINGS = {"controller_step_us", "config", "phases", "wall_time_s", "real_time_factor"}
 
 
 def states(trace: dict) -> np.ndarray:
