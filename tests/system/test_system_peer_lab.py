@@ -37,9 +37,7 @@ LOST = 6  # the robot whose link is cut
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedLab]:
     run = tmp_path_factory.mktemp("peer-lab")
-    with EmulatedLab(
-        run, "paper", SHORT_MISSION, node_args={"emulator": ["--frames", "raw"]}
-    ) as lab:
+    with EmulatedLab(run, "paper", SHORT_MISSION) as lab:  # the cameras' JPEG, as the demo
         yield lab
 
 

@@ -87,7 +87,6 @@ def lab(tmp_path_factory: pytest.TempPathFactory, pki: dict[str, str]) -> Iterat
         zenoh=zenoh,
         node_env=env,
         hub_overrides={"user": "monitor", "password": USERS["monitor"]},
-        node_args={"emulator": ["--frames", "raw"]},
     ) as lab:
         yield lab
 

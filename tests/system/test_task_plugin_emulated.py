@@ -21,7 +21,7 @@ def test_the_guide_task_runs_in_the_emulated_lab(tmp_path: Path) -> None:
     source.mkdir()
     lab_file = lab_from_the_guide(source)
     run = tmp_path / "run"
-    with EmulatedLab(run, lab_file, node_args={"emulator": ["--frames", "raw"]}) as lab:
+    with EmulatedLab(run, lab_file) as lab:
         seen = Observer(lab.bus)
         start = time.time()
         assert lab.mission("start").state == "entrapping"
