@@ -55,8 +55,9 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def test_the_demo_runs_the_mission_to_done(demo: dict) -> None:
     assert demo["exit"] == 0, demo["output"][-3000:]
-    assert "mission done: the target is escorted to its destination" in demo["output"]
+    assert "mission done: its last phase, done, entered" in demo["output"]
     summary = demo["summary"]
+    assert [p["name"] for p in summary["phases"]] == ["entrapping", "escorting", "done"]
     assert summary["entrapment_time_s"] is not None
     assert summary["done_time_s"] > summary["entrapment_time_s"]
 
