@@ -80,7 +80,7 @@ class MonitorApp(App[None]):
         Binding("q", "quit", "quit"),
     ]
     CSS = """
-    #header { height: 1; }
+    #header { height: auto; }  /* a second line: the lab's CPU, once two stats rounds are in */
     #robots { height: auto; max-height: 14; }
     #middle { height: auto; }
     #vision { width: 40; }
