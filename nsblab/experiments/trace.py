@@ -23,7 +23,10 @@ the robots did, from one of two sources:
 
 Pairing by stamp and seq rather than by arrival makes the trace independent of how Zenoh's
 threads interleave two streams (truth ~50 Hz beside telemetry ~14 Hz): a live run and its
-recording give the same rows.
+recording give the same rows. So a cycle's row waits until its world is final: until a truth
+stamped after the telemetry has arrived (truths come in stamp order from one publisher), or
+the pose set of its ``seq``. ``trace()`` pairs the cycles still waiting with what is known and
+counts them in ``unsettled`` (a recording cut off between a cycle and the next truth).
 
 ``t`` is the telemetry stamp less the first row's (s). A paused cycle or one under a latched
 e-stop (``paused``, ``stopped (e-stop)``: no trace state, the mission frozen) and a telemetry
@@ -143,18 +146,23 @@ class TraceBuilder:
         )
         self._wheels: dict[int, tuple[float, float]] = {}
         self._t0: float | None = None
+        self._waiting: deque[Telemetry] = deque()  # cycles whose world is not final yet
+        self._newest_truth = -math.inf  # stamp
+        self._newest_seq = -1  # of the pose sets
+        self.unsettled = 0  # rows ``trace()`` paired before their world was final
 
-    def add(self, message: Message) -> dict[str, Any] | None:
-        """Take one message; returns the row a telemetry message made, if any."""
+    def add(self, message: Message) -> list[dict[str, Any]]:
+        """Take one message; returns the rows of the cycles whose world it made final."""
         if isinstance(message, Telemetry):
             return self.on_telemetry(message)
         if isinstance(message, SimTruth):
             self._truths.append(message)
+            self._newest_truth = max(self._newest_truth, message.stamp)
         elif isinstance(message, PoseSet):
             self._on_poses(message)
         elif isinstance(message, RobotState) and message.last_command is not None:
             self._wheels[message.robot] = (message.last_command.left, message.last_command.right)
-        return None
+        return self._settle()
 
     def _on_poses(self, poses: PoseSet) -> None:
         for robot in poses.robots:
@@ -162,23 +170,43 @@ class TraceBuilder:
         if poses.target is not None:
             self._target = (poses.target.x, poses.target.y)
         self._seen[poses.seq] = (dict(self._poses), self._target)
+        self._newest_seq = max(self._newest_seq, poses.seq)
         while len(self._seen) > HISTORY:
             self._seen.popitem(last=False)
 
-    def on_telemetry(self, telemetry: Telemetry) -> dict[str, Any] | None:
-        """One row for a running cycle of the whole team, when its world is known."""
+    def on_telemetry(self, telemetry: Telemetry) -> list[dict[str, Any]]:
+        """Take a control cycle: a running cycle of the whole team waits for its world to be
+        final; returns the rows settled by now."""
         self.task_names = self.union
         if telemetry.mission == "waiting" or telemetry.robots != self.ids:
-            return None  # not running, or not the whole team in the lab's order
+            return []  # not running, or not the whole team in the lab's order
         if telemetry.mission not in self.state_names:
             self.skipped[f"mission {telemetry.mission}"] += 1
-            return None
+            return []
         if not set(telemetry.tasks) <= set(self.union):
             self.skipped["tasks not of this lab's mission"] += 1
-            return None
+            return []
         if not (telemetry.p_velocity and telemetry.wheel_speeds and telemetry.task_velocities):
             self.skipped["telemetry without per-robot vectors"] += 1
-            return None
+            return []
+        self._waiting.append(telemetry)
+        return self._settle()
+
+    def _settle(self, final: bool = False) -> list[dict[str, Any]]:
+        """Rows of the waiting cycles whose world is final (all of them if ``final``)."""
+        rows = []
+        while self._waiting and (final or self._is_final(self._waiting[0])):
+            row = self._row_of(self._waiting.popleft())
+            if row is not None:
+                rows.append(row)
+        return rows
+
+    def _is_final(self, telemetry: Telemetry) -> bool:
+        if self.source == "truth":
+            return self._newest_truth > telemetry.stamp
+        return self._newest_seq >= telemetry.seq
+
+    def _row_of(self, telemetry: Telemetry) -> dict[str, Any] | None:
         world = self._world(telemetry)
         if world is None:
             self.skipped[f"no {self.source} yet"] += 1
@@ -273,7 +301,9 @@ class TraceBuilder:
         return full_v, full_a, full_e
 
     def trace(self) -> dict[str, np.ndarray]:
-        """The stacked trace with the lab's constants; ValueError if there is no row."""
+        """The stacked trace with the lab's constants; ValueError if there is no row. Cycles
+        still waiting for their world are paired with what is known (see ``unsettled``)."""
+        self.unsettled += len(self._settle(final=True))
         if not self.rows:
             raise ValueError("no control cycle of the whole team with the mission running")
         trace = {key: np.asarray([row[key] for row in self.rows]) for key in self.rows[0]}

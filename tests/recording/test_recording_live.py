@@ -519,17 +519,20 @@ def test_plots_draw_the_recorded_series(run):
 
 def test_the_recorded_trace_is_the_live_recorders(run):
     with open_recording(run["main"]) as recording:
-        trace, _builder = recorded_trace(recording, run["lab"])
+        trace, builder = recorded_trace(recording, run["lab"])
     live = run["live_rows"][: len(trace["t"])]
     assert len(live) == len(trace["t"])
     for key in ("t", "p_velocity", "task_velocities", "alpha", "errors", "wheel_cmd", "state"):
         np.testing.assert_allclose(trace[key], [row[key] for row in live], err_msg=key)
-    # The LiveRecorder pairs a cycle with the truth that arrived last, the trace with the truth
-    # stamped last before it: under load those may be a truth step (~20 ms) apart.
-    gaps = [
-        np.abs(trace["poses"][j, :, :2] - row["poses"][:, :2]).max() for j, row in enumerate(live)
-    ]
-    assert max(gaps) < 0.02  # m: 0.15 m/s for well over a truth step
+    # Both pair each cycle with the truth stamped last before it, once that is final: the same
+    # truth, however the two processes heard the streams interleave (the recording's last
+    # cycles may have been cut off before the truth after them).
+    settled = len(live) - builder.unsettled
+    assert settled > 0.9 * len(live)
+    for key in ("poses", "target", "wheel_applied", "p_speed"):
+        np.testing.assert_array_equal(
+            trace[key][:settled], [row[key] for row in live[:settled]], err_msg=key
+        )
 
 
 def without_truth(source: Path, target: Path) -> None:
