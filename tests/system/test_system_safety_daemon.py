@@ -68,7 +68,7 @@ def test_the_monitor_reaches_the_daemon_by_its_lab_file_alone(lab: DaemonLab) ->
 
 def test_estop_reaches_the_daemon_reads_as_such_and_resets_to_the_phase(lab: DaemonLab) -> None:
     seen = lab.seen
-    phase = lab.mission_state()["state"]
+    assert lab.mission_state()["state"] in ("entrapping", "escorting")
     engaged_at = time.time()
     try:
         result = lab.nsblab("estop")
@@ -91,6 +91,11 @@ def test_estop_reaches_the_daemon_reads_as_such_and_resets_to_the_phase(lab: Dae
         assert all(v == 0.0 for t in latched for wheels in t.wheel_speeds for v in wheels)
         assert lab.mission_state()["state"] == "stopped (e-stop)"
         assert not seen.any_moving(time.time() - 0.5)
+        # The phase the e-stop froze: the last cycle before the first one in e-stop (the mission
+        # may have entrapped while the command started).
+        cycles = seen.telemetry_since(engaged_at - 2.0)
+        first = next(k for k, t in enumerate(cycles) if t.mission == ESTOP)
+        phase = cycles[first - 1].mission
     finally:
         reset = lab.nsblab("estop", "--reset")
     assert reset.returncode == 0, reset.stderr
