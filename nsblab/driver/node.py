@@ -26,6 +26,7 @@ the writes.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ from nsblab.logs import event
 log = logging.getLogger("nsblab.driver")
 
 CONNECT_RETRY_S = (0.2, 2.0)  # backoff of a robot that cannot be connected: first, max
+PATH_POLL_S = 0.05  # how often a link path that does not exist yet is looked for
 MAX_HELD = 8  # held commands per robot; L of a few periods needs at most ⌈L/T⌉ + 1
 HOLD_LIMIT_S = 2.0  # an instant further ahead than this means the clocks disagree
 POLL_MARGIN_S = 0.002  # a poll must end this long before the next instant
@@ -249,9 +251,21 @@ class RobotWorker:
                     retry_in_s=delay,
                 )
                 self._publish_state(up=False)
-                with self._wake:
-                    self._wake.wait_for(lambda: self._stopping, timeout=delay)
+                self._wait_to_retry(delay)
                 delay = min(delay * 2, CONNECT_RETRY_S[1])
+
+    def _wait_to_retry(self, delay: float) -> None:
+        """Wait out a failed connect's backoff, or until we stop. A link path not made yet (an
+        emulator or rfcomm still starting) is tried as soon as it appears."""
+        url = self.client.url
+        missing = "://" not in url and not os.path.exists(url)
+        deadline = time.monotonic() + delay
+        with self._wake:
+            while not self._stopping:
+                left = deadline - time.monotonic()
+                if left <= 0 or (missing and os.path.exists(url)):
+                    return
+                self._wake.wait(min(left, PATH_POLL_S) if missing else left)
 
     def _apply(self, held: Held) -> bool:
         """Write a due command; True if written. One overdue beyond the timeout is dropped: the
