@@ -56,7 +56,7 @@ def telemetry(lab: Lab, seq: int, stamp: float) -> Telemetry:
 
 
 def stream(lab: Lab, seconds: float = 2.0) -> list:
-    """Truths every 20 ms and cycles every 70 ms, each cycle 5 ms after a capture, in stamp order."""
+    """Truths every 20 ms, cycles every 70 ms (5 ms after a capture), in stamp order."""
     truths = [truth(lab, k * TRUTH_STEP_S) for k in range(int(seconds / TRUTH_STEP_S))]
     cycles = [telemetry(lab, k, k * PERIOD_S + 0.005) for k in range(int(seconds / PERIOD_S))]
     return sorted(truths + cycles, key=lambda m: m.stamp)
