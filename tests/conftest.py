@@ -23,6 +23,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 # Labs the tests start claim their names here, never beside a developer's running demo.
 os.environ["NSBLAB_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="nsblab-test-runtime-")
+# The labs' virtual-camera fits are cached for this run only, never in the user's cache.
+os.environ["NSBLAB_CACHE_DIR"] = tempfile.mkdtemp(prefix="nsblab-test-cache-")
 
 from collections.abc import Callable, Iterator
 from typing import Any

@@ -48,12 +48,12 @@ def parse_robot_ids(text: str | None, lab: Lab) -> list[int] | None:
 
 
 def _vision(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
-    from nsblab.system.virtual import calibrate_virtual
+    from nsblab.system.virtual import cached_calibration
     from nsblab.vision.node import VisionNode
 
     # Virtual cameras are calibrated from their rendered reference images: the system wires the
     # emulator's renderer into the vision node, which never imports it.
-    return VisionNode(lab, bus, config_dir, fit_virtual=calibrate_virtual)
+    return VisionNode(lab, bus, config_dir, fit_virtual=cached_calibration)
 
 
 def _controller(lab: Lab, bus: Bus, args: argparse.Namespace, config_dir: Path) -> Node:
