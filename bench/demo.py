@@ -33,6 +33,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,9 +67,14 @@ class Run:
     lost: int | None
     cpu_cores: float | None
     latency_ms: dict[str, float | None]
+    ready_s: float | None  # from the command to "lab ready"
+    wind_down_s: float | None  # from "mission done" to the exit (summary, figures, stop)
 
     def entrapment_error(self, offline_s: float) -> float | None:
         return None if self.entrapment_s is None else abs(self.entrapment_s / offline_s - 1)
+
+
+MILESTONES = {"ready": "lab ready:", "done": "mission done"}  # the demo's own lines
 
 
 def demo_command(out: Path, config: str) -> list[str]:
@@ -106,18 +112,28 @@ def pose_sets_per_period(run_dir: Path, period_s: float) -> float | None:
 def one_run(out: Path, config: str, lab: Lab) -> Run:
     timeout = lab.mission.duration_s + STOP_GRACE_S
     started = time.monotonic()
+    marks: dict[str, float] = {}  # when the demo printed its milestones, s after the start
     with (out.parent / f"{out.name}.log").open("w", encoding="utf-8") as log:
-        try:
-            code = subprocess.run(
-                demo_command(out, config),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                timeout=timeout,
-            ).returncode
-        except subprocess.TimeoutExpired:
-            code = -1
+        demo = subprocess.Popen(
+            demo_command(out, config),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        killer = threading.Timer(timeout, demo.kill)
+        killer.start()
+        assert demo.stdout is not None
+        for line in demo.stdout:
+            log.write(line)
+            for mark, prefix in MILESTONES.items():
+                if line.startswith(prefix):
+                    marks.setdefault(mark, time.monotonic() - started)
+        code = demo.wait()
+        killer.cancel()
+        code = -1 if code < 0 else code
     wall = time.monotonic() - started
+    ready, done = marks.get("ready"), marks.get("done")
     summary_path = out / "summary.json"
     summary: dict[str, Any] = (
         json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.exists() else {}
@@ -134,6 +150,8 @@ def one_run(out: Path, config: str, lab: Lab) -> Run:
         lost=loop.get("poses_lost"),
         cpu_cores=None if cores is None else float(cores),
         latency_ms=loop.get("latency_ms") or {},
+        ready_s=ready,
+        wind_down_s=None if done is None else wall - done,
     )
 
 
@@ -151,8 +169,17 @@ def run_line(k: int, run: Run, offline_s: float) -> str:
         f"({_num(error, '+.1f', 100)} % vs offline)  late {_num(run.late, '.2f', 100)} %  "
         f"pose sets {_num(run.pose_sets, '.3f')}/T  lost {_num(run.lost, '.0f')}  "
         f"cpu {cores} cores  capture→write median {_num(latency.get('median'), '.0f')} / "
-        f"p99 {_num(latency.get('p99'), '.0f')} ms  ({run.wall_s:.0f} s wall)"
+        f"p99 {_num(latency.get('p99'), '.0f')} ms  (ready in {_num(run.ready_s, '.1f')} s, "
+        f"done → exit {_num(run.wind_down_s, '.1f')} s, {run.wall_s:.0f} s wall)"
     )
+
+
+def spread(values: list[float | None]) -> str:
+    """Median (min–max) of the values known."""
+    known = sorted(v for v in values if v is not None)
+    if not known:
+        return "—"
+    return f"median {float(np.median(known)):.1f} ({known[0]:.1f}–{known[-1]:.1f})"
 
 
 def goals(runs: list[Run], offline_s: float) -> list[tuple[str, int]]:
@@ -216,6 +243,10 @@ def main() -> int:
             print(f"run folders and logs: {folder}")
     met = goals(runs, offline_s)
     print("summary: " + ", ".join(f"{name} {n}/{len(runs)}" for name, n in met))
+    print(
+        f"start to lab ready: {spread([r.ready_s for r in runs])} s; mission done to exit "
+        f"(summary, figures, nodes stopped): {spread([r.wind_down_s for r in runs])} s"
+    )
     return 0 if all(n == len(runs) for _, n in met) else 1
 
 
