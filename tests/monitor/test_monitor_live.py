@@ -23,6 +23,7 @@ from nsblab.bus.messages import PoseSet, SimFault
 from nsblab.monitor.app import MonitorApp, RobotDetail
 from nsblab.monitor.client import MonitorClient
 from nsblab.system.lab import EmulatedLab
+from tests.support.probe import LONG_MISSION
 
 pytestmark = pytest.mark.slow  # real processes or wall-clock waits
 
@@ -36,7 +37,8 @@ Scenario = Callable[[MonitorApp, object], Awaitable[None]]
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    with EmulatedLab(tmp_path_factory.mktemp("monitor-lab")) as lab:
+    # The long mission: the team still drives when the last key is pressed, on a slow machine too.
+    with EmulatedLab(tmp_path_factory.mktemp("monitor-lab"), "paper", LONG_MISSION) as lab:
         assert lab.mission("start").accepted
         yield lab
 
@@ -133,8 +135,10 @@ def test_robot_detail_view(lab, client):
         await until(pilot, lambda: isinstance(app.screen, RobotDetail), "the detail view")
         detail = app.screen
         assert detail.robot_id == 2
-        await until(
-            pilot, lambda: len(detail.query_one("#speed").data or []) > 5, "a speed history"
+        await until(  # the view's widgets mount after the screen is shown
+            pilot,
+            lambda: bool(detail.query("#speed")) and len(detail.query_one("#speed").data or []) > 5,
+            "a speed history",
         )
         text = str(detail.query_one("#detail").content)
         assert text.startswith("robot 2") and "odometry  L " in text and "link      up" in text

@@ -426,16 +426,41 @@ def test_replay_command_feeds_a_monitor(run):
 
 def expected_rows(lab, messages, source: str = "truth"):
     """The rows the trace should have, from the recorded JSON (in receive order): per running
-    cycle of the whole team, what the controller said beside its world — the truth received so
-    far stamped last before the telemetry, or the poses of the pose set it answered (seq) and
-    the drivers' last writes."""
+    cycle of the whole team, what the controller said beside its world once that is final —
+    the truth stamped last before the telemetry once a later one was received, or the poses of
+    the pose set it answered (seq) once that was received, with the drivers' last writes then;
+    cycles still waiting at the end with what was received by then."""
     ids = [r.id for r in lab.robots]
     truths = []
     poses: dict[int, list[float]] = {}
     seen: dict[int, tuple[dict, list[float] | None]] = {}
     wheels: dict[int, list[float]] = {}
     target = None
-    rows = []
+    waiting, rows = [], []
+
+    def final(record) -> bool:
+        if source == "truth":
+            return any(t["stamp"] > record["stamp"] for t in truths)
+        return any(seq >= record["seq"] for seq in seen)
+
+    def add_row(record) -> None:
+        if source == "truth":
+            before = [t for t in truths if t["stamp"] <= record["stamp"]]
+            if not before:
+                return
+            truth = max(before, key=lambda t: t["stamp"])
+            world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"], truth["target"])
+        else:
+            cycle_poses, cycle_target = seen.get(record["seq"], (poses, target))
+            if cycle_target is None or not set(ids) <= set(cycle_poses):
+                return
+            written = [wheels.get(i, [0.0, 0.0]) for i in ids]
+            world = ([cycle_poses[i] for i in ids], written, None, cycle_target)
+        rows.append(
+            {"telemetry": record, "poses": world[0], "wheels": world[1], "p_speeds": world[2]}
+            | {"target": world[3]}
+        )
+
     for _topic, kind, _schema, message in messages:
         record = json.loads(message.data)
         if kind == "sim_truth":
@@ -448,22 +473,11 @@ def expected_rows(lab, messages, source: str = "truth"):
         elif kind == "robot_state" and record["last_command"]:
             wheels[record["robot"]] = [record["last_command"][s] for s in ("left", "right")]
         elif kind == "telemetry" and record["mission"] != "waiting" and record["robots"] == ids:
-            if source == "truth":
-                before = [t for t in truths if t["stamp"] <= record["stamp"]]
-                if not before:
-                    continue
-                truth = max(before, key=lambda t: t["stamp"])
-                world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"], truth["target"])
-            else:
-                cycle_poses, cycle_target = seen.get(record["seq"], (poses, target))
-                if cycle_target is None or not set(ids) <= set(cycle_poses):
-                    continue
-                written = [wheels.get(i, [0.0, 0.0]) for i in ids]
-                world = ([cycle_poses[i] for i in ids], written, None, cycle_target)
-            rows.append(
-                {"telemetry": record, "poses": world[0], "wheels": world[1], "p_speeds": world[2]}
-                | {"target": world[3]}
-            )
+            waiting.append(record)
+        while waiting and final(waiting[0]):
+            add_row(waiting.pop(0))
+    for record in waiting:
+        add_row(record)
     return rows
 
 
