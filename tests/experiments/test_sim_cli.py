@@ -160,7 +160,12 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize(("args", "message"), BAD, ids=[" ".join(map(str, a[:2])) for a, _ in BAD])
+def _case_id(args: list) -> str:
+    """A case's first two arguments, a config maker by its name (ids must be stable)."""
+    return " ".join(getattr(a, "__name__", str(a)) for a in args[:2])
+
+
+@pytest.mark.parametrize(("args", "message"), BAD, ids=[_case_id(a) for a, _ in BAD])
 def test_bad_input_is_one_line_naming_the_problem_and_exit_2(tmp_path, capsys, args, message):
     argv = [a(tmp_path) if callable(a) else a for a in args]
     code = main(["sim", *map(str, argv), "--out", str(tmp_path / "out")])
