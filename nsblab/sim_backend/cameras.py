@@ -537,20 +537,20 @@ class VirtualCamera(CameraGeometry):
         inner = _within(core, box)
         alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
         alpha[inner] = self._coverage(mask, core)
-        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
-        alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
+        change = _less_centre(kernel)  # K − δ: K∗x − x in one filter
+        spread = cv2.filter2D(alpha, -1, change, borderType=cv2.BORDER_REPLICATE)
         behind = self._raw_light[y0:y1, x0:x1]
         if len(own) == len(items):
-            light = region - (1.0 - alpha) * behind
+            # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
+            light = region - (1.0 - cv2.merge([alpha] * 3)) * behind
             if shared:  # the rest of the region shows other objects
                 light = _only(light, inner)
         else:
             light = np.zeros_like(region)
             seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
             light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
-        smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        return smeared - light - (spread - alpha) * behind
+        smeared = cv2.filter2D(light, -1, change, borderType=cv2.BORDER_REPLICATE)
+        return smeared - cv2.merge([spread] * 3) * behind
 
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
@@ -636,13 +636,14 @@ class VirtualCamera(CameraGeometry):
         return image
 
     def _vignetting_map(self) -> np.ndarray:
-        """Canvas gain 1 − v ρ², ρ: distance from the principal point over the half-diagonal."""
+        """Canvas gain 1 − v ρ², ρ: distance from the principal point over the half-diagonal;
+        three equal channels (NumPy broadcasting an HxWx1 over HxWx3 costs 3x)."""
         width, height = self._canvas_size
         cx, cy = self.K[:2, 2] - self._canvas_origin
         u = (np.arange(width) - cx) / (self.width / 2)
         v = (np.arange(height) - cy) / (self.height / 2)
         rho2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
-        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)
+        return cv2.merge([(1.0 - self.camera.vignetting * rho2).astype(np.float32)] * 3)
 
     def _optics(self, region: np.ndarray, x0: int, y0: int) -> np.ndarray:
         """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0).
@@ -651,8 +652,6 @@ class VirtualCamera(CameraGeometry):
         """
         h, w = region.shape[:2]
         gain = self._vignette[y0 : y0 + h, x0 : x0 + w]
-        if region.ndim == 3:  # NumPy broadcasting an HxWx1 over HxWx3 costs 3x
-            gain = cv2.merge([gain] * region.shape[2])
         if self.sensor is not None:
             out = region * gain
         else:
@@ -706,6 +705,13 @@ def _apart(boxes: list[tuple[int, int, int, int]]) -> bool:
         p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]
         for p, q in itertools.combinations(boxes, 2)
     )
+
+
+def _less_centre(kernel: np.ndarray) -> np.ndarray:
+    """``kernel`` less the identity: filtering by it gives K∗x − x."""
+    out = kernel.copy()
+    out[out.shape[0] // 2, out.shape[1] // 2] -= 1.0
+    return out
 
 
 def _only(image: np.ndarray, inner: tuple[slice, slice]) -> np.ndarray:
