@@ -130,9 +130,14 @@ class VirtualCamera(CameraGeometry):
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
         self._homographies: dict[float, np.ndarray] = {}
+        # K [R | t] as plain floats: one point projected in Python is ~10x cheaper than NumPy's
+        self._pinhole = (self.K @ np.column_stack([self.R, self.t])).tolist()
+        self._card_sides: dict[float, float] = {}  # marker size → robot card side
         # this frame's items' points (id → points, canvas pixels), projected once for regions
         self.frame_pixels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
+        shift = np.array([[1.0, 0.0, -self._canvas_origin[0]], [0.0, 1.0, -self._canvas_origin[1]]])
+        self._to_canvas = np.vstack([shift, [0.0, 0.0, 1.0]]) @ np.array(self._pinhole)
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._textures: dict[tuple[int, int], np.ndarray] = {}
@@ -158,8 +163,16 @@ class VirtualCamera(CameraGeometry):
     # every pixel a distorted view needs); without lens distortion the canvas is the image.
 
     def canvas_project(self, xyz: np.ndarray) -> np.ndarray:
-        """Floor points (N, 3) → canvas pixels."""
-        return self.project_ideal(xyz) - self._canvas_origin
+        """Floor points (N, 3) → canvas pixels (``project_ideal`` less the canvas origin, by one
+        3×4 matrix)."""
+        uvw = xyz @ self._to_canvas[:, :3].T + self._to_canvas[:, 3]
+        return uvw[:, :2] / uvw[:, 2:3]
+
+    def _point_pixel(self, x: float, y: float, z: float) -> tuple[float, float]:
+        """One floor point → its undistorted pixel (``project_ideal``, in plain floats)."""
+        (a, b, c, d), (e, f, g, h), (i, j, k, m) = self._pinhole
+        w = i * x + j * y + k * z + m
+        return (a * x + b * y + c * z + d) / w, (e * x + f * y + g * z + h) / w
 
     def canvas_homography(self, z: float) -> np.ndarray:
         """Floor plane at height z → canvas pixels (kept: a lab has a few heights)."""
@@ -316,9 +329,8 @@ class VirtualCamera(CameraGeometry):
         each of ``parts`` equal parts of the way."""
         if start[0] == end[0] and start[1] == end[1]:
             return (0.0, 0.0)
-        uv = self.canvas_project(np.array([[start[0], start[1], z], [end[0], end[1], z]]))
-        dx, dy = (uv[1] - uv[0]) / parts
-        return (float(dx), float(dy))
+        (u0, v0), (u1, v1) = (self._point_pixel(float(p[0]), float(p[1]), z) for p in (start, end))
+        return ((u1 - u0) / parts, (v1 - v0) / parts)
 
     def _robot_items(self, robot: Robot, x: float, y: float, theta: float) -> list:
         top = min(BODY_HEIGHT_M, robot.marker_height_m)
@@ -337,9 +349,16 @@ class VirtualCamera(CameraGeometry):
                 y,
                 robot.marker_height_m,
                 theta + robot.yaw_offset_rad,
-                card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
+                self._card_side(robot.marker_size_m),
             ),
         ]
+
+    def _card_side(self, marker_size_m: float) -> float:
+        """A robot's card side (kept: ``card_side`` looks the dictionary up)."""
+        if marker_size_m not in self._card_sides:
+            side = card_side(self.dictionary, marker_size_m, QUIET_ZONE_CELLS)
+            self._card_sides[marker_size_m] = side
+        return self._card_sides[marker_size_m]
 
     def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
         """The card's texture, grey (2-D: its channels are equal, and a grey warp costs a
@@ -377,7 +396,7 @@ class VirtualCamera(CameraGeometry):
             return [0.0], (0.0, 0.0)
         readout = 0.0
         if model.rolling_shutter_s:
-            row = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0, 1] / self.height
+            row = self._point_pixel(float(xy[0]), float(xy[1]), z)[1] / self.height
             readout = model.rolling_shutter_s * min(max(float(row), 0.0), 1.0)
         exposure = model.exposure_s
         if exposure <= 0 or (speed == 0 and omega == 0):
@@ -389,9 +408,9 @@ class VirtualCamera(CameraGeometry):
 
     def _px_per_m(self, xy: np.ndarray, z: float) -> float:
         """Image scale near a floor point at height z (px per m, along x)."""
-        ends = np.array([[xy[0], xy[1], z], [xy[0] + 0.01, xy[1], z]])
-        uv = self.project_ideal(ends)
-        return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
+        x, y = float(xy[0]), float(xy[1])
+        (u0, v0), (u1, v1) = self._point_pixel(x, y, z), self._point_pixel(x + 0.01, y, z)
+        return math.hypot(u1 - u0, v1 - v0) / 0.01
 
     def _redrawn(self, groups: Iterable[Exposure]) -> list[tuple[int, int, np.ndarray]]:
         """Each cluster of moving items redrawn in its region (x0, y0, image box): uint8 display
@@ -569,13 +588,17 @@ class VirtualCamera(CameraGeometry):
         width, height = self._canvas_size
         boxes: list[list] = []
         self.frame_pixels = {}
-        for exposure in groups:
-            arrays = [i.points() for s in exposure.instants for i in s]
-            uv = self.canvas_project(np.vstack(arrays))
-            start = 0
-            for points in arrays:
-                self.frame_pixels[id(points)] = (points, uv[start : start + len(points)])
+        exposures = list(groups)
+        arrays = [[i.points() for s in e.instants for i in s] for e in exposures]
+        flat = [points for own in arrays for points in own]
+        seen = self.canvas_project(np.vstack(flat)) if flat else np.empty((0, 2))  # at once
+        start = 0
+        for exposure, own in zip(exposures, arrays, strict=True):
+            first = start
+            for points in own:
+                self.frame_pixels[id(points)] = (points, seen[start : start + len(points)])
                 start += len(points)
+            uv = seen[first:start]
             (lx, ly), (hx, hy) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
             rx, ry = (math.ceil(abs(d) / 2) for d in exposure.smear)  # each drawing's smear
             cx0, cy0 = math.floor(lx) - 1, math.floor(ly) - 1
