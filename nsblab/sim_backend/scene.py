@@ -193,14 +193,13 @@ class Card:
 
     def draw(self, canvas: np.ndarray, to_canvas: ToCanvas) -> None:
         corners = to_canvas(self.points())
-        x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int) - 2, 0)
-        x1, y1 = np.minimum(
-            np.ceil(corners.max(axis=0)).astype(int) + 3, [canvas.shape[1], canvas.shape[0]]
-        )
+        (lx, ly), (hx, hy) = corners.min(axis=0).tolist(), corners.max(axis=0).tolist()
+        x0, y0 = max(math.floor(lx) - 2, 0), max(math.floor(ly) - 2, 0)
+        x1, y1 = min(math.ceil(hx) + 3, canvas.shape[1]), min(math.ceil(hy) + 3, canvas.shape[0])
         if x1 <= x0 or y1 <= y0:
             return
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-        warp = shift @ to_canvas.homography(self.z) @ self.texture_to_floor()
+        warp = to_canvas.homography(self.z) @ self.texture_to_floor()
+        warp[:2] -= np.array([[x0], [y0]]) * warp[2]  # to the box's pixels (a shift)
         # Warped with its edge texels repeated and copied inside its outline (the canvas
         # pixels whose centres it covers): a transparent border costs 3× as much.
         face = cv2.warpPerspective(
