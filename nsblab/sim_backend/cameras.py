@@ -141,7 +141,8 @@ class VirtualCamera(CameraGeometry):
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._textures: dict[tuple[int, int], np.ndarray] = {}
-        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
+        # the last frame's redrawn parts (as ``_redrawn`` returns them without a lens)
+        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}
         self._obstacles = obstacles(lab)
         self.sensor = (
             None
@@ -422,26 +423,31 @@ class VirtualCamera(CameraGeometry):
             if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
             key = ((x0, y0, x1, y1), core, tuple(m.key() for m in members))
-            if key in self._drawn:  # the same objects as in the last frame: still ones
-                region = self._drawn[key][0]
+            ix0, iy0, ix1, iy1 = inner
+            known = self._drawn.get(key)
+            if known is not None:  # the same objects as in the last frame: still ones
+                part = known[0]
             else:
                 near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
                 region = self._draw_region(members, near, (x0, y0, x1, y1), core, cores)
-            drawn[key] = (region, members)  # the members hold what the key names by id
-            ix0, iy0, ix1, iy1 = inner
-            part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                if canvas is None and self.sensor is not None:  # kept mosaiced, as it is sent
+                    part = self.sensor.mosaic(part, ix0, iy0)
+            drawn[key] = (part, members)  # the members hold what the key names by id
             if canvas is None:
                 parts.append((ix0, iy0, part))
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
         self._drawn = drawn
-        if canvas is not None:  # through the lens, once the canvas is complete
-            for box in filter(nonempty, map(self._image_box, redrawn)):
-                parts.append((box[0], box[1], self._to_image(canvas, box)))
-        if self.sensor is None:
+        if canvas is None:
             return parts
-        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
+        # through the lens, once the canvas is complete
+        boxes = filter(nonempty, map(self._image_box, redrawn))
+        lens = [(box[0], box[1], self._to_image(canvas, box)) for box in boxes]
+        if self.sensor is None:
+            return lens
+        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in lens]
 
     def _plain_frame(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
         """The display-space renderer's frame: the static frame, the parts, the noise."""
