@@ -426,16 +426,41 @@ def test_replay_command_feeds_a_monitor(run):
 
 def expected_rows(lab, messages, source: str = "truth"):
     """The rows the trace should have, from the recorded JSON (in receive order): per running
-    cycle of the whole team, what the controller said beside its world — the truth received so
-    far stamped last before the telemetry, or the poses of the pose set it answered (seq) and
-    the drivers' last writes."""
+    cycle of the whole team, what the controller said beside its world once that is final —
+    the truth stamped last before the telemetry once a later one was received, or the poses of
+    the pose set it answered (seq) once that was received, with the drivers' last writes then;
+    cycles still waiting at the end with what was received by then."""
     ids = [r.id for r in lab.robots]
     truths = []
     poses: dict[int, list[float]] = {}
     seen: dict[int, tuple[dict, list[float] | None]] = {}
     wheels: dict[int, list[float]] = {}
     target = None
-    rows = []
+    waiting, rows = [], []
+
+    def final(record) -> bool:
+        if source == "truth":
+            return any(t["stamp"] > record["stamp"] for t in truths)
+        return any(seq >= record["seq"] for seq in seen)
+
+    def add_row(record) -> None:
+        if source == "truth":
+            before = [t for t in truths if t["stamp"] <= record["stamp"]]
+            if not before:
+                return
+            truth = max(before, key=lambda t: t["stamp"])
+            world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"], truth["target"])
+        else:
+            cycle_poses, cycle_target = seen.get(record["seq"], (poses, target))
+            if cycle_target is None or not set(ids) <= set(cycle_poses):
+                return
+            written = [wheels.get(i, [0.0, 0.0]) for i in ids]
+            world = ([cycle_poses[i] for i in ids], written, None, cycle_target)
+        rows.append(
+            {"telemetry": record, "poses": world[0], "wheels": world[1], "p_speeds": world[2]}
+            | {"target": world[3]}
+        )
+
     for _topic, kind, _schema, message in messages:
         record = json.loads(message.data)
         if kind == "sim_truth":
@@ -448,22 +473,11 @@ def expected_rows(lab, messages, source: str = "truth"):
         elif kind == "robot_state" and record["last_command"]:
             wheels[record["robot"]] = [record["last_command"][s] for s in ("left", "right")]
         elif kind == "telemetry" and record["mission"] != "waiting" and record["robots"] == ids:
-            if source == "truth":
-                before = [t for t in truths if t["stamp"] <= record["stamp"]]
-                if not before:
-                    continue
-                truth = max(before, key=lambda t: t["stamp"])
-                world = (truth["poses"], truth["wheel_speeds"], truth["p_speeds"], truth["target"])
-            else:
-                cycle_poses, cycle_target = seen.get(record["seq"], (poses, target))
-                if cycle_target is None or not set(ids) <= set(cycle_poses):
-                    continue
-                written = [wheels.get(i, [0.0, 0.0]) for i in ids]
-                world = ([cycle_poses[i] for i in ids], written, None, cycle_target)
-            rows.append(
-                {"telemetry": record, "poses": world[0], "wheels": world[1], "p_speeds": world[2]}
-                | {"target": world[3]}
-            )
+            waiting.append(record)
+        while waiting and final(waiting[0]):
+            add_row(waiting.pop(0))
+    for record in waiting:
+        add_row(record)
     return rows
 
 
@@ -519,17 +533,20 @@ def test_plots_draw_the_recorded_series(run):
 
 def test_the_recorded_trace_is_the_live_recorders(run):
     with open_recording(run["main"]) as recording:
-        trace, _builder = recorded_trace(recording, run["lab"])
+        trace, builder = recorded_trace(recording, run["lab"])
     live = run["live_rows"][: len(trace["t"])]
     assert len(live) == len(trace["t"])
     for key in ("t", "p_velocity", "task_velocities", "alpha", "errors", "wheel_cmd", "state"):
         np.testing.assert_allclose(trace[key], [row[key] for row in live], err_msg=key)
-    # The LiveRecorder pairs a cycle with the truth that arrived last, the trace with the truth
-    # stamped last before it: under load those may be a truth step (~20 ms) apart.
-    gaps = [
-        np.abs(trace["poses"][j, :, :2] - row["poses"][:, :2]).max() for j, row in enumerate(live)
-    ]
-    assert max(gaps) < 0.02  # m: 0.15 m/s for well over a truth step
+    # Both pair each cycle with the truth stamped last before it, once that is final: the same
+    # truth, however the two processes heard the streams interleave (the recording's last
+    # cycles may have been cut off before the truth after them).
+    settled = len(live) - builder.unsettled
+    assert settled > 0.9 * len(live)
+    for key in ("poses", "target", "wheel_applied", "p_speed"):
+        np.testing.assert_array_equal(
+            trace[key][:settled], [row[key] for row in live[:settled]], err_msg=key
+        )
 
 
 def without_truth(source: Path, target: Path) -> None:
