@@ -130,13 +130,19 @@ class VirtualCamera(CameraGeometry):
         entropy = np.random.SeedSequence(seed).entropy
         self._seed = [int(entropy), zlib.crc32(camera.id.encode())]
         self._homographies: dict[float, np.ndarray] = {}
+        # K [R | t] as plain floats: one point projected in Python is ~10x cheaper than NumPy's
+        self._pinhole = (self.K @ np.column_stack([self.R, self.t])).tolist()
+        self._card_sides: dict[float, float] = {}  # marker size → robot card side
         # this frame's items' points (id → points, canvas pixels), projected once for regions
         self.frame_pixels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._canvas_origin, self._canvas_size, self._maps = self._canvas_layout()
+        shift = np.array([[1.0, 0.0, -self._canvas_origin[0]], [0.0, 1.0, -self._canvas_origin[1]]])
+        self._to_canvas = np.vstack([shift, [0.0, 0.0, 1.0]]) @ np.array(self._pinhole)
         self._vignette = self._vignetting_map()
         self._pad = math.ceil(3 * camera.blur_px) + 1
         self._textures: dict[tuple[int, int], np.ndarray] = {}
-        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}  # the last frame's
+        # the last frame's redrawn parts (as ``_redrawn`` returns them without a lens)
+        self._drawn: dict[tuple, tuple[np.ndarray, list[Exposure]]] = {}
         self._obstacles = obstacles(lab)
         self.sensor = (
             None
@@ -158,8 +164,16 @@ class VirtualCamera(CameraGeometry):
     # every pixel a distorted view needs); without lens distortion the canvas is the image.
 
     def canvas_project(self, xyz: np.ndarray) -> np.ndarray:
-        """Floor points (N, 3) → canvas pixels."""
-        return self.project_ideal(xyz) - self._canvas_origin
+        """Floor points (N, 3) → canvas pixels (``project_ideal`` less the canvas origin, by one
+        3×4 matrix)."""
+        uvw = xyz @ self._to_canvas[:, :3].T + self._to_canvas[:, 3]
+        return uvw[:, :2] / uvw[:, 2:3]
+
+    def _point_pixel(self, x: float, y: float, z: float) -> tuple[float, float]:
+        """One floor point → its undistorted pixel (``project_ideal``, in plain floats)."""
+        (a, b, c, d), (e, f, g, h), (i, j, k, m) = self._pinhole
+        w = i * x + j * y + k * z + m
+        return (a * x + b * y + c * z + d) / w, (e * x + f * y + g * z + h) / w
 
     def canvas_homography(self, z: float) -> np.ndarray:
         """Floor plane at height z → canvas pixels (kept: a lab has a few heights)."""
@@ -316,9 +330,8 @@ class VirtualCamera(CameraGeometry):
         each of ``parts`` equal parts of the way."""
         if start[0] == end[0] and start[1] == end[1]:
             return (0.0, 0.0)
-        uv = self.canvas_project(np.array([[start[0], start[1], z], [end[0], end[1], z]]))
-        dx, dy = (uv[1] - uv[0]) / parts
-        return (float(dx), float(dy))
+        (u0, v0), (u1, v1) = (self._point_pixel(float(p[0]), float(p[1]), z) for p in (start, end))
+        return ((u1 - u0) / parts, (v1 - v0) / parts)
 
     def _robot_items(self, robot: Robot, x: float, y: float, theta: float) -> list:
         top = min(BODY_HEIGHT_M, robot.marker_height_m)
@@ -337,9 +350,16 @@ class VirtualCamera(CameraGeometry):
                 y,
                 robot.marker_height_m,
                 theta + robot.yaw_offset_rad,
-                card_side(self.dictionary, robot.marker_size_m, QUIET_ZONE_CELLS),
+                self._card_side(robot.marker_size_m),
             ),
         ]
+
+    def _card_side(self, marker_size_m: float) -> float:
+        """A robot's card side (kept: ``card_side`` looks the dictionary up)."""
+        if marker_size_m not in self._card_sides:
+            side = card_side(self.dictionary, marker_size_m, QUIET_ZONE_CELLS)
+            self._card_sides[marker_size_m] = side
+        return self._card_sides[marker_size_m]
 
     def _card_texture(self, marker_id: int, quiet_cells: int) -> np.ndarray:
         """The card's texture, grey (2-D: its channels are equal, and a grey warp costs a
@@ -377,7 +397,7 @@ class VirtualCamera(CameraGeometry):
             return [0.0], (0.0, 0.0)
         readout = 0.0
         if model.rolling_shutter_s:
-            row = self.project_ideal(np.array([[xy[0], xy[1], z]]))[0, 1] / self.height
+            row = self._point_pixel(float(xy[0]), float(xy[1]), z)[1] / self.height
             readout = model.rolling_shutter_s * min(max(float(row), 0.0), 1.0)
         exposure = model.exposure_s
         if exposure <= 0 or (speed == 0 and omega == 0):
@@ -389,9 +409,9 @@ class VirtualCamera(CameraGeometry):
 
     def _px_per_m(self, xy: np.ndarray, z: float) -> float:
         """Image scale near a floor point at height z (px per m, along x)."""
-        ends = np.array([[xy[0], xy[1], z], [xy[0] + 0.01, xy[1], z]])
-        uv = self.project_ideal(ends)
-        return float(np.hypot(*(uv[1] - uv[0]))) / 0.01
+        x, y = float(xy[0]), float(xy[1])
+        (u0, v0), (u1, v1) = self._point_pixel(x, y, z), self._point_pixel(x + 0.01, y, z)
+        return math.hypot(u1 - u0, v1 - v0) / 0.01
 
     def _redrawn(self, groups: Iterable[Exposure]) -> list[tuple[int, int, np.ndarray]]:
         """Each cluster of moving items redrawn in its region (x0, y0, image box): uint8 display
@@ -403,26 +423,31 @@ class VirtualCamera(CameraGeometry):
             if not nonempty(inner) or not nonempty(core):
                 continue  # the items' blur margin reaches into the image, the items do not
             key = ((x0, y0, x1, y1), core, tuple(m.key() for m in members))
-            if key in self._drawn:  # the same objects as in the last frame: still ones
-                region = self._drawn[key][0]
+            ix0, iy0, ix1, iy1 = inner
+            known = self._drawn.get(key)
+            if known is not None:  # the same objects as in the last frame: still ones
+                part = known[0]
             else:
                 near = [o for o in fixed if self._overlaps(o, (x0, y0, x1, y1))]
                 region = self._draw_region(members, near, (x0, y0, x1, y1), core, cores)
-            drawn[key] = (region, members)  # the members hold what the key names by id
-            ix0, iy0, ix1, iy1 = inner
-            part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                part = region[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                if canvas is None and self.sensor is not None:  # kept mosaiced, as it is sent
+                    part = self.sensor.mosaic(part, ix0, iy0)
+            drawn[key] = (part, members)  # the members hold what the key names by id
             if canvas is None:
                 parts.append((ix0, iy0, part))
             else:
                 canvas[iy0:iy1, ix0:ix1] = part
             redrawn.append(inner)
         self._drawn = drawn
-        if canvas is not None:  # through the lens, once the canvas is complete
-            for box in filter(nonempty, map(self._image_box, redrawn)):
-                parts.append((box[0], box[1], self._to_image(canvas, box)))
-        if self.sensor is None:
+        if canvas is None:
             return parts
-        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in parts]
+        # through the lens, once the canvas is complete
+        boxes = filter(nonempty, map(self._image_box, redrawn))
+        lens = [(box[0], box[1], self._to_image(canvas, box)) for box in boxes]
+        if self.sensor is None:
+            return lens
+        return [(x0, y0, self.sensor.mosaic(part, x0, y0)) for x0, y0, part in lens]
 
     def _plain_frame(self, parts: list[tuple[int, int, np.ndarray]], t: float) -> np.ndarray:
         """The display-space renderer's frame: the static frame, the parts, the noise."""
@@ -537,20 +562,21 @@ class VirtualCamera(CameraGeometry):
         inner = _within(core, box)
         alpha = np.zeros((y1 - y0, x1 - x0), np.float32)
         alpha[inner] = self._coverage(mask, core)
-        spread = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        # three equal channels: NumPy broadcasting an HxWx1 over HxWx3 costs 3x
-        alpha, spread = cv2.merge([alpha] * 3), cv2.merge([spread] * 3)
+        change = _less_centre(kernel)  # K − δ: K∗x − x in one filter
+        spread = cv2.filter2D(alpha, -1, change, borderType=cv2.BORDER_REPLICATE)
         behind = self._raw_light[y0:y1, x0:x1]
         if len(own) == len(items):
-            light = region - (1.0 - alpha) * behind
+            # three equal channels (cvtColor: ~20% cheaper than a merge); NumPy broadcasting
+            # an HxWx1 over HxWx3 costs 3x
+            light = region - (1.0 - cv2.cvtColor(alpha, cv2.COLOR_GRAY2BGR)) * behind
             if shared:  # the rest of the region shows other objects
                 light = _only(light, inner)
         else:
             light = np.zeros_like(region)
             seen = cv2.merge([mask.astype(np.uint16)] * 3)  # one depth: mixed ones cost 10x
             light[inner] = self._area(cv2.multiply(linear, seen, scale=1.0 / 255), core)
-        smeared = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        return smeared - light - (spread - alpha) * behind
+        smeared = cv2.filter2D(light, -1, change, borderType=cv2.BORDER_REPLICATE)
+        return smeared - cv2.cvtColor(spread, cv2.COLOR_GRAY2BGR) * behind
 
     def _coverage(self, mask: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
         """A supersampled silhouette mask (0…255) of the box ``core`` as each pixel's coverage
@@ -569,13 +595,17 @@ class VirtualCamera(CameraGeometry):
         width, height = self._canvas_size
         boxes: list[list] = []
         self.frame_pixels = {}
-        for exposure in groups:
-            arrays = [i.points() for s in exposure.instants for i in s]
-            uv = self.canvas_project(np.vstack(arrays))
-            start = 0
-            for points in arrays:
-                self.frame_pixels[id(points)] = (points, uv[start : start + len(points)])
+        exposures = list(groups)
+        arrays = [[i.points() for s in e.instants for i in s] for e in exposures]
+        flat = [points for own in arrays for points in own]
+        seen = self.canvas_project(np.vstack(flat)) if flat else np.empty((0, 2))  # at once
+        start = 0
+        for exposure, own in zip(exposures, arrays, strict=True):
+            first = start
+            for points in own:
+                self.frame_pixels[id(points)] = (points, seen[start : start + len(points)])
                 start += len(points)
+            uv = seen[first:start]
             (lx, ly), (hx, hy) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
             rx, ry = (math.ceil(abs(d) / 2) for d in exposure.smear)  # each drawing's smear
             cx0, cy0 = math.floor(lx) - 1, math.floor(ly) - 1
@@ -636,13 +666,14 @@ class VirtualCamera(CameraGeometry):
         return image
 
     def _vignetting_map(self) -> np.ndarray:
-        """Canvas gain 1 − v ρ², ρ: distance from the principal point over the half-diagonal."""
+        """Canvas gain 1 − v ρ², ρ: distance from the principal point over the half-diagonal;
+        three equal channels (NumPy broadcasting an HxWx1 over HxWx3 costs 3x)."""
         width, height = self._canvas_size
         cx, cy = self.K[:2, 2] - self._canvas_origin
         u = (np.arange(width) - cx) / (self.width / 2)
         v = (np.arange(height) - cy) / (self.height / 2)
         rho2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
-        return (1.0 - self.camera.vignetting * rho2).astype(np.float32)
+        return cv2.merge([(1.0 - self.camera.vignetting * rho2).astype(np.float32)] * 3)
 
     def _optics(self, region: np.ndarray, x0: int, y0: int) -> np.ndarray:
         """Vignetting then lens blur of an image region whose top-left pixel is (x0, y0).
@@ -651,8 +682,6 @@ class VirtualCamera(CameraGeometry):
         """
         h, w = region.shape[:2]
         gain = self._vignette[y0 : y0 + h, x0 : x0 + w]
-        if region.ndim == 3:  # NumPy broadcasting an HxWx1 over HxWx3 costs 3x
-            gain = cv2.merge([gain] * region.shape[2])
         if self.sensor is not None:
             out = region * gain
         else:
@@ -706,6 +735,13 @@ def _apart(boxes: list[tuple[int, int, int, int]]) -> bool:
         p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]
         for p, q in itertools.combinations(boxes, 2)
     )
+
+
+def _less_centre(kernel: np.ndarray) -> np.ndarray:
+    """``kernel`` less the identity: filtering by it gives K∗x − x."""
+    out = kernel.copy()
+    out[out.shape[0] // 2, out.shape[1] // 2] -= 1.0
+    return out
 
 
 def _only(image: np.ndarray, inner: tuple[slice, slice]) -> np.ndarray:
