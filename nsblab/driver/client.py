@@ -36,6 +36,7 @@ client); otherwise the read fails with ``OdometryError``.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
@@ -102,21 +103,24 @@ class RttWindow:
 
     def __init__(self, size: int = RTT_WINDOW) -> None:
         self._values: deque[float] = deque(maxlen=size)
-        self._ordered: list[float] | None = None  # sorted once per new value, not per query
+        # Kept sorted as values come and go: a full sort per new value (every exchange, read
+        # back by the state and the poll check) cost ~0.1 ms a time, a fifth of the driver.
+        self._ordered: list[float] = []
         self.last: float | None = None
 
     def add(self, rtt_s: float) -> None:
+        if len(self._values) == self._values.maxlen:
+            oldest = self._values[0]
+            del self._ordered[bisect.bisect_left(self._ordered, oldest)]
         self._values.append(rtt_s)
-        self._ordered = None
+        bisect.insort(self._ordered, rtt_s)
         self.last = rtt_s
 
     def quantile(self, q: float) -> float | None:
         """Nearest-rank quantile: the smallest value with at least q·n values at or below it."""
-        if not self._values:
-            return None
-        if self._ordered is None:
-            self._ordered = sorted(self._values)
         ordered = self._ordered
+        if not ordered:
+            return None
         return ordered[max(0, math.ceil(q * len(ordered)) - 1)]
 
 

@@ -6,7 +6,9 @@ precise thing (answer, stay silent, corrupt a reply, send a late or foreign line
 
 from __future__ import annotations
 
+import math
 import os
+import random
 import select
 import threading
 import time
@@ -350,6 +352,18 @@ def test_rtt_window_quantiles():
     assert window.last == 0.2
     assert window.quantile(0.5) == 0.15  # the window holds 0.101 .. 0.200
     assert window.quantile(0.99) == 0.199
+
+
+def test_rtt_window_quantiles_follow_the_window_as_values_leave_it():
+    """Repeated values and out-of-order arrivals: the quantiles are those of the last ``size``."""
+    rng = random.Random(7)
+    window = RttWindow(size=50)
+    values = [rng.choice([0.004, 0.005, 0.006]) + rng.random() * 0.01 for _ in range(400)]
+    for k, value in enumerate(values):
+        window.add(value)
+        held = sorted(values[max(0, k - 49) : k + 1])
+        assert window.quantile(0.5) == held[math.ceil(0.5 * len(held)) - 1]
+        assert window.quantile(0.99) == held[math.ceil(0.99 * len(held)) - 1]
 
 
 def test_a_corrupted_digit_in_the_odometry_is_rejected_and_read_again(robot, firmware):
