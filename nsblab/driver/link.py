@@ -14,12 +14,14 @@ at ``backoff_max_s``, so a robot out of Bluetooth range is not hammered with con
 from __future__ import annotations
 
 import contextlib
+import os
 import select
 import socket
 import time
 from collections.abc import Callable
 
 import serial
+from serial.serialposix import Serial as PosixSerial
 
 from nsblab.errors import UserError
 
@@ -71,6 +73,7 @@ class Link:
         self._clock = clock
         self._port: serial.SerialBase | None = None
         self._fd: int | None = None
+        self._direct = False  # a POSIX device or pty: read and write its descriptor directly
         self._buffer = bytearray()
         self._up = False
         self._backoff_s = backoff_initial_s
@@ -128,11 +131,15 @@ class Link:
         _no_delay(port)
         self._port = port
         self._fd = _fileno(port)
+        # pyserial's read and write add selects and timeout objects to each call (~35 µs an
+        # exchange, of the driver's ~60 µs of I/O); its fd is non-blocking, so os calls do.
+        self._direct = isinstance(port, PosixSerial) and self._fd is not None
         self._buffer.clear()
         self.opens += 1
 
     def close(self) -> None:
         port, self._port, self._fd = self._port, None, None
+        self._direct = False
         self._up = False
         if port is not None:
             # Closing a vanished device can fail: there is nothing left to release then.
@@ -143,6 +150,11 @@ class Link:
 
     def write(self, data: bytes) -> None:
         port = self._require_open()
+        if self._direct:
+            written = self._write_direct(data)
+            if written == len(data):
+                return
+            data = data[written:]  # the rest through pyserial, which waits for room
         try:
             port.write(data)
         except (serial.SerialException, OSError) as exc:
@@ -170,7 +182,7 @@ class Link:
             remaining = deadline - self._clock()
             if remaining <= 0 or not self._wait_readable(remaining):
                 return None
-            self._buffer += self._read_available()
+            self._buffer += self._read_available(ready=True)
 
     def _pop_line(self) -> bytes | None:
         end = self._buffer.find(b"\n") + 1
@@ -197,12 +209,37 @@ class Link:
             time.sleep(_POLL_S)
         return True
 
-    def _read_available(self) -> bytes:
+    def _write_direct(self, data: bytes) -> int:
+        try:
+            return os.write(self._fd, data)
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            raise LinkIOError(self.name, self.url, f"link lost on write: {exc}") from exc
+
+    def _read_available(self, ready: bool = False) -> bytes:
         port = self._require_open()
+        if self._direct:
+            return self._read_direct(ready)
         try:
             return port.read(4096)  # timeout 0: whatever has arrived, possibly nothing
         except (serial.SerialException, OSError) as exc:
             raise LinkIOError(self.name, self.url, f"link lost on read: {exc}") from exc
+
+    def _read_direct(self, ready: bool) -> bytes:
+        """What has arrived; ``ready``: a select just said so. The raw tty reads as empty both
+        when nothing came and when the device vanished: only readiness tells them apart."""
+        try:
+            if not ready and not select.select([self._fd], [], [], 0)[0]:
+                return b""
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return b""
+        except (OSError, ValueError) as exc:
+            raise LinkIOError(self.name, self.url, f"link lost on read: {exc}") from exc
+        if not data:  # readable yet empty: the device is gone (as pyserial reports it)
+            raise LinkIOError(self.name, self.url, "link lost on read: device returned no data")
+        return data
 
     def _in_waiting(self, port: serial.SerialBase) -> bool:
         try:
