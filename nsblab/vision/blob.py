@@ -160,16 +160,19 @@ class BlobDetector:
         return cv2.moments(ideal.reshape(-1, 2).astype(np.float32))
 
 
-def disc_centre(blob: Blob, image_to_plane: np.ndarray) -> np.ndarray:
+def disc_centre(
+    blob: Blob, image_to_plane: np.ndarray, plane_to_image: np.ndarray | None = None
+) -> np.ndarray:
     """The disc's centre (m) on its plane, from the blob's conic mapped through the homography.
 
     ``image_to_plane`` is H (image → plane); the plane→image map is G = H⁻¹, and the rim on the
     plane is the conic Gᵀ Q G = [[A', b'], [b'ᵀ, c']], centred at −A'⁻¹ b'. Falls back to mapping
-    the centroid when the conic is degenerate (a sliver of a blob).
+    the centroid when the conic is degenerate (a sliver of a blob). ``plane_to_image``: G, when
+    the caller has it (one inversion less per blob).
     """
     q = blob.conic()
     if q is not None:
-        g = np.linalg.inv(image_to_plane)
+        g = np.linalg.inv(image_to_plane) if plane_to_image is None else plane_to_image
         qp = g.T @ q @ g
         a, b = qp[:2, :2], qp[:2, 2]
         if abs(np.linalg.det(a)) > 0:

@@ -190,6 +190,11 @@ class Localizer:
             r.id: PoseTrack(frames=lab.vision.robot_velocity_frames, max_gap_s=self.max_gap_s)
             for r in lab.robots
         }
+        # G (plane → image) at the target disc's height, per camera: H⁻¹ without an inversion
+        self._discs = {
+            c: cal.plane_to_image(lab.target.height_m) for c, cal in self.calibrations.items()
+        }
+        self._predicted: dict[float, list] = {}  # capture stamp → every robot's _recent, one set
         self._last_whole: dict[str, float] = {}  # camera → stamp of its last whole-frame search
         self._pool = (
             ThreadPoolExecutor(max_workers=len(self.camera_ids), thread_name_prefix="localizer")
@@ -230,6 +235,7 @@ class Localizer:
         warnings: list[str] = []
         by_camera = self._sort_frames(frames, warnings)
         results = {c: _CameraResult(c, raw=by_camera.get(c)) for c in self.camera_ids}
+        self._predicted.clear()
         for result in results.values():
             self._plan(result)
         fusion_cpu = time.thread_time() - fusion_cpu
@@ -304,7 +310,10 @@ class Localizer:
             or not last <= stamp < last + period
         )
         calibration = self.calibrations[result.camera_id]
-        recent = [self._recent(self.robot_tracks[robot.id], stamp) for robot in self.lab.robots]
+        recent = self._predicted.get(stamp)
+        if recent is None:  # cameras capturing together share their predictions
+            recent = [self._recent(self.robot_tracks[r.id], stamp) for r in self.lab.robots]
+            self._predicted[stamp] = recent
         lost = due or any(r is None for r in recent)
         if not lost and recent:
             dts, poses = [r[0] for r in recent], [r[1] for r in recent]
@@ -609,8 +618,11 @@ class Localizer:
         for result in results:
             if result.blob is None:
                 continue
-            h = self.calibrations[result.camera_id].image_to_plane(height)
-            x, y = disc_centre(result.blob, h) + np.array([vx, vy]) * (stamp - result.stamp)
+            cal = self.calibrations[result.camera_id]
+            centre = disc_centre(
+                result.blob, cal.image_to_plane(height), self._discs[cal.camera_id]
+            )
+            x, y = centre + np.array([vx, vy]) * (stamp - result.stamp)
             weight = result.blob.area_px
             views.append(
                 TargetView(result.camera_id, float(x), float(y), weight, result.blob.touches_border)
