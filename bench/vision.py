@@ -204,7 +204,7 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
     lab = lab_at(width, height)
     calibrations = calibrate_virtual(lab)
     truths, visible, data = driving(lab, sets)
-    tracked, whole, errors, decodes = [], [], [], []
+    tracked, border, whole, errors, decodes = [], [], [], [], []
     found = total = 0
     for _ in range(repeat):
         with Localizer(lab, calibrations) as localizer:
@@ -216,7 +216,8 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
                 c0 = time.process_time()
                 located = localizer.locate(frames)
                 cpu = 1000 * (time.process_time() - c0)
-                (whole if located.whole_frames else tracked).append(cpu)
+                bucket = border if located.border_frames else tracked
+                (whole if located.whole_frames else bucket).append(cpu)
                 decodes.append(whole_decode_ms(pair[0]))  # beside each set: the same load
                 for i in visible[n]:
                     pose = located.robot(lab.robots[i].id)
@@ -225,11 +226,16 @@ def tracking_line(width: int, height: int, sets: int, repeat: int) -> str:
                         errors.append(1000 * math.hypot(pose.x - poses[i, 0], pose.y - poses[i, 1]))
                         found += errors[-1] < 3
     decode = float(np.median(decodes))
-    mean = (sum(tracked) + sum(whole)) / (len(tracked) + len(whole))
+    mean = (sum(tracked) + sum(border) + sum(whole)) / (len(tracked) + len(border) + len(whole))
+    borders = (
+        f"windows and border strips {np.median(border):5.2f} ms ({len(border)} sets), "
+        if border
+        else ""
+    )
     return (
         f"  {width}×{height} tracking, {sets} sets × {repeat}, JPEG decode included: cpu per pair "
         f"tracked {np.median(tracked):5.2f} / p99 {np.percentile(tracked, 99):5.2f} ms "
-        f"({len(tracked)} sets), full search {np.median(whole):5.2f} / p99 "
+        f"({len(tracked)} sets), {borders}full search {np.median(whole):5.2f} / p99 "
         f"{np.percentile(whole, 99):5.2f} ms ({len(whole)} sets), mean {mean:5.2f} ms; found "
         f"{100 * found / max(total, 1):5.1f} % of {total} in view, position p99 "
         f"{np.percentile(errors, 99):.2f} mm  (one whole colour decode of a frame, median beside "

@@ -127,8 +127,12 @@ class MarkerDetector:
         self._window = cv2.aruco.ArucoDetector(self.dictionary, _window_parameters(fine))
         quick = _quick_parameters(fine)
         self._quick = None  # a marker under two quick windows: its quads move (640×480 p99)
+        self._strip = None  # … and for border strips: the perimeter rates of a whole frame's
         if marker_sides_px and marker_sides_px[0] >= 2 * quick.adaptiveThreshWinSizeMin:
             self._quick = cv2.aruco.ArucoDetector(self.dictionary, quick)
+            quick.minMarkerPerimeterRate = fine.minMarkerPerimeterRate
+            quick.maxMarkerPerimeterRate = fine.maxMarkerPerimeterRate
+            self._strip = cv2.aruco.ArucoDetector(self.dictionary, quick)
         self._loose_margin = min(LOOSE_CELL_MARGIN, vision.detector.cell_margin)
         self.marker_sides_px = marker_sides_px
         default = DEFAULT_EDGE_BIAS_PX.get(vision.corner_refinement)
@@ -154,16 +158,66 @@ class MarkerDetector:
             found = self._detect_full(frame.grey())
         return self._quads(frame, found)
 
-    def find_in_windows(self, frame: FrameImage, windows: Mapping[int, Box]) -> QuadsFound:
+    def find_in_windows(
+        self, frame: FrameImage, windows: Mapping[int, Box], border_px: float = 0.0
+    ) -> QuadsFound:
         """Each marker id searched in its own full-resolution window (px) only, with the
-        windows' detector of the coarse-to-fine search."""
+        windows' detector of the coarse-to-fine search; and with ``border_px``, any marker in
+        the frame's strips that wide along its edges (where a robot comes into view)."""
         out: dict[int, list[np.ndarray]] = {}
         for marker_id, box in windows.items():
             found: dict[int, list[np.ndarray]] = {}
             self._detect_window(frame, box, found, marker_id)
             for corners in found.get(marker_id, ()):
                 _add_new(out, marker_id, corners)
+        if border_px > 0:
+            self._detect_border(frame, border_px, out)
         return self._quads(frame, [(i, c) for i, cs in out.items() for c in cs])
+
+    def _detect_border(
+        self, frame: FrameImage, border_px: float, out: dict[int, list[np.ndarray]]
+    ) -> None:
+        """Markers in the four strips ``border_px`` wide along the frame's edges, each strip
+        searched as the whole frame is: its part of the coarse reduction (the same decode),
+        then each quad in a full-resolution window. The side strips span the full height, so a
+        card that came in at a corner lies whole in one strip."""
+        w, h, b = frame.width, frame.height, int(np.ceil(border_px))
+        strips = ((0, 0, w, b), (0, h - b, w, h), (0, 0, b, h), (w - b, 0, w, h))
+        if self.coarse_scale >= 1:
+            for box in strips:
+                x0, y0, x1, y1 = frame.clip(box)
+                if x1 - x0 >= 8 and y1 - y0 >= 8:
+                    self._detect_strip(frame, (x0, y0, x1, y1), out)
+            return
+        small = frame.reduced(round(1 / self.coarse_scale))
+        s = small.shape[1] / frame.width  # the scale the frame was reduced by
+        for box in strips:
+            x0, y0, x1, y1 = (int(v) for v in np.clip(np.round(np.array(box) * s), 0, None))
+            part = small[y0:y1, x0:x1]
+            if part.shape[0] >= 8 and part.shape[1] >= 8:
+                # the part's pixel (0, 0) is the reduction's (x0, y0): full px (x0 / s, y0 / s)
+                self._fine_windows(
+                    frame, self._detect(self._coarse, part), s, np.array([x0, y0]) / s, out
+                )
+
+    def _detect_strip(self, frame: FrameImage, box: Box, out: dict[int, list[np.ndarray]]) -> None:
+        """A border strip at full resolution: one threshold pass (``_quick``) where the markers
+        are big enough for it, each quad of a marker's size that did not decode then detected
+        in its own window with every threshold; all of the tuning's (``_detect_full``) else."""
+        gray = frame.grey(box)
+        origin = np.array(box[:2], dtype=float)
+        if self._strip is None or self.marker_sides_px is None:
+            for marker_id, c in self._detect_full(gray):
+                _add_new(out, marker_id, c + origin)
+            return
+        decoded, rejected = self._detect(self._strip, gray)
+        for marker_id, c in decoded:
+            _add_new(out, marker_id, c + origin)
+        lo, hi = self.marker_sides_px
+        low, high = self.RETRY_SIDES
+        sized = [q + origin for q in rejected if low * lo <= _side(q) <= high * hi]
+        unread = [q for q in sized if not _overlaps_any(q, out)]
+        self._fine_windows(frame, ([], unread), 1.0, np.zeros(2), out)
 
     @staticmethod
     def _quads(frame: FrameImage, found: list[tuple[int, np.ndarray]]) -> QuadsFound:
@@ -212,15 +266,28 @@ class MarkerDetector:
         s = self.coarse_scale
         small = frame.reduced(round(1 / s))
         s = small.shape[1] / frame.width  # the scale the frame was reduced by
-        corners, rejected = self._detect(self._coarse, small)
         out: dict[int, list[np.ndarray]] = {}
+        self._fine_windows(frame, self._detect(self._coarse, small), s, np.zeros(2), out)
+        return [(i, c) for i, cs in out.items() for c in cs]
+
+    def _fine_windows(
+        self,
+        frame: FrameImage,
+        coarse: tuple[list[tuple[int, np.ndarray]], list[np.ndarray]],
+        scale: float | np.ndarray,
+        origin: np.ndarray,
+        out: dict[int, list[np.ndarray]],
+    ) -> None:
+        """Every quad of a coarse pass (decoded or not) over a part of the frame reduced by
+        ``scale`` from ``origin`` (px) detected again in its full-resolution window."""
+        corners, rejected = coarse
         for quad in [c for _, c in corners] + rejected:
-            q = (quad + 0.5) / s - 0.5  # pixel centres: x_full + 0.5 = (x_small + 0.5) / s
+            # pixel centres: x_full + 0.5 = (x_small + 0.5) / s
+            q = (quad + 0.5) / scale - 0.5 + origin
             side = _side(q)
             lo = np.floor(q.min(axis=0) - self.FINE_MARGIN * side).astype(int)
             hi = np.ceil(q.max(axis=0) + self.FINE_MARGIN * side).astype(int)
             self._detect_window(frame, (lo[0], lo[1], hi[0], hi[1]), out)
-        return [(i, c) for i, cs in out.items() for c in cs]
 
     def _detect_window(
         self,

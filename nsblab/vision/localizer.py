@@ -24,6 +24,7 @@ size, a duplicate or unknown marker, cameras that disagree — becomes a line in
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -32,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
+from nsblab.camera_model import QUIET_ZONE_CELLS, card_side
 from nsblab.config.schema import Lab, Robot
 from nsblab.errors import UserError
 from nsblab.vision.blob import Blob, BlobDetector, disc_centre
@@ -54,7 +56,7 @@ from nsblab.vision.fusion import (
     fuse_views,
     marker_views,
 )
-from nsblab.vision.tracking import Window, predict, robot_windows, target_window
+from nsblab.vision.tracking import EDGE_PX, Window, predict, robot_windows, target_window
 
 BLANK_STD = 2.0  # grey-level spread under which a frame counts as blank (black, covered lens)
 COARSE_MIN_SIDE_PX = 24.0  # markers must stay this big in the coarse detection pass
@@ -105,6 +107,7 @@ class Localization:
     offsets_s: dict[str, float] = field(default_factory=dict)
     whole_frames: list[str] = field(default_factory=list)  # cameras searched whole for markers
     cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, all cameras
+    border_frames: list[str] = field(default_factory=list)  # … searched in windows and borders
 
     def robot(self, robot_id: int) -> LocatedRobot | None:
         return next((r for r in self.robots if r.id == robot_id), None)
@@ -122,6 +125,7 @@ class Localization:
             "offsets_s": self.offsets_s,
             "whole_frames": self.whole_frames,
             "cpu_ms": self.cpu_ms,
+            "border_frames": self.border_frames,
         }
 
 
@@ -140,6 +144,7 @@ class _CameraResult:
     windows: dict[int, Window] = field(default_factory=dict)  # marker id → where to look
     target_window: Window | None = None
     whole_markers: bool = True  # search the whole frame for markers
+    border_px: float = 0.0  # … else the windows and the border strips this wide (px)
     whole_target: bool = True  # … and for the target
     target_missed: bool = False  # … nor the target
     cpu_s: dict[str, float] = field(default_factory=dict)  # decode, detection, blob
@@ -195,7 +200,12 @@ class Localizer:
             c: cal.plane_to_image(lab.target.height_m) for c, cal in self.calibrations.items()
         }
         self._predicted: dict[float, list] = {}  # capture stamp → every robot's _recent, one set
-        self._last_whole: dict[str, float] = {}  # camera → stamp of its last whole-frame search
+        self._last_whole: dict[str, float] = {}
+        self._last_border: dict[str, float] = {}  # … of its last search of its border strips
+        self._away: set[int] = set()  # robots gone from view, this set (``_gone``)
+        self._entry = {
+            c: self._entry_scale(cal) for c, cal in self.calibrations.items()
+        }  # camera → stamp of its last whole-frame search
         self._pool = (
             ThreadPoolExecutor(max_workers=len(self.camera_ids), thread_name_prefix="localizer")
             if threads and len(self.camera_ids) > 1
@@ -213,6 +223,20 @@ class Localizer:
             for spot in spots
         ]
         return min(sides), max(sides)
+
+    def _entry_scale(self, calibration: CameraCalibration) -> tuple[float, float, float]:
+        """A camera's largest card diagonal (px), its largest px per m and the robots' top
+        speed (m/s): what sizes its border strips (``_border_px``)."""
+        largest = self._marker_sides_px(calibration)[1]
+        robots = self.lab.robots
+        ratio = max(
+            card_side(self.lab.vision.aruco_dictionary, r.marker_size_m, QUIET_ZONE_CELLS)
+            / r.marker_size_m
+            for r in robots
+        )
+        px_per_m = largest / min(r.marker_size_m for r in robots)
+        top = max(max(-r.wheel_speed_min_m_s, r.wheel_speed_max_m_s) for r in robots)
+        return math.sqrt(2) * ratio * largest, px_per_m, top
 
     def close(self) -> None:
         if self._pool is not None:
@@ -236,6 +260,7 @@ class Localizer:
         by_camera = self._sort_frames(frames, warnings)
         results = {c: _CameraResult(c, raw=by_camera.get(c)) for c in self.camera_ids}
         self._predicted.clear()
+        self._away = set()
         for result in results.values():
             self._plan(result)
         fusion_cpu = time.thread_time() - fusion_cpu
@@ -290,8 +315,20 @@ class Localizer:
         cpu_ms["fusion"] = 1000 * fusion_cpu
         skew = max(offsets.values(), default=0.0) - min(offsets.values(), default=0.0)
         whole = [r.camera_id for r in usable if r.whole_markers]
+        border = [r.camera_id for r in usable if not r.whole_markers and r.border_px > 0]
         return Localization(
-            stamp, robots, target, missing, unseen, warnings, timings, skew, offsets, whole, cpu_ms
+            stamp,
+            robots,
+            target,
+            missing,
+            unseen,
+            warnings,
+            timings,
+            skew,
+            offsets,
+            whole,
+            cpu_ms,
+            border,
         )
 
     # --- where to look ----------------------------------------------------------------------
@@ -314,13 +351,19 @@ class Localizer:
         if recent is None:  # cameras capturing together share their predictions
             recent = [self._recent(self.robot_tracks[r.id], stamp) for r in self.lab.robots]
             self._predicted[stamp] = recent
-        lost = due or any(r is None for r in recent)
-        if not lost and recent:
-            dts, poses = [r[0] for r in recent], [r[1] for r in recent]
-            windows = robot_windows(calibration, self.lab.robots, poses, dts)
-            for robot, window in zip(self.lab.robots, windows, strict=True):
+        gone = self._gone(recent)
+        self._away |= gone
+        untracked = [r.id for r, p in zip(self.lab.robots, recent, strict=True) if p is None]
+        border = self._border_px(result.camera_id, stamp) if gone else 0.0
+        lost = due or border is None or any(i not in gone for i in untracked)
+        if not lost:
+            tracked = [(r, p) for r, p in zip(self.lab.robots, recent, strict=True) if p]
+            dts, poses = [p[0] for _, p in tracked], [p[1] for _, p in tracked]
+            windows = robot_windows(calibration, [r for r, _ in tracked], poses, dts)
+            for (robot, _), window in zip(tracked, windows, strict=True):
                 if window is not None:
                     result.windows[robot.marker_id] = window
+            result.border_px = border or 0.0
         result.whole_markers = lost
         centre = self._recent(self.track, stamp)
         if centre is not None and not due:
@@ -330,6 +373,35 @@ class Localizer:
                 calibration, (x, y), self.lab.target.radius_m, height, dt
             )
         result.whole_target = due or centre is None
+
+    def _gone(self, recent: list) -> set[int]:
+        """The robots gone from view: missing (unseen for ``missing_after_frames`` sets) and no
+        longer tracked. They can only come back into a camera's view across its frame's edge,
+        so the frames' border strips are searched for them, not the whole frames (a robot
+        taken off the floor made every set a whole-frame search); one put down inside the view
+        is found by the periodic whole-frame search."""
+        limit = self.lab.vision.missing_after_frames
+        unseen = self.presence.unseen
+        return {
+            robot.id
+            for robot, p in zip(self.lab.robots, recent, strict=True)
+            if p is None and unseen.get(robot.id, 0) >= limit
+        }
+
+    def _border_px(self, camera_id: str, stamp: float) -> float | None:
+        """How wide the border strips must be for a robot come into view since this camera's
+        last search of its border (px): a card's diagonal, the distance a robot drives at top
+        speed meanwhile, the edge ArUco leaves. None if that search is over two periods ago
+        (frames lost): the whole frame then."""
+        last = self._last_border.get(camera_id)
+        if (
+            last is None
+            or not np.isfinite(stamp)
+            or not 0 < stamp - last <= 2.5 * self.lab.period_s
+        ):
+            return None
+        card_px, px_per_m, top = self._entry[camera_id]
+        return card_px + top * (stamp - last) * px_per_m + EDGE_PX
 
     def _recent(
         self, track: PoseTrack, stamp: float
@@ -455,7 +527,11 @@ class Localizer:
         if all(r.whole_markers for r in results):
             return False
         found = {i for r in results if r.found is not None for i in r.found.ids}
-        return any(robot.marker_id not in found for robot in self.lab.robots)
+        return any(
+            robot.marker_id not in found
+            for robot in self.lab.robots
+            if robot.id not in self._away  # searched for in the border strips
+        )
 
     def _find_whole(self, result: _CameraResult) -> None:
         """The camera's whole frame searched for markers (after its windows)."""
@@ -475,7 +551,12 @@ class Localizer:
     def _markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
         if not result.whole_markers:
             windows = {i: w.box for i, w in result.windows.items()}
-            return self.detectors[result.camera_id].find_in_windows(frame, windows)
+            found = self.detectors[result.camera_id].find_in_windows(
+                frame, windows, result.border_px
+            )
+            if result.border_px and np.isfinite(result.stamp):
+                self._last_border[result.camera_id] = result.stamp
+            return found
         return self._whole_markers(result, frame)
 
     def _whole_markers(self, result: _CameraResult, frame: FrameImage) -> QuadsFound | None:
@@ -490,6 +571,7 @@ class Localizer:
             return None
         if np.isfinite(result.stamp):
             self._last_whole[result.camera_id] = result.stamp
+            self._last_border[result.camera_id] = result.stamp
         return found
 
     def _blob(self, result: _CameraResult) -> Blob | None:

@@ -19,6 +19,12 @@ then not finding the target there means the prediction failed, and the camera's 
 searched. Otherwise (at the image's edge, leaving or entering the view) a miss means nothing.
 (A robot's marker is searched for whole when no camera finds it in its window: one camera
 alone may fail to read a marker that is where predicted.)
+
+A robot gone from view — missing for ``missing_after_frames`` sets and its track expired — can
+only come back across a frame's edge: the other robots stay tracked in windows and each frame's
+border strips are searched as whole frames are, a card's diagonal plus a top-speed period's
+drive wide (``Localizer._border_px``); one put down inside the view is found by the periodic
+whole-frame search.
 """
 
 from __future__ import annotations

@@ -180,6 +180,21 @@ def test_a_robot_leaving_the_view_goes_missing_and_is_found_when_it_enters_again
     assert lab.robots[0].id not in entered.missing
 
 
+def test_a_robot_gone_from_view_is_searched_for_in_the_frames_border_strips_only(lab, run):
+    r = run(seed=4)
+    for _ in range(2):
+        assert r.all_found(r.shoot())
+    r.world.poses[0, :2] = OUT_OF_VIEW
+    r.world.set_wheel_speeds(0, 0.0, 0.0)
+    sets = []
+    for _ in range(9):  # its track expires after 5 sets (max_gap_s)
+        sets.append(r.shoot())
+        assert r.all_found(sets[-1], but=0)
+    cameras = sorted(c.id for c in lab.cameras)
+    assert all(s.whole_frames for s in sets[: lab.vision.missing_after_frames])
+    assert all(sorted(s.border_frames) == cameras and not s.whole_frames for s in sets[-3:])
+
+
 def test_a_robot_driving_into_the_view_is_found_once_its_card_is_whole(lab, run):
     r = run(seed=6, speed_m_s=0.0)
     for _ in range(2):
