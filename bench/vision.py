@@ -19,7 +19,8 @@ plus the fusion.
 The random scenes are unrelated, so those lines search whole frames (``full_search_period_s``
 0). Then the tracker: the paper team driving arcs at 3–12 cm/s for ``--tracking-sets`` sets,
 frames encoded as the cameras send them (JPEG with restart markers), CPU per pair (process time,
-both threads, JPEG decode included) on the sets tracked in windows and on the full searches, the
+both threads, JPEG decode included) on the sets tracked in windows, on those that also search
+the frames' border strips (a robot gone from view) and on the full searches, the
 found rate of the robots in view and their position p99, and the tracked pair in whole colour
 decodes of a frame timed beside each set (the load varies; ``--tracking-only``: just these lines).
 

@@ -2,9 +2,10 @@
 
 ``Localizer(lab, calibrations).locate(frames)`` runs, per frame set:
 
-1. detection — ArUco markers in every camera's frame, the cameras concurrently (OpenCV releases
-   the GIL, so two frames take about the time of one on two cores);
-2. blob — the target's yellow disc in every frame, concurrently too;
+1. detection — ArUco markers in every camera's frame, the cameras concurrently when one searches
+   its whole frame (OpenCV releases the GIL, so two frames take about the time of one on two
+   cores), in sequence when all search windows (mostly Python: threads would only contend);
+2. blob — the target's yellow disc in every frame, likewise;
 3. fusion — each robot's marker mapped to the floor at its marker height, robots seen twice
    fused, duplicate and unknown marker ids set aside, missing robots counted, the target fused
    and its velocity tracked.
