@@ -2,9 +2,10 @@
 
 ``Localizer(lab, calibrations).locate(frames)`` runs, per frame set:
 
-1. detection — ArUco markers in every camera's frame, the cameras concurrently (OpenCV releases
-   the GIL, so two frames take about the time of one on two cores);
-2. blob — the target's yellow disc in every frame, concurrently too;
+1. detection — ArUco markers in every camera's frame, the cameras concurrently when one searches
+   its whole frame (OpenCV releases the GIL, so two frames take about the time of one on two
+   cores), in sequence when all search windows (mostly Python: threads would only contend);
+2. blob — the target's yellow disc in every frame, likewise;
 3. fusion — each robot's marker mapped to the floor at its marker height, robots seen twice
    fused, duplicate and unknown marker ids set aside, missing robots counted, the target fused
    and its velocity tracked.
@@ -266,7 +267,8 @@ class Localizer:
         fusion_cpu = time.thread_time() - fusion_cpu
 
         t0 = time.perf_counter()
-        self._map(self._find, list(results.values()))  # ArUco: the cameras concurrently
+        planned = list(results.values())
+        self._map(self._find, planned, any(r.whole_markers for r in planned))
         usable = [r for r in results.values() if r.frame is not None]
         if self._someone_lost(usable):  # search the rest of the frames at once
             self._map(self._find_whole, [r for r in usable if not r.whole_markers])
@@ -279,7 +281,8 @@ class Localizer:
             result.markers = markers
         refine_cpu = time.thread_time() - refine_cpu
         t1 = time.perf_counter()
-        for result, blob in zip(usable, self._map(self._blob, usable), strict=True):
+        blobs = self._map(self._blob, usable, any(r.whole_target for r in usable))
+        for result, blob in zip(usable, blobs, strict=True):
             result.blob = blob
         if all(r.blob is None for r in usable) or any(r.target_missed for r in usable):
             # the target lost, or not where predicted: the rest searched whole
@@ -490,9 +493,12 @@ class Localizer:
         )
         return True
 
-    def _map(self, fn, results: list[_CameraResult]) -> list:
-        """fn(result) for every usable camera, concurrently when there are several."""
-        if self._pool is None or len(results) < 2:
+    def _map(self, fn, results: list[_CameraResult], whole: bool = True) -> list:
+        """fn(result) for every usable camera, concurrently when there are several and some
+        search ``whole`` frames (OpenCV's work then, which releases the GIL). Windows are mostly
+        Python: two threads would only hand the GIL to and fro (1.5 ms of CPU a 1280×960 pair)
+        to gain a few ms of latency in a 70 ms period."""
+        if self._pool is None or len(results) < 2 or not whole:
             return [fn(r) for r in results]
         return list(self._pool.map(fn, results))
 
