@@ -318,8 +318,9 @@ class Vision(Strict):
             le=60,
             description="How often (s of capture time, 0…60) every camera's whole frame is "
             "searched while all robots and the target are tracked in windows around their "
-            "predicted places; a lost robot, a failed window or an unseen robot searches at "
-            "once. 0: the whole frame every set (no tracking).",
+            "predicted places; a tracked robot lost from its windows searches at once, one gone "
+            "from view is looked for in the frames' border strips. 0: the whole frame every "
+            "set (no tracking).",
         ),
     ] = 1.0
 
