@@ -15,6 +15,7 @@ running ``nsblab emulate``.
 
 from __future__ import annotations
 
+import gc
 import os
 import tempfile
 
@@ -36,6 +37,19 @@ from nsblab.config import Lab, load_config
 from nsblab.sim_backend.emulate_command import resize_team
 from nsblab.sim_backend.emulator import Emulator
 from tests.support.pki import make_pki
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _short_collections(request: pytest.FixtureRequest) -> None:
+    """Before a module of live tests, everything the run made so far is collected once and
+    frozen: after a few hundred tests the pytest process holds ~200 000 objects, and a full
+    collection of them holds the interpreter lock ~0.1 s — in the process that hosts the lab's
+    hub, recorder and in-process cameras, a stall of the lab the tests would measure."""
+    if request.node.get_closest_marker("slow") is None:
+        return
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
 
 
 @pytest.fixture
