@@ -15,6 +15,7 @@ robot, the other nodes follow, and the summary is still written.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import shlex
@@ -61,6 +62,9 @@ def run_demo(args: argparse.Namespace) -> int:
     try:
         lab.supervisor.start()
         if lab.wait_ready(abort=stop):
+            # This process hosts the lab's hub: what start-up made is frozen, so the mission's
+            # collections scan only what the mission makes and never hold the hub up long.
+            gc.freeze()
             print(f"lab ready: nodes {', '.join(sorted(lab.alive))}; all links up; poses arriving")
             print_commands(args.config)
             started = lab.mission("start")
