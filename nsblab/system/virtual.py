@@ -68,7 +68,8 @@ def cached_calibration(lab: Lab) -> dict[str, CameraCalibration]:
         if not isinstance(exc, FileNotFoundError):
             log.debug("virtual calibration cache %s not used: %s", path, exc)
     fitted = calibrate_virtual(lab)
-    text = json.dumps({c: _calibration_data(cal) for c, cal in fitted.items()})
+    # NumPy scalars (residuals, errors) as floats: JSON floats round-trip exactly
+    text = json.dumps({c: _calibration_data(cal) for c, cal in fitted.items()}, default=float)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         partial = path.with_suffix(f".{os.getpid()}.tmp")
@@ -106,7 +107,7 @@ def fit_key(lab: Lab) -> str:
 
 
 def _calibration_data(calibration: CameraCalibration) -> dict:
-    """Every field, exactly (JSON floats round-trip)."""
+    """Every field, as JSON takes it."""
     data = {
         f.name: getattr(calibration, f.name)
         for f in dataclasses.fields(calibration)
@@ -115,7 +116,7 @@ def _calibration_data(calibration: CameraCalibration) -> dict:
     data["projection"] = calibration.projection.tolist()
     if calibration.intrinsics is not None:
         data["intrinsics"] = calibration.intrinsics.model_dump(mode="json")
-    return json.loads(json.dumps(data, default=float))
+    return data
 
 
 def _calibration_from(data: dict) -> CameraCalibration:
